@@ -1,0 +1,51 @@
+"""Shared fixtures. Tests run in float64 (the library itself never flips this switch)."""
+
+import jax
+
+jax.config.update("jax_enable_x64", True)
+
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
+
+import scarajax as sj  # noqa: E402
+
+N_RANDOM = 50  # random arms x random states per cross-check
+
+
+def random_states(seed: int, n: int, scale: float = 3.0) -> tuple[np.ndarray, ...]:
+    """Random joint angles, velocities and accelerations, shape (n, 2) each."""
+    rng = np.random.default_rng(seed)
+    q = rng.uniform(-np.pi, np.pi, (n, 2))
+    qd = rng.uniform(-scale, scale, (n, 2))
+    qdd = rng.uniform(-3 * scale, 3 * scale, (n, 2))
+    return q, qd, qdd
+
+
+@pytest.fixture(scope="session")
+def arms() -> list[sj.ArmParams]:
+    """The default arm, its horizontal variant, and random arms."""
+    batch = sj.random_arm(jax.random.key(0), (N_RANDOM,))
+    return [sj.default_arm(), sj.default_arm().replace(g=0.0), *sj.unstack_params(batch)]
+
+
+@pytest.fixture(scope="session")
+def states():
+    return random_states(1, N_RANDOM + 2)
+
+
+def assert_rel_close(actual, desired, rtol, *, err_msg=""):
+    """max |actual - desired| <= rtol * max(|desired|), i.e. relative to the quantity's size."""
+    actual, desired = np.asarray(actual), np.asarray(desired)
+    assert actual.shape == desired.shape, (actual.shape, desired.shape)
+    scale = max(float(np.max(np.abs(desired))), np.finfo(float).tiny)
+    err = float(np.max(np.abs(actual - desired)))
+    assert err <= rtol * scale, f"{err_msg} max abs error {err:.3e} > {rtol:.0e} * {scale:.3e}"
+
+
+@pytest.fixture
+def key():
+    return jax.random.key(42)
+
+
+__all__ = ["assert_rel_close", "random_states", "jnp"]
