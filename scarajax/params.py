@@ -124,7 +124,7 @@ def validate_params(p: ArmParams) -> None:
         if np.any(bad):
             idx = tuple(int(i) for i in np.argwhere(np.atleast_1d(bad))[0])
             where = "" if value.ndim == 0 else f" at batch index {idx if len(idx) > 1 else idx[0]}"
-            bad_value = value if value.ndim == 0 else value[idx]
+            bad_value = float(value if value.ndim == 0 else value[idx])
             raise ValueError(f"ArmParams.{name} {rule}; got {name}={bad_value!r}{where}")
 
 

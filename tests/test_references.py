@@ -1,5 +1,6 @@
 """The closed form and the three derivations against Pinocchio and MuJoCo, float64."""
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 from conftest import assert_rel_close
@@ -12,31 +13,43 @@ import scarajax as sj
 _RTOL = 1e-10
 
 
+@jax.jit
+@jax.vmap
+def _ours(p, q, qd, qdd):
+    out = dict(
+        M=sj.mass_matrix(p, q),
+        C=sj.coriolis_matrix(p, q, qd),
+        g=sj.gravity_torque(p, q),
+        bias=sj.coriolis_centrifugal(p, q, qd) + sj.gravity_torque(p, q),
+        passive=-sj.friction_torque(p, qd),
+    )
+    for method in sj.METHODS:
+        out[method] = sj.inverse_dynamics(p, q, qd, qdd, method=method)
+    return out
+
+
 def test_against_pinocchio(arms, states):
     q, qd, qdd = states
+    ours = _ours(sj.stack_params(arms), q, qd, qdd)
     for i, p in enumerate(arms):
         ref = pinocchio_terms(p, q[i], qd[i], qdd[i])
         msg = f"arm {i}"
-        assert_rel_close(sj.mass_matrix(p, q[i]), ref["M"], _RTOL, err_msg=msg + " M")
-        assert_rel_close(sj.coriolis_matrix(p, q[i], qd[i]), ref["C"], _RTOL, err_msg=msg + " C")
-        assert_rel_close(sj.gravity_torque(p, q[i]), ref["g"], _RTOL, err_msg=msg + " g")
+        for key in ("M", "C", "g"):
+            assert_rel_close(ours[key][i], ref[key], _RTOL, err_msg=f"{msg} {key}")
         for method in sj.METHODS:
-            tau = sj.inverse_dynamics(p, q[i], qd[i], qdd[i], method=method)
-            assert_rel_close(tau, ref["tau"], _RTOL, err_msg=f"{msg} tau {method}")
+            assert_rel_close(ours[method][i], ref["tau"], _RTOL, err_msg=f"{msg} tau {method}")
 
 
 def test_against_mujoco(arms, states):
     q, qd, qdd = states
+    ours = _ours(sj.stack_params(arms), q, qd, qdd)
     for i, p in enumerate(arms):
         ref = mujoco_terms(p, q[i], qd[i], qdd[i])
         msg = f"arm {i}"
-        assert_rel_close(sj.mass_matrix(p, q[i]), ref["M"], _RTOL, err_msg=msg + " M")
-        bias = sj.coriolis_centrifugal(p, q[i], qd[i]) + sj.gravity_torque(p, q[i])
-        assert_rel_close(bias, ref["bias"], _RTOL, err_msg=msg + " bias")
-        assert_rel_close(-sj.friction_torque(p, qd[i]), ref["passive"], _RTOL, err_msg=msg)
+        for key in ("M", "bias", "passive"):
+            assert_rel_close(ours[key][i], ref[key], _RTOL, err_msg=f"{msg} {key}")
         for method in sj.METHODS:
-            tau = sj.inverse_dynamics(p, q[i], qd[i], qdd[i], method=method)
-            assert_rel_close(tau, ref["tau"], _RTOL, err_msg=f"{msg} tau {method}")
+            assert_rel_close(ours[method][i], ref["tau"], _RTOL, err_msg=f"{msg} tau {method}")
 
 
 def test_mujoco_forward_dynamics(arms, states):
