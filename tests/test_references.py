@@ -4,7 +4,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from conftest import assert_rel_close
-from references import mujoco_terms, pinocchio_terms
+from scarajax.references import mujoco_terms, pinocchio_terms
 
 import scarajax as sj
 
@@ -55,7 +55,7 @@ def test_against_mujoco(arms, states):
 def test_mujoco_forward_dynamics(arms, states):
     """MuJoCo's qacc under a given torque equals forward_dynamics."""
     import mujoco
-    from references import mujoco_model
+    from scarajax.references import mujoco_model
 
     q, qd, _ = states
     rng = np.random.default_rng(7)
@@ -69,7 +69,7 @@ def test_mujoco_forward_dynamics(arms, states):
 
 
 def test_mjcf_is_loadable_and_named():
-    from references import mujoco_model
+    from scarajax.references import mujoco_model
 
     m = mujoco_model(sj.default_arm(), timestep=2e-3)
     assert m.nq == 2 and m.nv == 2 and m.nu == 2

@@ -1,16 +1,29 @@
-"""Independent reference engines (Pinocchio and MuJoCo) for the arm, built without scarajax's
-dynamics code: Pinocchio from the physical parameters directly, MuJoCo from `to_mjcf`."""
+"""Independent reference engines for the arm: Pinocchio and MuJoCo, for tests and benchmarks.
+
+Built without scarajax's dynamics code: the Pinocchio model straight from the physical
+parameters, the MuJoCo model from [`to_mjcf`][]. Needs the `test` extra
+(`pip install "scarajax[test]"`, which brings `pin` and `mujoco`).
+"""
 
 from __future__ import annotations
 
-import mujoco
 import numpy as np
-import pinocchio as pin
 
-import scarajax as sj
+from . import params as _params
+from .mjcf import to_mjcf
+
+try:
+    import mujoco
+    import pinocchio as pin
+except ImportError as err:  # pragma: no cover - exercised only without the test extra
+    raise ImportError(
+        "scarajax.references needs Pinocchio and MuJoCo: pip install 'scarajax[test]'"
+    ) from err
+
+ArmParams = _params.ArmParams
 
 
-def pinocchio_model(p: sj.ArmParams) -> pin.Model:
+def pinocchio_model(p: ArmParams) -> pin.Model:
     v = {k: float(x) for k, x in p.as_dict().items()}
     model = pin.Model()
     model.gravity = pin.Motion(np.array([0.0, -v["g"], 0.0]), np.zeros(3))
@@ -29,7 +42,7 @@ def pinocchio_model(p: sj.ArmParams) -> pin.Model:
     return model
 
 
-def pinocchio_terms(p: sj.ArmParams, q, qd, qdd) -> dict[str, np.ndarray]:
+def pinocchio_terms(p: ArmParams, q, qd, qdd) -> dict[str, np.ndarray]:
     """M (crba), C (computeCoriolisMatrix), g, and tau = rnea + D qd."""
     model = pinocchio_model(p)
     data = model.createData()
@@ -43,11 +56,11 @@ def pinocchio_terms(p: sj.ArmParams, q, qd, qdd) -> dict[str, np.ndarray]:
     return dict(M=M, C=C, g=g, tau=tau)
 
 
-def mujoco_model(p: sj.ArmParams, **kw) -> mujoco.MjModel:
-    return mujoco.MjModel.from_xml_string(sj.to_mjcf(p, **kw))
+def mujoco_model(p: ArmParams, **kw) -> mujoco.MjModel:
+    return mujoco.MjModel.from_xml_string(to_mjcf(p, **kw))
 
 
-def mujoco_terms(p: sj.ArmParams, q, qd, qdd) -> dict[str, np.ndarray]:
+def mujoco_terms(p: ArmParams, q, qd, qdd) -> dict[str, np.ndarray]:
     """M (mj_fullM), bias = C qd + g (qfrc_bias), passive = -D qd (qfrc_passive), tau (mj_inverse)."""
     m = mujoco_model(p)
     d = mujoco.MjData(m)
