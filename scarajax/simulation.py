@@ -1,0 +1,473 @@
+r"""Closed-loop simulation with diffrax.
+
+The true plant (`ArmParams`) and a controller (which holds its own model estimate) are
+integrated together: the state is $y = (q, \dot q, z)$ with $z$ the controller's internal state
+(observer estimate, adaptive parameter estimate, filters), and
+
+$$\ddot q = M(q)^{-1}(\tau - h(q,\dot q) - D\dot q - g(q)),\quad
+(\tau, \dot z) = \text{controller}(t, q_m, \dot q_m, z),\quad \tau \leftarrow \mathrm{sat}(\tau).$$
+
+Two modes:
+
+- **continuous** (default, `sensor=None`): the controller is evaluated inside the vector field
+  at every solver stage, with exact measurements. One `diffrax.diffeqsolve` over `[0, t1]`.
+- **sampled-data** (`sensor=Sensor(...)`): a digital controller running at the step rate
+  `1/dt` with zero-order hold. At each sample the sensor model quantizes the encoder angles,
+  adds noise (from a PRNG key, so runs are reproducible) and estimates velocity by backward
+  finite differences of the measured angles; the plant is then integrated over the sample
+  interval by diffrax with the torque held, and the controller state is advanced by one
+  forward-Euler step of its rate (the usual discrete implementation).
+
+**Batches.** [`simulate`][] is written for one arm and composes with `jax.vmap` (over plants,
+initial states, controller gains). [`simulate_batch`][] is the faster batched path for
+fixed steps: one diffrax solve whose state is the whole batch, the per-arm vector field
+`vmap`ped inside the ODE term (measured here about 1.6x faster than `vmap` of `diffeqsolve`).
+With fixed steps both give the same numbers. With an adaptive step-size controller the
+batched solve takes, for every member, the steps the hardest member needs (the error norm is
+taken over the whole batch), and `vmap` over `diffeqsolve` also runs in lockstep; neither
+lets one member step independently.
+
+**Divergence.** A run whose state becomes non-finite or leaves `|q|, |qd| <= max_state` is
+frozen where it left (its derivative is set to zero through a double `where`, so no NaN
+reaches the other members of a batch or the gradients) and flagged in `Trajectory.diverged`.
+
+**Gradients** flow through `simulate` with respect to the plant parameters, the controller's
+gains and the initial state, by diffrax's default adjoint (recursive checkpointing), which is
+the right one here: backsolve adjoints integrate the damped arm backwards in time, which is
+unstable.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any, ClassVar, Literal
+
+import diffrax
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, ArrayLike, Bool, Float, PyTree
+
+from ._checks import concrete_or_none
+from .control.base import Controller
+from .dynamics import forward_dynamics
+from .params import ArmParams
+
+# --------------------------------------------------------------------------------------------
+# The classical 4th-order Runge-Kutta method as a diffrax explicit RK solver.
+
+_RK4_TABLEAU = diffrax.ButcherTableau(
+    c=np.array([0.5, 0.5, 1.0]),
+    b_sol=np.array([1 / 6, 1 / 3, 1 / 3, 1 / 6]),
+    b_error=np.zeros(4),  # no embedded method: RK4 is for fixed steps
+    a_lower=(np.array([0.5]), np.array([0.0, 0.5]), np.array([0.0, 0.0, 1.0])),
+)
+
+
+class RK4(diffrax.AbstractERK):
+    """Classical 4th-order Runge-Kutta (diffrax ships none), for fixed steps.
+
+    The same method as MuJoCo's `RK4` integrator, so passive rollouts agree with
+    `mujoco.rollout` to rounding. It has no error estimate: use it with
+    `diffrax.ConstantStepSize` (the default here), or pick an adaptive diffrax solver.
+    """
+
+    tableau: ClassVar[diffrax.ButcherTableau] = _RK4_TABLEAU
+    # Cubic Hermite from the first and last stages, as diffrax does for its other non-FSAL
+    # explicit methods; it passes exactly through both step ends, where the runs are saved.
+    interpolation_cls: ClassVar[Callable[..., diffrax.ThirdOrderHermitePolynomialInterpolation]] = (
+        diffrax.ThirdOrderHermitePolynomialInterpolation.from_k
+    )
+
+    def order(self, terms):
+        del terms
+        return 4
+
+
+# --------------------------------------------------------------------------------------------
+
+
+class Sensor(eqx.Module):
+    r"""Measurement model for sampled-data simulation.
+
+    **Fields:**
+    - `counts_per_rev`: encoder resolution (counts per revolution); `0` means no quantization.
+    - `noise_std`: standard deviation of additive angle noise (rad), scalar or `(2,)`.
+    - `key`: PRNG key for the noise (a run is reproducible from it).
+    - `velocity`: `"finite_difference"` (backward difference of the measured angles over one
+      sample) or `"exact"` (the true velocity, for isolating quantization effects).
+    """
+
+    counts_per_rev: Float[Array, ""] = eqx.field(converter=jnp.asarray, default=0.0)
+    noise_std: Float[Array, "*2"] = eqx.field(converter=jnp.asarray, default=0.0)
+    key: Array = eqx.field(default_factory=lambda: jax.random.key(0))
+    velocity: Literal["finite_difference", "exact"] = eqx.field(static=True, default="finite_difference")
+
+    def __check_init__(self):
+        if self.velocity not in ("finite_difference", "exact"):
+            raise ValueError(f"Sensor: velocity must be 'finite_difference' or 'exact'; got {self.velocity!r}")
+        c = concrete_or_none(self.counts_per_rev)
+        if c is not None and not (np.all(c >= 0) and np.all(np.isfinite(c))):
+            raise ValueError(f"Sensor: counts_per_rev must be >= 0; got {c.tolist()}")
+        s = concrete_or_none(self.noise_std)
+        if s is not None and not np.all(s >= 0):
+            raise ValueError(f"Sensor: noise_std must be >= 0; got {s.tolist()}")
+
+    def measure_angle(self, q: Float[Array, "2"], k: Array) -> Float[Array, "2"]:
+        """Quantized, noisy angle at sample index `k >= 0` (the noise is a function of `k`)."""
+        noise = jax.random.normal(jax.random.fold_in(self.key, k), q.shape, q.dtype)
+        y = q + self.noise_std.astype(q.dtype) * noise
+        c = self.counts_per_rev.astype(q.dtype)
+        quantized = c > 0
+        res = 2 * jnp.pi / jnp.where(quantized, c, 1.0)
+        return jnp.where(quantized, jnp.round(y / res) * res, y)
+
+
+class Trajectory(eqx.Module):
+    """A simulated run, saved every `save_every` steps.
+
+    **Fields:** `t (n,)`, `q (n, 2)`, `qd (n, 2)`, `tau (n, 2)` (the applied, saturated torque),
+    `z` (the controller state, leading axis `n`), `info` (the controller's diagnostics at the
+    saved times, each with leading axis `n`), `diverged` (the run left the state bound or
+    became non-finite), `solver_ok` (diffrax reported success). From [`simulate_batch`][]
+    every field but `t` has a leading batch axis.
+    """
+
+    t: Float[Array, " n"]
+    q: Float[Array, "*batch n 2"]
+    qd: Float[Array, "*batch n 2"]
+    tau: Float[Array, "*batch n 2"]
+    z: PyTree
+    info: dict[str, Array]
+    diverged: Bool[Array, "*batch"]
+    solver_ok: Bool[Array, "*batch"]
+
+    @property
+    def ok(self) -> Bool[Array, "*batch"]:
+        """Neither diverged nor failed in the solver."""
+        return ~self.diverged & self.solver_ok
+
+
+class _ZeroTorque(Controller):
+    def __call__(self, t, q, qd, z):
+        return jnp.zeros_like(q), z
+
+
+def _steps(t1, dt, save_every) -> tuple[int, int, float, float]:
+    for name, v in (("t1", t1), ("dt", dt)):
+        if isinstance(v, jax.core.Tracer) or not np.ndim(v) == 0:
+            raise ValueError(f"simulate: {name} must be a Python number (it fixes the number of steps); got {v!r}")
+    t1, dt = float(t1), float(dt)
+    if not (np.isfinite(dt) and dt > 0):
+        raise ValueError(f"simulate: dt must be positive; got dt={dt!r}")
+    if not (np.isfinite(t1) and t1 >= dt):
+        raise ValueError(f"simulate: t1 must be at least dt; got t1={t1!r}, dt={dt!r}")
+    if not (isinstance(save_every, (int, np.integer)) and save_every >= 1):
+        raise ValueError(f"simulate: save_every must be a positive integer; got {save_every!r}")
+    n_steps = int(np.floor(t1 / dt + 1e-9))
+    n_saves = n_steps // int(save_every)
+    if n_saves < 1:
+        raise ValueError(f"simulate: save_every={save_every} exceeds the {n_steps} steps of the run")
+    return n_steps, n_saves, t1, dt
+
+
+def _state(x: ArrayLike, name: str) -> Array:
+    x = jnp.asarray(x)
+    if x.shape != (2,):
+        raise ValueError(f"simulate: {name} must have shape (2,) for one arm; got shape {x.shape}")
+    return x if jnp.issubdtype(x.dtype, jnp.floating) else x.astype(jnp.result_type(float))
+
+
+def _saturate(tau: Array, tau_max) -> Array:
+    if tau_max is None:
+        return tau
+    tm = jnp.asarray(tau_max, tau.dtype)
+    return jnp.clip(tau, -tm, tm)
+
+
+def _finite_and_bounded(y: PyTree, max_state: float) -> Array:
+    (q, qd), z = y[:2], y[2]
+    ok = jnp.all(jnp.isfinite(q)) & jnp.all(jnp.isfinite(qd))
+    ok = ok & (jnp.max(jnp.abs(q)) <= max_state) & (jnp.max(jnp.abs(qd)) <= max_state)
+    for leaf in jax.tree.leaves(z):
+        ok = ok & jnp.all(jnp.isfinite(leaf))
+    return ok
+
+
+def _guard(y: PyTree, max_state: float) -> tuple[Array, PyTree]:
+    """(ok, y_safe): y where ok, zeros elsewhere (the first `where` of the double-where)."""
+    ok = _finite_and_bounded(y, max_state)
+    return ok, jax.tree.map(lambda v: jnp.where(ok, v, jnp.zeros_like(v)), y)
+
+
+def _continuous_field(plant, controller, tau_max, max_state):
+    def f(t, y, args=None):
+        ok, ys = _guard(y, max_state)
+        q, qd, z = ys
+        tau, zdot = controller(t, q, qd, z)
+        tau = _saturate(tau, tau_max)
+        qdd = forward_dynamics(plant, q, qd, tau)
+        dy = (qd, qdd, zdot)
+        return jax.tree.map(lambda v: jnp.where(ok, v, jnp.zeros_like(v)), dy)
+
+    return f
+
+
+def _post(plant, controller, tau_max, t, y):
+    """Torque and diagnostics at a saved (continuous-mode) state."""
+    q, qd, z = y
+    tau, _ = controller(t, q, qd, z)
+    return _saturate(tau, tau_max), controller.diagnostics(t, q, qd, z)
+
+
+def _solve_continuous(vf, y0, n_steps, n_saves, save_every, dt, solver, stepsize_controller,
+                      max_steps, adjoint):
+    ts = jnp.arange(n_saves + 1) * (save_every * dt)
+    t_end = n_steps * dt
+    ts = ts.astype(jax.tree.leaves(y0)[0].dtype)
+    if max_steps is None:
+        max_steps = n_steps + 1 if isinstance(stepsize_controller, diffrax.ConstantStepSize) else 64 * n_steps
+    sol = diffrax.diffeqsolve(
+        diffrax.ODETerm(vf), solver, 0.0, t_end, dt, y0,
+        saveat=diffrax.SaveAt(ts=ts), stepsize_controller=stepsize_controller,
+        max_steps=max_steps, adjoint=adjoint, throw=False,
+    )
+    return ts, sol.ys, sol.result == diffrax.RESULTS.successful
+
+
+def simulate(
+    plant: ArmParams,
+    controller: Controller | None,
+    q0: Float[ArrayLike, "2"],
+    qd0: Float[ArrayLike, "2"],
+    *,
+    t1: float,
+    dt: float,
+    save_every: int = 1,
+    solver: diffrax.AbstractSolver | None = None,
+    stepsize_controller: diffrax.AbstractStepSizeController | None = None,
+    tau_max: Float[ArrayLike, "*2"] | None = None,
+    sensor: Sensor | None = None,
+    max_state: float = 1e4,
+    max_steps: int | None = None,
+    adjoint: diffrax.AbstractAdjoint | None = None,
+) -> Trajectory:
+    r"""Simulate one arm in closed loop from `(q0, qd0)` over `[0, t1]`.
+
+    **Arguments:**
+    - `plant`: the true arm (`ArmParams`, one arm).
+    - `controller`: any [`Controller`][]; `None` applies zero torque (a passive rollout).
+    - `q0, qd0`: initial joint angles and velocities, shape `(2,)`.
+    - `t1`: final time (s); `dt`: step (s), both Python numbers. The run has
+      `floor(t1/dt)` steps.
+    - `save_every`: keep every `save_every`-th step (long batched runs fit in memory).
+    - `solver`: a diffrax solver, default [`RK4`][]; `stepsize_controller` default
+      `diffrax.ConstantStepSize()` (`dt` is then the step; with an adaptive controller such as
+      `diffrax.PIDController(rtol, atol)` it is the initial step).
+    - `tau_max`: symmetric torque saturation per joint (N m), or `None`.
+    - `sensor`: a [`Sensor`][] switches to sampled-data control at rate `1/dt`.
+    - `max_state`: bound on `|q|` and `|qd|` beyond which the run is flagged as diverged.
+    - `max_steps`, `adjoint`: passed to diffrax (defaults: enough steps for the fixed-step
+      grid; recursive checkpointing).
+
+    **Returns:** a [`Trajectory`][]. Never raises for a diverging run: check `traj.diverged`.
+    """
+    if not isinstance(plant, ArmParams):
+        raise ValueError(f"simulate: plant must be ArmParams, got {type(plant).__name__}")
+    if plant.batch_shape != ():
+        raise ValueError(
+            f"simulate: plant is a batch with shape {plant.batch_shape}; use simulate_batch or jax.vmap"
+        )
+    return _simulate(plant, controller, q0, qd0, None, t1=t1, dt=dt, save_every=save_every,
+                     solver=solver, stepsize_controller=stepsize_controller, tau_max=tau_max,
+                     sensor=sensor, max_state=max_state, max_steps=max_steps, adjoint=adjoint)
+
+
+def simulate_batch(
+    plant: ArmParams,
+    controller: Controller | None,
+    q0: Float[ArrayLike, "*B 2"],
+    qd0: Float[ArrayLike, "*B 2"],
+    *,
+    in_axes: tuple[Any, Any, Any, Any] = (0, None, None, None),
+    **kwargs,
+) -> Trajectory:
+    """[`simulate`][] for a batch, as one diffrax solve whose state is the whole batch.
+
+    `in_axes` says, as for `jax.vmap`, which of `(plant, controller, q0, qd0)` carry a leading
+    batch axis (an int `0`) and which are shared (`None`); a controller's axis may also be a
+    pytree of axes (e.g. batching only its gains, built with `eqx.filter_vmap`-style prefix
+    trees). Keyword arguments are those of `simulate`. The returned trajectory has a leading
+    batch axis on every field except `t`.
+
+    A sensor's noise is drawn independently for each batch member (its key is folded with the
+    member's index).
+    """
+    if len(in_axes) != 4:
+        raise ValueError(f"simulate_batch: in_axes must have 4 entries (plant, controller, q0, qd0); got {in_axes!r}")
+    sizes = set()
+    for name, x, ax in zip(("plant", "controller", "q0", "qd0"), (plant, controller, q0, qd0), in_axes, strict=True):
+        if ax is None:
+            continue
+        for leaf_ax, leaf in zip(
+            jax.tree.leaves(ax if not isinstance(ax, int) else jax.tree.map(lambda _: ax, x)),
+            jax.tree.leaves(x), strict=False,
+        ):
+            if leaf_ax is not None and hasattr(leaf, "shape"):
+                if leaf.ndim == 0:
+                    raise ValueError(f"simulate_batch: {name} has a scalar leaf but in_axes asks for a batch axis")
+                sizes.add(leaf.shape[0])
+    if len(sizes) != 1:
+        raise ValueError(f"simulate_batch: batched arguments must share one batch size; got sizes {sorted(sizes)}")
+    return _simulate(plant, controller, q0, qd0, (in_axes, sizes.pop()), **kwargs)
+
+
+def _simulate(plant, controller, q0, qd0, batch, *, t1, dt, save_every=1, solver=None,
+              stepsize_controller=None, tau_max=None, sensor=None, max_state=1e4,
+              max_steps=None, adjoint=None) -> Trajectory:
+    n_steps, n_saves, t1, dt = _steps(t1, dt, save_every)
+    controller = _ZeroTorque() if controller is None else controller
+    if not isinstance(controller, Controller):
+        raise ValueError(f"simulate: controller must be a scarajax Controller or None; got {type(controller).__name__}")
+    solver = RK4() if solver is None else solver
+    stepsize_controller = diffrax.ConstantStepSize() if stepsize_controller is None else stepsize_controller
+    adjoint = diffrax.RecursiveCheckpointAdjoint() if adjoint is None else adjoint
+    if sensor is not None and not isinstance(sensor, Sensor):
+        raise ValueError(f"simulate: sensor must be a Sensor or None; got {type(sensor).__name__}")
+    if tau_max is not None:
+        tm = concrete_or_none(tau_max)
+        if tm is not None and not np.all(np.asarray(tm) > 0):
+            raise ValueError(f"simulate: tau_max must be positive; got {np.asarray(tm).tolist()}")
+
+    if batch is None:
+        ax_p = ax_c = ax_q = ax_qd = None
+        B = None
+        q0, qd0 = _state(q0, "q0"), _state(qd0, "qd0")
+    else:
+        (ax_p, ax_c, ax_q, ax_qd), B = batch
+        q0, qd0 = jnp.asarray(q0), jnp.asarray(qd0)
+        for name, x, ax in (("q0", q0, ax_q), ("qd0", qd0, ax_qd)):
+            want = (B, 2) if ax is not None else (2,)
+            if x.shape != want:
+                raise ValueError(f"simulate_batch: {name} must have shape {want}; got {x.shape}")
+        if not jnp.issubdtype(q0.dtype, jnp.floating):
+            q0 = q0.astype(jnp.result_type(float))
+        qd0 = qd0.astype(q0.dtype)
+
+    def init(c, a, b):
+        return (a, b, c.init_state(a, b))
+
+    if batch is None:
+        y0 = init(controller, q0, qd0)
+    else:
+        y0 = jax.vmap(init, in_axes=(ax_c, ax_q, ax_qd), axis_size=B)(controller, q0, qd0)
+
+    if sensor is None:
+        def vf_single(t, y, p, c):
+            return _continuous_field(p, c, tau_max, max_state)(t, y)
+
+        if batch is None:
+            vf = lambda t, y, args: vf_single(t, y, plant, controller)  # noqa: E731
+        else:
+            vmapped = jax.vmap(vf_single, in_axes=(None, 0, ax_p, ax_c))
+            vf = lambda t, y, args: vmapped(t, y, plant, controller)  # noqa: E731
+        ts, ys, solver_ok = _solve_continuous(vf, y0, n_steps, n_saves, save_every, dt, solver,
+                                              stepsize_controller, max_steps, adjoint)
+
+        def post(p, c, yy):
+            return jax.vmap(lambda t, y: _post(p, c, tau_max, t, y))(ts, yy)
+
+        if batch is None:
+            tau, info = post(plant, controller, ys)
+        else:
+            ys = jax.tree.map(lambda a: jnp.swapaxes(a, 0, 1), ys)  # (time, batch) -> (batch, time)
+            tau, info = jax.vmap(post, in_axes=(ax_p, ax_c, 0))(plant, controller, ys)
+            solver_ok = jnp.broadcast_to(solver_ok, (B,))
+    else:
+        ts, ys, tau, info, solver_ok = _solve_sampled(
+            plant, controller, sensor, y0, batch, n_saves, save_every, dt, solver,
+            stepsize_controller, tau_max, max_state, adjoint,
+        )
+
+    def diverged_of(yy):
+        return ~jax.vmap(lambda y: _finite_and_bounded(y, max_state))(yy).all()
+
+    diverged = diverged_of(ys) if batch is None else jax.vmap(diverged_of)(ys)
+    q, qd, z = ys
+    return Trajectory(t=ts, q=q, qd=qd, tau=tau, z=z, info=info, diverged=diverged, solver_ok=solver_ok)
+
+
+def _solve_sampled(plant, controller, sensor, y0, batch, n_saves, save_every, dt, solver,
+                   stepsize_controller, tau_max, max_state, adjoint):
+    """Digital control with zero-order hold: scan over samples, diffrax over each interval."""
+    dtype = jax.tree.leaves(y0)[0].dtype
+
+    def plant_field(t, x, args):
+        p, tau = args
+        ok, xs = _guard((x[0], x[1], ()), max_state)
+        qdd = forward_dynamics(p, xs[0], xs[1], tau)
+        return jax.tree.map(lambda v: jnp.where(ok, v, jnp.zeros_like(v)), (xs[1], qdd))
+
+    def sample(p, c, idx, t, k, y, q_prev):
+        """One controller sample and one plant interval for one arm."""
+        ok, (q, qd, z) = _guard(y, max_state)
+        s = eqx.tree_at(lambda s: s.key, sensor, jax.random.fold_in(sensor.key, idx))
+        q_m = s.measure_angle(q, k + 1)
+        qd_m = (q_m - q_prev) / dt if sensor.velocity == "finite_difference" else qd
+        tau, zdot = c(t, q_m, qd_m, z)
+        tau = jnp.where(ok, _saturate(tau, tau_max), jnp.zeros_like(tau))
+        sol = diffrax.diffeqsolve(
+            diffrax.ODETerm(plant_field), solver, t, t + dt, dt, (q, qd), args=(p, tau),
+            stepsize_controller=stepsize_controller, adjoint=adjoint, throw=False,
+            max_steps=4 if isinstance(stepsize_controller, diffrax.ConstantStepSize) else 4096,
+        )
+        q1, qd1 = (v[-1] for v in sol.ys)
+        z1 = jax.tree.map(lambda a, b: a + jnp.where(ok, dt * b, jnp.zeros_like(b)), z, zdot)
+        y1 = jax.tree.map(lambda new, old: jnp.where(ok, new, old), (q1, qd1, z1), y)
+        info = c.diagnostics(t, q_m, qd_m, z)
+        return y1, q_m, tau, info, sol.result == diffrax.RESULTS.successful
+
+    if batch is None:
+        step = lambda t, k, y, qp: sample(plant, controller, 0, t, k, y, qp)  # noqa: E731
+    else:
+        (ax_p, ax_c, _, _), B = batch
+        vs = jax.vmap(sample, in_axes=(ax_p, ax_c, 0, None, None, 0, 0))
+        idx = jnp.arange(B)
+        step = lambda t, k, y, qp: vs(plant, controller, idx, t, k, y, qp)  # noqa: E731
+
+    def init_prev(y, idx):
+        # The measurement "before" the first sample: the initial angle moved back by qd0 dt, so
+        # the first finite difference already sees the initial velocity.
+        s = eqx.tree_at(lambda s: s.key, sensor, jax.random.fold_in(sensor.key, idx))
+        return s.measure_angle(y[0] - y[1] * dt, 0)
+
+    q_prev0 = (init_prev(y0, 0) if batch is None
+               else jax.vmap(init_prev)(y0, jnp.arange(batch[1])))
+
+    def inner(carry, k):
+        y, qp, ok_all = carry
+        t = (k * dt).astype(dtype)
+        y1, q_m, tau, info, ok = step(t, k, y, qp)
+        return (y1, q_m, ok_all & ok), (tau, info)
+
+    def outer(carry, j):
+        y = carry[0]
+        ks = j * save_every + jnp.arange(save_every)
+        carry, (taus, infos) = jax.lax.scan(inner, carry, ks)
+        first = jax.tree.map(lambda v: v[0], (taus, infos))  # held torque of the saved sample
+        return carry, (y, first[0], first[1])
+
+    ok0 = jnp.asarray(True) if batch is None else jnp.ones(batch[1], bool)
+    carry, (ys, tau, info) = jax.lax.scan(outer, (y0, q_prev0, ok0), jnp.arange(n_saves))
+    # the final state (no control sample is taken there): repeat the last torque and info
+    y_end = carry[0]
+    ys = jax.tree.map(lambda a, b: jnp.concatenate([a, b[None]]), ys, y_end)
+    tau = jnp.concatenate([tau, tau[-1:]])
+    info = jax.tree.map(lambda a: jnp.concatenate([a, a[-1:]]), info)
+    ts = (jnp.arange(n_saves + 1) * (save_every * dt)).astype(dtype)
+    if batch is not None:  # scan stacks time first: move the batch axis to the front
+        ys = jax.tree.map(lambda a: jnp.swapaxes(a, 0, 1), ys)
+        tau = jnp.swapaxes(tau, 0, 1)
+        info = jax.tree.map(lambda a: jnp.swapaxes(a, 0, 1), info)
+    return ts, ys, tau, info, carry[2]
