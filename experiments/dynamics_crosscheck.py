@@ -15,10 +15,9 @@ import sys
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import out_dir, write_json  # noqa: E402
-
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
+from _common import out_dir, write_json  # noqa: E402
 
 import scarajax as sj  # noqa: E402
 from scarajax.references import mujoco_terms, pinocchio_terms  # noqa: E402
@@ -34,8 +33,7 @@ def _ours(p, q, qd, qdd):
     z = 0 * qdd
     out = {m: sj.inverse_dynamics(p, q, qd, qdd, method=m) for m in sj.METHODS}
     out["M"] = sj.mass_matrix(p, q)
-    out["bias"] = {m: sj.inverse_dynamics(p, q, qd, z, method=m) - sj.friction_torque(p, qd)
-                   for m in sj.METHODS}
+    out["bias"] = {m: sj.inverse_dynamics(p, q, qd, z, method=m) - sj.friction_torque(p, qd) for m in sj.METHODS}
     return out
 
 
@@ -65,8 +63,7 @@ def main(quick: bool = False, out: str | None = None) -> dict:
         tau["mujoco"][i], mass["mujoco"][i], bias["mujoco"][i] = mj["tau"], mj["M"], mj["bias"]
 
     def table(d):
-        return {f"{a} vs {b}": max(_rel(d[a][i], d[b][i]) for i in range(n))
-                for a, b in itertools.combinations(d, 2)}
+        return {f"{a} vs {b}": max(_rel(d[a][i], d[b][i]) for i in range(n)) for a, b in itertools.combinations(d, 2)}
 
     result = dict(n_samples=n, tau=table(tau), M=table(mass), bias=table(bias))
     for name in ("tau", "M", "bias"):

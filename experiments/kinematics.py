@@ -11,12 +11,11 @@ import sys
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import out_dir, write_json  # noqa: E402
-
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
+from _common import out_dir, write_json  # noqa: E402
 
 import scarajax as sj  # noqa: E402
 
@@ -49,8 +48,9 @@ def main(quick: bool = False, out: str | None = None) -> dict:
     im = ax.contourf(q1, q2, det, 30, cmap="RdBu_r")
     for v in (0.0, np.pi, -np.pi):
         ax.axhline(v, color="k", lw=2)
-    ax.set(title="det J = l1 l2 sin(theta2); singular lines theta2 = 0, +-pi",
-           xlabel="theta1 [rad]", ylabel="theta2 [rad]")
+    ax.set(
+        title="det J = l1 l2 sin(theta2); singular lines theta2 = 0, +-pi", xlabel="theta1 [rad]", ylabel="theta2 [rad]"
+    )
     fig.colorbar(im, ax=ax, label="det J [m^2]")
     fig.savefig(path / "detJ_map.png", dpi=120)
     plt.close(fig)
@@ -64,8 +64,15 @@ def main(quick: bool = False, out: str | None = None) -> dict:
             q, _ = sj.inverse_kinematics(p, xy, elbow)
             P = np.asarray(sj.joint_positions(p, q))
             errors.append(float(np.linalg.norm(P[-1] - xy)))
-            ax.plot(P[:, 0], P[:, 1], "-o", color=colour, lw=2, ms=4,
-                    label=f"elbow={elbow:+d} (theta2 {'>=' if elbow > 0 else '<='} 0)")
+            ax.plot(
+                P[:, 0],
+                P[:, 1],
+                "-o",
+                color=colour,
+                lw=2,
+                ms=4,
+                label=f"elbow={elbow:+d} (theta2 {'>=' if elbow > 0 else '<='} 0)",
+            )
         ax.plot(*xy, "kx", ms=10)
     handles, labels = ax.get_legend_handles_labels()
     ax.legend(handles[:2], labels[:2], loc="lower left")

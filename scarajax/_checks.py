@@ -21,8 +21,7 @@ def as_vector(x: ArrayLike, n: int, name: str, func: str) -> Array:
     x = jnp.asarray(x)
     if x.shape != (n,):
         raise ValueError(
-            f"{func}: {name} must have shape ({n},) for one arm (use jax.vmap for a batch); "
-            f"got shape {x.shape}"
+            f"{func}: {name} must have shape ({n},) for one arm (use jax.vmap for a batch); got shape {x.shape}"
         )
     if not jnp.issubdtype(x.dtype, jnp.floating):
         x = x.astype(jnp.result_type(float))
@@ -34,6 +33,5 @@ def require_single(p, func: str) -> None:
     shape = getattr(p, "batch_shape", ())
     if shape != ():
         raise ValueError(
-            f"{func}: p is a batch of arms with shape {shape}; functions take one arm, "
-            "map over the batch with jax.vmap"
+            f"{func}: p is a batch of arms with shape {shape}; functions take one arm, map over the batch with jax.vmap"
         )

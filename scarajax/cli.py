@@ -40,11 +40,21 @@ def _cmd_info(args: argparse.Namespace) -> int:
     phys = {k: float(v) for k, v in p.as_dict().items()}
     base = dict(zip(BASE_PARAMETER_NAMES, map(float, a), strict=True))
     if args.json:
-        print(json.dumps(dict(physical=phys, base=base, consistent=consistent,
-                              det_margin=margin), indent=2))
+        print(json.dumps(dict(physical=phys, base=base, consistent=consistent, det_margin=margin), indent=2))
     else:
-        units = dict(l1="m", l2="m", d1="m", d2="m", m1="kg", m2="kg", I1="kg m^2",
-                     I2="kg m^2", D1="N m s/rad", D2="N m s/rad", g="m/s^2")
+        units = dict(
+            l1="m",
+            l2="m",
+            d1="m",
+            d2="m",
+            m1="kg",
+            m2="kg",
+            I1="kg m^2",
+            I2="kg m^2",
+            D1="N m s/rad",
+            D2="N m s/rad",
+            g="m/s^2",
+        )
         kind = "horizontal SCARA (g = 0)" if args.horizontal else "vertical plane, gravity along -y"
         print(f"scarajax default arm: two revolute joints, {kind}\n")
         print("physical parameters")
@@ -53,10 +63,8 @@ def _cmd_info(args: argparse.Namespace) -> int:
         print("\nbase parameters a = [M12, m11, m22, D1, D2, g1, g2]")
         for k in BASE_PARAMETER_NAMES:
             print(f"  {k:<4}= {base[k]:.9g}")
-        print("\nconsistency: M(q) positive definite for all q  <=>  m22 > 0 and "
-              "m22 (m11 - m22) > M12^2")
-        print(f"  m22 (m11 - m22) - M12^2 = {margin:.6g}  ->  "
-              f"{'consistent' if consistent else 'NOT consistent'}")
+        print("\nconsistency: M(q) positive definite for all q  <=>  m22 > 0 and m22 (m11 - m22) > M12^2")
+        print(f"  m22 (m11 - m22) - M12^2 = {margin:.6g}  ->  {'consistent' if consistent else 'NOT consistent'}")
     if args.mjcf:
         with open(args.mjcf, "w") as f:
             f.write(to_mjcf(p))

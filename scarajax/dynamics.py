@@ -50,9 +50,7 @@ def mass_matrix(p: ParamsLike, q: Float[ArrayLike, "2"]) -> Float[Array, "2 2"]:
     return jnp.stack([jnp.stack([2 * c + m11, c + m22]), jnp.stack([c + m22, m22 + 0 * c])])
 
 
-def coriolis_matrix(
-    p: ParamsLike, q: Float[ArrayLike, "2"], qd: Float[ArrayLike, "2"]
-) -> Float[Array, "2 2"]:
+def coriolis_matrix(p: ParamsLike, q: Float[ArrayLike, "2"], qd: Float[ArrayLike, "2"]) -> Float[Array, "2 2"]:
     r"""The Coriolis/centrifugal matrix $C(q, \dot q)$ with $h = C \dot q$ and
     $\dot M - 2C$ skew-symmetric:
 
@@ -63,14 +61,10 @@ def coriolis_matrix(
     q = as_vector(q, 2, "q", "coriolis_matrix")
     qd = as_vector(qd, 2, "qd", "coriolis_matrix")
     s = a[0] * jnp.sin(q[1])
-    return jnp.stack(
-        [jnp.stack([-s * qd[1], -s * (qd[0] + qd[1])]), jnp.stack([s * qd[0], 0 * s])]
-    )
+    return jnp.stack([jnp.stack([-s * qd[1], -s * (qd[0] + qd[1])]), jnp.stack([s * qd[0], 0 * s])])
 
 
-def coriolis_centrifugal(
-    p: ParamsLike, q: Float[ArrayLike, "2"], qd: Float[ArrayLike, "2"]
-) -> Float[Array, "2"]:
+def coriolis_centrifugal(p: ParamsLike, q: Float[ArrayLike, "2"], qd: Float[ArrayLike, "2"]) -> Float[Array, "2"]:
     r"""Centrifugal and Coriolis torques $h(q, \dot q) = C(q, \dot q)\dot q$, N m."""
     a = _base(p, "coriolis_centrifugal")
     q = as_vector(q, 2, "q", "coriolis_centrifugal")
@@ -109,12 +103,7 @@ def potential_energy(p: ParamsLike, q: Float[ArrayLike, "2"]) -> Float[Array, ""
 
 
 def _closed_form(a: Array, q: Array, qd: Array, qdd: Array) -> Array:
-    return (
-        mass_matrix(a, q) @ qdd
-        + coriolis_centrifugal(a, q, qd)
-        + a[3:5] * qd
-        + gravity_torque(a, q)
-    )
+    return mass_matrix(a, q) @ qdd + coriolis_centrifugal(a, q, qd) + a[3:5] * qd + gravity_torque(a, q)
 
 
 def inverse_dynamics(
@@ -185,9 +174,7 @@ def forward_dynamics(
     return solve2(mass_matrix(a, q), tau - bias)
 
 
-def mass_matrix_dot(
-    p: ParamsLike, q: Float[ArrayLike, "2"], qd: Float[ArrayLike, "2"]
-) -> Float[Array, "2 2"]:
+def mass_matrix_dot(p: ParamsLike, q: Float[ArrayLike, "2"], qd: Float[ArrayLike, "2"]) -> Float[Array, "2 2"]:
     r"""$\dot M(q, \dot q) = \frac{\partial M}{\partial q}\dot q$, by a forward-mode JVP."""
     a = _base(p, "mass_matrix_dot")
     q = as_vector(q, 2, "q", "mass_matrix_dot")
@@ -195,9 +182,7 @@ def mass_matrix_dot(
     return jax.jvp(lambda qq: mass_matrix(a, qq), (q,), (qd,))[1]
 
 
-def skew_symmetry_matrix(
-    p: ParamsLike, q: Float[ArrayLike, "2"], qd: Float[ArrayLike, "2"]
-) -> Float[Array, "2 2"]:
+def skew_symmetry_matrix(p: ParamsLike, q: Float[ArrayLike, "2"], qd: Float[ArrayLike, "2"]) -> Float[Array, "2 2"]:
     r"""$N = \dot M(q) - 2 C(q, \dot q)$, skew-symmetric for every state, so $x^T N x = 0$."""
     return mass_matrix_dot(p, q, qd) - 2 * coriolis_matrix(p, q, qd)
 

@@ -57,9 +57,7 @@ def mdh_transform(theta: ArrayLike, d: ArrayLike, a: ArrayLike, alpha: ArrayLike
     )
 
 
-def link_transforms(
-    p: ArmParams, q: Float[ArrayLike, "2"], *, modified: bool = False
-) -> Float[Array, "2 4 4"]:
+def link_transforms(p: ArmParams, q: Float[ArrayLike, "2"], *, modified: bool = False) -> Float[Array, "2 4 4"]:
     r"""The two link transforms $^0T_1, ^1T_2$ from the DH table of the notes.
 
     Standard DH rows: $(\theta_1, 0, l_1, 0), (\theta_2, 0, l_2, 0)$. Modified DH rows:
@@ -83,9 +81,7 @@ def base_to_link2(p: ArmParams, q: Float[ArrayLike, "2"], *, modified: bool = Fa
     return T[0] @ T[1]
 
 
-def tip_from_transforms(
-    p: ArmParams, q: Float[ArrayLike, "2"], *, modified: bool = False
-) -> Float[Array, "2"]:
+def tip_from_transforms(p: ArmParams, q: Float[ArrayLike, "2"], *, modified: bool = False) -> Float[Array, "2"]:
     r"""Tip position through the homogeneous chain: $^0T_2 [0,0,0,1]^T$ (DH) or
     $^0T_2 [l_2,0,0,1]^T$ (modified DH)."""
     T = base_to_link2(p, q, modified=modified)
@@ -102,9 +98,7 @@ def forward_kinematics(p: ArmParams, q: Float[ArrayLike, "2"]) -> Float[Array, "
     _check(p, "forward_kinematics")
     q = as_vector(q, 2, "q", "forward_kinematics")
     q12 = q[0] + q[1]
-    return jnp.stack(
-        [p.l1 * jnp.cos(q[0]) + p.l2 * jnp.cos(q12), p.l1 * jnp.sin(q[0]) + p.l2 * jnp.sin(q12)]
-    )
+    return jnp.stack([p.l1 * jnp.cos(q[0]) + p.l2 * jnp.cos(q12), p.l1 * jnp.sin(q[0]) + p.l2 * jnp.sin(q12)])
 
 
 def joint_positions(p: ArmParams, q: Float[ArrayLike, "2"]) -> Float[Array, "3 2"]:

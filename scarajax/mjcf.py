@@ -18,9 +18,7 @@ def _f(x) -> str:
     return repr(float(x))
 
 
-def to_mjcf(
-    p: ArmParams, *, timestep: float = 1e-3, integrator: str = "RK4", name: str = "scarajax_arm"
-) -> str:
+def to_mjcf(p: ArmParams, *, timestep: float = 1e-3, integrator: str = "RK4", name: str = "scarajax_arm") -> str:
     """MJCF XML text of the arm `p` (one arm, concrete values).
 
     **Arguments:**
@@ -44,7 +42,7 @@ def to_mjcf(
     r = 0.02 * float(np.maximum(v["l1"], v["l2"]))
     return f"""<mujoco model="{name}">
   <compiler angle="radian" inertiafromgeom="false" autolimits="true"/>
-  <option timestep="{_f(timestep)}" integrator="{integrator}" gravity="0 {_f(-v['g'])} 0">
+  <option timestep="{_f(timestep)}" integrator="{integrator}" gravity="0 {_f(-v["g"])} 0">
     <flag contact="disable"/>
   </option>
   <default>
@@ -53,14 +51,14 @@ def to_mjcf(
   </default>
   <worldbody>
     <body name="link1" pos="0 0 0">
-      <joint name="joint1" damping="{_f(v['D1'])}"/>
-      <inertial pos="{_f(v['d1'])} 0 0" mass="{_f(v['m1'])}" diaginertia="{_f(v['I1'])} {_f(v['I1'])} {_f(v['I1'])}"/>
-      <geom type="capsule" fromto="0 0 0 {_f(v['l1'])} 0 0" size="{_f(r)}" rgba="0.2 0.4 0.8 1"/>
-      <body name="link2" pos="{_f(v['l1'])} 0 0">
-        <joint name="joint2" damping="{_f(v['D2'])}"/>
-        <inertial pos="{_f(v['d2'])} 0 0" mass="{_f(v['m2'])}" diaginertia="{_f(v['I2'])} {_f(v['I2'])} {_f(v['I2'])}"/>
-        <geom type="capsule" fromto="0 0 0 {_f(v['l2'])} 0 0" size="{_f(0.8 * r)}" rgba="0.9 0.5 0.2 1"/>
-        <site name="tip" pos="{_f(v['l2'])} 0 0" size="{_f(r)}"/>
+      <joint name="joint1" damping="{_f(v["D1"])}"/>
+      <inertial pos="{_f(v["d1"])} 0 0" mass="{_f(v["m1"])}" diaginertia="{_f(v["I1"])} {_f(v["I1"])} {_f(v["I1"])}"/>
+      <geom type="capsule" fromto="0 0 0 {_f(v["l1"])} 0 0" size="{_f(r)}" rgba="0.2 0.4 0.8 1"/>
+      <body name="link2" pos="{_f(v["l1"])} 0 0">
+        <joint name="joint2" damping="{_f(v["D2"])}"/>
+        <inertial pos="{_f(v["d2"])} 0 0" mass="{_f(v["m2"])}" diaginertia="{_f(v["I2"])} {_f(v["I2"])} {_f(v["I2"])}"/>
+        <geom type="capsule" fromto="0 0 0 {_f(v["l2"])} 0 0" size="{_f(0.8 * r)}" rgba="0.9 0.5 0.2 1"/>
+        <site name="tip" pos="{_f(v["l2"])} 0 0" size="{_f(r)}"/>
       </body>
     </body>
   </worldbody>

@@ -38,9 +38,7 @@ def _rot_z(theta: Array) -> Float[Array, "3 3"]:
     return jnp.stack([jnp.stack([c, -s, z]), jnp.stack([s, c, z]), jnp.stack([z, z, o])])
 
 
-def newton_euler(
-    p: ArmParams, q: Float[Array, "2"], qd: Float[Array, "2"], qdd: Float[Array, "2"]
-) -> dict[str, Array]:
+def newton_euler(p: ArmParams, q: Float[Array, "2"], qd: Float[Array, "2"], qdd: Float[Array, "2"]) -> dict[str, Array]:
     """The full recursion: returns `tau` and the link-frame forces `f` and moments `n`
     exerted on each link by its predecessor (shape `(2, 3)` each), plus the kinematic terms
     `w, wd, vd, a` per link."""
@@ -80,8 +78,13 @@ def newton_euler(
     friction = jnp.stack([p.D1, p.D2]) * qd
     tau = jnp.stack([n[0] @ z0, n[1] @ z0]) + friction
     return dict(
-        tau=tau, f=jnp.stack(f), n=jnp.stack(n), w=jnp.stack(w), wd=jnp.stack(wd),
-        vd=jnp.stack(vd), a=jnp.stack(acc),
+        tau=tau,
+        f=jnp.stack(f),
+        n=jnp.stack(n),
+        w=jnp.stack(w),
+        wd=jnp.stack(wd),
+        vd=jnp.stack(vd),
+        a=jnp.stack(acc),
     )
 
 

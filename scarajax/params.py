@@ -31,7 +31,17 @@ from jaxtyping import Array, ArrayLike, Bool, Float
 from ._checks import concrete_or_none
 
 PHYSICAL_FIELDS: tuple[str, ...] = (
-    "l1", "l2", "d1", "d2", "m1", "m2", "I1", "I2", "D1", "D2", "g",
+    "l1",
+    "l2",
+    "d1",
+    "d2",
+    "m1",
+    "m2",
+    "I1",
+    "I2",
+    "D1",
+    "D2",
+    "g",
 )
 """Names of the physical parameter fields, in the order of `ArmParams`."""
 
@@ -150,9 +160,7 @@ def stack_params(params: Sequence[ArmParams]) -> ArmParams:
         if not isinstance(p, ArmParams):
             raise ValueError(f"stack_params: params[{i}] is {type(p).__name__}, not ArmParams")
         if p.batch_shape != ():
-            raise ValueError(
-                f"stack_params: params[{i}] is already batched with shape {p.batch_shape}"
-            )
+            raise ValueError(f"stack_params: params[{i}] is already batched with shape {p.batch_shape}")
     return jax.tree.map(lambda *xs: jnp.stack(xs), *params)
 
 
@@ -171,9 +179,17 @@ def default_arm(*, dtype=None) -> ArmParams:
     `g = 9.81` m/s^2. `default_arm().replace(g=0.0)` is the horizontal SCARA.
     """
     values = dict(
-        l1=0.4, l2=0.3, d1=0.2, d2=0.15, m1=5.0, m2=3.0,
-        I1=5.0 * 0.4**2 / 12.0, I2=3.0 * 0.3**2 / 12.0,
-        D1=0.5, D2=0.3, g=9.81,
+        l1=0.4,
+        l2=0.3,
+        d1=0.2,
+        d2=0.15,
+        m1=5.0,
+        m2=3.0,
+        I1=5.0 * 0.4**2 / 12.0,
+        I2=3.0 * 0.3**2 / 12.0,
+        D1=0.5,
+        D2=0.3,
+        g=9.81,
     )
     dtype = jnp.result_type(float) if dtype is None else dtype
     return ArmParams(**{k: jnp.asarray(v, dtype) for k, v in values.items()})
@@ -198,9 +214,17 @@ def random_arm(key: Array, shape: tuple[int, ...] = (), *, dtype=None) -> ArmPar
     s = u(k[6], 0.3, 3.0)
     kf = jax.random.split(k[7], 3)
     return ArmParams(
-        l1=l1, l2=l2, d1=d1, d2=d2, m1=m1, m2=m2,
-        I1=s * m1 * l1**2 / 12.0, I2=u(kf[0], 0.3, 3.0) * m2 * l2**2 / 12.0,
-        D1=u(kf[1], 0.0, 1.0), D2=u(kf[2], 0.0, 1.0), g=u(k[8], 0.0, 9.81),
+        l1=l1,
+        l2=l2,
+        d1=d1,
+        d2=d2,
+        m1=m1,
+        m2=m2,
+        I1=s * m1 * l1**2 / 12.0,
+        I2=u(kf[0], 0.3, 3.0) * m2 * l2**2 / 12.0,
+        D1=u(kf[1], 0.0, 1.0),
+        D2=u(kf[2], 0.0, 1.0),
+        g=u(k[8], 0.0, 9.81),
     )
 
 
@@ -283,4 +307,3 @@ def check_base_parameters(a: Float[ArrayLike, "7"], *, require_friction: bool = 
             for nm in ("D1", "D2"):
                 if not vals[nm] >= 0:
                     raise ValueError(f"base parameters inconsistent{where}: {nm}={vals[nm]!r} < 0")
-

@@ -54,7 +54,5 @@ def regressor(
             C12,
         ]
     )
-    row2 = jnp.stack(
-        [C2 * qdd_r[0] + S2 * qd[0] * qd_r[0], z, qdd_r[0] + qdd_r[1], z, qd[1], z, C12]
-    )
+    row2 = jnp.stack([C2 * qdd_r[0] + S2 * qd[0] * qd_r[0], z, qdd_r[0] + qdd_r[1], z, qd[1], z, C12])
     return jnp.stack([row1, row2])

@@ -221,19 +221,45 @@ def _post(plant, controller, tau_max, t, y):
     return _saturate(tau, tau_max), controller.diagnostics(t, q, qd, z)
 
 
-def _solve_continuous(vf, y0, n_steps, n_saves, save_every, dt, solver, stepsize_controller,
-                      max_steps, adjoint):
-    ts = jnp.arange(n_saves + 1) * (save_every * dt)
-    t_end = n_steps * dt
-    ts = ts.astype(jax.tree.leaves(y0)[0].dtype)
+def _solve_continuous(vf, y0, n_steps, n_saves, save_every, dt, solver, stepsize_controller, max_steps, adjoint):
+    """Integrate save interval by save interval: a `lax.scan` over the intervals, one diffrax
+    solve per interval ending in `SaveAt(t1=True)`.
+
+    Why not one solve with `SaveAt(ts=...)`: with the diffrax/equinox versions this was built
+    on, reverse-mode gradients through a solve saving at many `ts` came out wrong (by ~10 %)
+    for some step counts under the default checkpointing (e.g. 300 steps saved at 31 times),
+    while final-state gradients were always right. The scan stores the saved states, which the
+    backward pass needs anyway, and checkpointing runs within each interval.
+    """
+    dtype = jax.tree.leaves(y0)[0].dtype
+    span = save_every * dt
+    ts = (jnp.arange(n_saves + 1) * span).astype(dtype)
+    constant = isinstance(stepsize_controller, diffrax.ConstantStepSize)
     if max_steps is None:
-        max_steps = n_steps + 1 if isinstance(stepsize_controller, diffrax.ConstantStepSize) else 64 * n_steps
-    sol = diffrax.diffeqsolve(
-        diffrax.ODETerm(vf), solver, 0.0, t_end, dt, y0,
-        saveat=diffrax.SaveAt(ts=ts), stepsize_controller=stepsize_controller,
-        max_steps=max_steps, adjoint=adjoint, throw=False,
-    )
-    return ts, sol.ys, sol.result == diffrax.RESULTS.successful
+        max_steps = save_every + 1 if constant else 64 * save_every
+    term = diffrax.ODETerm(vf)
+
+    def interval(y, k):
+        t0 = (k * span).astype(dtype)  # times in the state's dtype, so float32 runs stay float32
+        sol = diffrax.diffeqsolve(
+            term,
+            solver,
+            t0,
+            t0 + jnp.asarray(span, dtype),
+            jnp.asarray(dt, dtype),
+            y,
+            saveat=diffrax.SaveAt(t1=True),
+            stepsize_controller=stepsize_controller,
+            max_steps=max_steps,
+            adjoint=adjoint,
+            throw=False,
+        )
+        y1 = jax.tree.map(lambda v: v[-1], sol.ys)
+        return y1, (y1, sol.result == diffrax.RESULTS.successful)
+
+    y_end, (ys, oks) = jax.lax.scan(interval, y0, jnp.arange(n_saves))
+    ys = jax.tree.map(lambda a, b: jnp.concatenate([a[None], b]), y0, ys)
+    return ts, ys, jnp.all(oks)
 
 
 def simulate(
@@ -276,12 +302,24 @@ def simulate(
     if not isinstance(plant, ArmParams):
         raise ValueError(f"simulate: plant must be ArmParams, got {type(plant).__name__}")
     if plant.batch_shape != ():
-        raise ValueError(
-            f"simulate: plant is a batch with shape {plant.batch_shape}; use simulate_batch or jax.vmap"
-        )
-    return _simulate(plant, controller, q0, qd0, None, t1=t1, dt=dt, save_every=save_every,
-                     solver=solver, stepsize_controller=stepsize_controller, tau_max=tau_max,
-                     sensor=sensor, max_state=max_state, max_steps=max_steps, adjoint=adjoint)
+        raise ValueError(f"simulate: plant is a batch with shape {plant.batch_shape}; use simulate_batch or jax.vmap")
+    return _simulate(
+        plant,
+        controller,
+        q0,
+        qd0,
+        None,
+        t1=t1,
+        dt=dt,
+        save_every=save_every,
+        solver=solver,
+        stepsize_controller=stepsize_controller,
+        tau_max=tau_max,
+        sensor=sensor,
+        max_state=max_state,
+        max_steps=max_steps,
+        adjoint=adjoint,
+    )
 
 
 def simulate_batch(
@@ -308,24 +346,40 @@ def simulate_batch(
         raise ValueError(f"simulate_batch: in_axes must have 4 entries (plant, controller, q0, qd0); got {in_axes!r}")
     sizes = set()
     for name, x, ax in zip(("plant", "controller", "q0", "qd0"), (plant, controller, q0, qd0), in_axes, strict=True):
-        if ax is None:
-            continue
-        for leaf_ax, leaf in zip(
-            jax.tree.leaves(ax if not isinstance(ax, int) else jax.tree.map(lambda _: ax, x)),
-            jax.tree.leaves(x), strict=False,
-        ):
-            if leaf_ax is not None and hasattr(leaf, "shape"):
-                if leaf.ndim == 0:
-                    raise ValueError(f"simulate_batch: {name} has a scalar leaf but in_axes asks for a batch axis")
-                sizes.add(leaf.shape[0])
+
+        def collect(a, sub, name=name):
+            if a is None:
+                return
+            for leaf in jax.tree.leaves(sub):
+                shape = jnp.shape(leaf)
+                if len(shape) <= a:
+                    raise ValueError(f"simulate_batch: {name} has a leaf of shape {shape} with no batch axis {a}")
+                sizes.add(shape[a])
+
+        jax.tree.map(collect, ax, x, is_leaf=lambda n: n is None)
     if len(sizes) != 1:
         raise ValueError(f"simulate_batch: batched arguments must share one batch size; got sizes {sorted(sizes)}")
     return _simulate(plant, controller, q0, qd0, (in_axes, sizes.pop()), **kwargs)
 
 
-def _simulate(plant, controller, q0, qd0, batch, *, t1, dt, save_every=1, solver=None,
-              stepsize_controller=None, tau_max=None, sensor=None, max_state=1e4,
-              max_steps=None, adjoint=None) -> Trajectory:
+def _simulate(
+    plant,
+    controller,
+    q0,
+    qd0,
+    batch,
+    *,
+    t1,
+    dt,
+    save_every=1,
+    solver=None,
+    stepsize_controller=None,
+    tau_max=None,
+    sensor=None,
+    max_state=1e4,
+    max_steps=None,
+    adjoint=None,
+) -> Trajectory:
     n_steps, n_saves, t1, dt = _steps(t1, dt, save_every)
     controller = _ZeroTorque() if controller is None else controller
     if not isinstance(controller, Controller):
@@ -364,6 +418,7 @@ def _simulate(plant, controller, q0, qd0, batch, *, t1, dt, save_every=1, solver
         y0 = jax.vmap(init, in_axes=(ax_c, ax_q, ax_qd), axis_size=B)(controller, q0, qd0)
 
     if sensor is None:
+
         def vf_single(t, y, p, c):
             return _continuous_field(p, c, tau_max, max_state)(t, y)
 
@@ -372,8 +427,9 @@ def _simulate(plant, controller, q0, qd0, batch, *, t1, dt, save_every=1, solver
         else:
             vmapped = jax.vmap(vf_single, in_axes=(None, 0, ax_p, ax_c))
             vf = lambda t, y, args: vmapped(t, y, plant, controller)  # noqa: E731
-        ts, ys, solver_ok = _solve_continuous(vf, y0, n_steps, n_saves, save_every, dt, solver,
-                                              stepsize_controller, max_steps, adjoint)
+        ts, ys, solver_ok = _solve_continuous(
+            vf, y0, n_steps, n_saves, save_every, dt, solver, stepsize_controller, max_steps, adjoint
+        )
 
         def post(p, c, yy):
             return jax.vmap(lambda t, y: _post(p, c, tau_max, t, y))(ts, yy)
@@ -386,8 +442,19 @@ def _simulate(plant, controller, q0, qd0, batch, *, t1, dt, save_every=1, solver
             solver_ok = jnp.broadcast_to(solver_ok, (B,))
     else:
         ts, ys, tau, info, solver_ok = _solve_sampled(
-            plant, controller, sensor, y0, batch, n_saves, save_every, dt, solver,
-            stepsize_controller, tau_max, max_state, adjoint,
+            plant,
+            controller,
+            sensor,
+            y0,
+            batch,
+            n_saves,
+            save_every,
+            dt,
+            solver,
+            stepsize_controller,
+            tau_max,
+            max_state,
+            adjoint,
         )
 
     def diverged_of(yy):
@@ -398,8 +465,21 @@ def _simulate(plant, controller, q0, qd0, batch, *, t1, dt, save_every=1, solver
     return Trajectory(t=ts, q=q, qd=qd, tau=tau, z=z, info=info, diverged=diverged, solver_ok=solver_ok)
 
 
-def _solve_sampled(plant, controller, sensor, y0, batch, n_saves, save_every, dt, solver,
-                   stepsize_controller, tau_max, max_state, adjoint):
+def _solve_sampled(
+    plant,
+    controller,
+    sensor,
+    y0,
+    batch,
+    n_saves,
+    save_every,
+    dt,
+    solver,
+    stepsize_controller,
+    tau_max,
+    max_state,
+    adjoint,
+):
     """Digital control with zero-order hold: scan over samples, diffrax over each interval."""
     dtype = jax.tree.leaves(y0)[0].dtype
 
@@ -418,8 +498,16 @@ def _solve_sampled(plant, controller, sensor, y0, batch, n_saves, save_every, dt
         tau, zdot = c(t, q_m, qd_m, z)
         tau = jnp.where(ok, _saturate(tau, tau_max), jnp.zeros_like(tau))
         sol = diffrax.diffeqsolve(
-            diffrax.ODETerm(plant_field), solver, t, t + dt, dt, (q, qd), args=(p, tau),
-            stepsize_controller=stepsize_controller, adjoint=adjoint, throw=False,
+            diffrax.ODETerm(plant_field),
+            solver,
+            t,
+            t + dt,
+            dt,
+            (q, qd),
+            args=(p, tau),
+            stepsize_controller=stepsize_controller,
+            adjoint=adjoint,
+            throw=False,
             max_steps=4 if isinstance(stepsize_controller, diffrax.ConstantStepSize) else 4096,
         )
         q1, qd1 = (v[-1] for v in sol.ys)
@@ -442,8 +530,7 @@ def _solve_sampled(plant, controller, sensor, y0, batch, n_saves, save_every, dt
         s = eqx.tree_at(lambda s: s.key, sensor, jax.random.fold_in(sensor.key, idx))
         return s.measure_angle(y[0] - y[1] * dt, 0)
 
-    q_prev0 = (init_prev(y0, 0) if batch is None
-               else jax.vmap(init_prev)(y0, jnp.arange(batch[1])))
+    q_prev0 = init_prev(y0, 0) if batch is None else jax.vmap(init_prev)(y0, jnp.arange(batch[1]))
 
     def inner(carry, k):
         y, qp, ok_all = carry

@@ -117,9 +117,7 @@ class FourierSeries(JointReference):
     def __check_init__(self):
         as_vector(self.q0, 2, "q0", "FourierSeries")
         if self.a.ndim != 2 or self.a.shape[0] != 2 or self.a.shape != self.b.shape:
-            raise ValueError(
-                f"FourierSeries: a and b must both have shape (2, K); got {self.a.shape}, {self.b.shape}"
-            )
+            raise ValueError(f"FourierSeries: a and b must both have shape (2, K); got {self.a.shape}, {self.b.shape}")
 
     def __call__(self, t):
         K = self.a.shape[1]
@@ -133,14 +131,14 @@ class FourierSeries(JointReference):
 
 
 def sinusoid(
-    offset: Float[ArrayLike, "2"], amplitude: Float[ArrayLike, "2"], omega: ArrayLike,
+    offset: Float[ArrayLike, "2"],
+    amplitude: Float[ArrayLike, "2"],
+    omega: ArrayLike,
     phase: Float[ArrayLike, "2"] = (0.0, 0.0),
 ) -> FourierSeries:
     r"""$q(t) = q_{off} + A \sin(\omega t + \varphi)$ per joint, as a one-harmonic Fourier series."""
     A, ph = _arr(amplitude), _arr(phase)
-    return FourierSeries(
-        q0=offset, a=(A * jnp.cos(ph))[:, None], b=(A * jnp.sin(ph))[:, None], omega=omega
-    )
+    return FourierSeries(q0=offset, a=(A * jnp.cos(ph))[:, None], b=(A * jnp.sin(ph))[:, None], omega=omega)
 
 
 class TaskLine(TaskReference):
@@ -182,9 +180,7 @@ class TaskCircle(TaskReference):
         ph = self.omega * jnp.asarray(t, self.center.dtype) + self.phase
         u = jnp.stack([jnp.cos(ph), jnp.sin(ph)])
         v = jnp.stack([-jnp.sin(ph), jnp.cos(ph)])
-        return TaskSample(
-            self.center + self.radius * u, self.radius * self.omega * v, -self.radius * self.omega**2 * u
-        )
+        return TaskSample(self.center + self.radius * u, self.radius * self.omega * v, -self.radius * self.omega**2 * u)
 
 
 class JointFromTask(JointReference):

@@ -23,8 +23,11 @@ def test_info_json_matches_library(capsys, tmp_path):
 
 
 def test_bad_arguments_exit_nonzero_without_traceback(tmp_path):
-    r = subprocess.run([sys.executable, "-m", "scarajax.cli", "info", "--mjcf", str(tmp_path / "no" / "x.xml")],
-                       capture_output=True, text=True)
+    r = subprocess.run(
+        [sys.executable, "-m", "scarajax.cli", "info", "--mjcf", str(tmp_path / "no" / "x.xml")],
+        capture_output=True,
+        text=True,
+    )
     assert r.returncode == 2 and "error" in r.stderr and "Traceback" not in r.stderr
     r = subprocess.run([sys.executable, "-m", "scarajax.cli", "nosuchcommand"], capture_output=True, text=True)
     assert r.returncode != 0 and "Traceback" not in r.stderr

@@ -48,8 +48,12 @@ def test_regressor_with_reference_velocity(batch):
             break
         a = sj.base_parameters(p)
         lhs = sj.regressor(q[i], qd[i], qd_r[i], qdd[i]) @ a
-        rhs = (sj.mass_matrix(p, q[i]) @ qdd[i] + sj.coriolis_matrix(p, q[i], qd[i]) @ qd_r[i]
-               + sj.friction_torque(p, qd[i]) + sj.gravity_torque(p, q[i]))
+        rhs = (
+            sj.mass_matrix(p, q[i]) @ qdd[i]
+            + sj.coriolis_matrix(p, q[i], qd[i]) @ qd_r[i]
+            + sj.friction_torque(p, qd[i])
+            + sj.gravity_torque(p, q[i])
+        )
         assert_rel_close(lhs, rhs, _RTOL)
 
 
@@ -91,7 +95,9 @@ def test_energy_balance(batch):
         dE = jax.jvp(E, (q[i], qd[i]), (qd[i], qdd[i]))[1]
         tau = sj.inverse_dynamics(p, q[i], qd[i], qdd[i])
         np.testing.assert_allclose(dE, qd[i] @ (tau - sj.friction_torque(p, qd[i])), rtol=1e-10, atol=1e-10)
-        np.testing.assert_allclose(jax.grad(sj.potential_energy, argnums=1)(p, q[i]), sj.gravity_torque(p, q[i]), atol=1e-12)
+        np.testing.assert_allclose(
+            jax.grad(sj.potential_energy, argnums=1)(p, q[i]), sj.gravity_torque(p, q[i]), atol=1e-12
+        )
 
 
 def test_reaction_forces_match_newton_euler(batch):
@@ -122,7 +128,9 @@ def test_base_parameter_input_matches_physical(batch):
     a = sj.base_parameters(p)
     for fn in (sj.mass_matrix, sj.gravity_torque):
         np.testing.assert_array_equal(fn(a, q[0]), fn(p, q[0]))
-    np.testing.assert_array_equal(sj.inverse_dynamics(a, q[0], qd[0], qdd[0]), sj.inverse_dynamics(p, q[0], qd[0], qdd[0]))
+    np.testing.assert_array_equal(
+        sj.inverse_dynamics(a, q[0], qd[0], qdd[0]), sj.inverse_dynamics(p, q[0], qd[0], qdd[0])
+    )
 
 
 # Second-order checks nest autodiff through the Lagrange route's own Hessians and are slow to

@@ -19,9 +19,7 @@ def _load(name):
     return mod
 
 
-@pytest.mark.parametrize(
-    "name", [pytest.param(n, marks=pytest.mark.slow) if n in SLOW else n for n in SCRIPTS]
-)
+@pytest.mark.parametrize("name", [pytest.param(n, marks=pytest.mark.slow) if n in SLOW else n for n in SCRIPTS])
 def test_experiment_quick(name, tmp_path):
     mod = _load(name)
     result = mod.main(quick=True, out=str(tmp_path))

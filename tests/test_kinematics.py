@@ -136,8 +136,18 @@ def test_ik_gradients():
     p = sj.default_arm()
     # first order: IK is smooth inside the workspace; second order only repeats the same path
     for elbow in (1, -1):
-        check_grads(jax.jit(lambda t, e=elbow: sj.inverse_kinematics(p, t, e)[0]), (jnp.array([0.45, 0.2]),), order=1, modes=["fwd", "rev"])
-        check_grads(jax.jit(lambda t, e=elbow: sj.inverse_kinematics_circles(p, t, e)[0]), (jnp.array([0.3, -0.4]),), order=1, modes=["fwd", "rev"])
+        check_grads(
+            jax.jit(lambda t, e=elbow: sj.inverse_kinematics(p, t, e)[0]),
+            (jnp.array([0.45, 0.2]),),
+            order=1,
+            modes=["fwd", "rev"],
+        )
+        check_grads(
+            jax.jit(lambda t, e=elbow: sj.inverse_kinematics_circles(p, t, e)[0]),
+            (jnp.array([0.3, -0.4]),),
+            order=1,
+            modes=["fwd", "rev"],
+        )
 
 
 def test_kinematics_checks_shapes_and_batches():

@@ -22,8 +22,7 @@ def test_default_arm_and_base_parameters():
 
 @pytest.mark.parametrize(
     "field,value,match",
-    [("m1", -1.0, "m1"), ("l2", 0.0, "l2"), ("I1", -0.1, "I1"), ("D2", -0.5, "D2"),
-     ("d1", float("nan"), "d1")],
+    [("m1", -1.0, "m1"), ("l2", 0.0, "l2"), ("I1", -0.1, "I1"), ("D2", -0.5, "D2"), ("d1", float("nan"), "d1")],
 )
 def test_invalid_parameters_raise_naming_field(field, value, match):
     with pytest.raises(ValueError, match=match) as err:

@@ -4,9 +4,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from conftest import assert_rel_close
-from scarajax.references import mujoco_terms, pinocchio_terms
 
 import scarajax as sj
+from scarajax.references import mujoco_terms, pinocchio_terms
 
 # Agreement with engines computing in float64 with different operation orders: a few hundred
 # ulps at worst, so 1e-10 relative leaves a wide margin yet catches any modelling slip.
@@ -55,6 +55,7 @@ def test_against_mujoco(arms, states):
 def test_mujoco_forward_dynamics(arms, states):
     """MuJoCo's qacc under a given torque equals forward_dynamics."""
     import mujoco
+
     from scarajax.references import mujoco_model
 
     q, qd, _ = states

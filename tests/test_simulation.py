@@ -1,0 +1,234 @@
+import diffrax
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import scarajax as sj
+from scarajax.references import mujoco_rollout
+
+# Our RK4 and MuJoCo's RK4 are the same method in float64: only rounding differs.
+_MUJOCO_TOL = 1e-9
+
+
+def test_passive_rollouts_agree_with_mujoco():
+    P = sj.random_arm(jax.random.key(5), (6,))
+    arms = [sj.default_arm(), *sj.unstack_params(P)]
+    batch = sj.stack_params(arms)
+    rng = np.random.default_rng(0)
+    q0, qd0 = rng.uniform(-2, 2, (len(arms), 2)), rng.uniform(-3, 3, (len(arms), 2))
+    tr = sj.simulate_batch(batch, None, q0, qd0, t1=2.0, dt=1e-3, save_every=100, in_axes=(0, None, 0, 0))
+    qp, qv = mujoco_rollout(arms, q0, qd0, 2000, 1e-3)
+    np.testing.assert_allclose(tr.q[:, -1], qp[:, -1], atol=_MUJOCO_TOL, rtol=0)
+    np.testing.assert_allclose(tr.qd[:, -1], qv[:, -1], atol=_MUJOCO_TOL, rtol=0)
+    np.testing.assert_allclose(tr.q[:, 1], qp[:, 99], atol=_MUJOCO_TOL, rtol=0)  # saved every 100 steps
+    assert not bool(tr.diverged.any()) and bool(tr.solver_ok.all())
+
+
+def test_open_loop_torque_matches_mujoco():
+    """A constant torque through the controller interface equals MuJoCo's ctrl."""
+
+    class Constant(sj.Controller):
+        tau: jax.Array
+
+        def __call__(self, t, q, qd, z):
+            return self.tau, z
+
+    p = sj.default_arm()
+    tau = np.array([3.0, -1.0])
+    tr = sj.simulate(p, Constant(jnp.asarray(tau)), np.zeros(2), np.zeros(2), t1=0.5, dt=1e-3)
+    qp, qv = mujoco_rollout(p, np.zeros(2), np.zeros(2), 500, 1e-3, tau=np.tile(tau, (500, 1)))
+    np.testing.assert_allclose(tr.q[-1], qp[0, -1], atol=_MUJOCO_TOL)
+    np.testing.assert_allclose(tr.tau[3], tau)
+
+
+def test_batch_equals_vmap_of_single_and_traces_once():
+    P = sj.random_arm(jax.random.key(1), (5,))
+    ctrl = sj.GravityPD(
+        np.array([0.4, 0.3]), sj.base_parameters(sj.default_arm()), Kp=np.array([30.0, 10.0]), Kd=np.array([5.0, 2.0])
+    )
+
+    @eqx.filter_jit
+    @eqx.debug.assert_max_traces(max_traces=1)
+    def run(P, c, q0):
+        return sj.simulate_batch(P, c, q0, jnp.zeros(2), t1=0.5, dt=1e-3, save_every=50, in_axes=(0, None, None, None))
+
+    a = run(P, ctrl, jnp.zeros(2))
+    a2 = run(sj.random_arm(jax.random.key(2), (5,)), ctrl, jnp.ones(2))  # new values, no retrace
+    assert a2.q.shape == a.q.shape
+    v = jax.vmap(lambda p: sj.simulate(p, ctrl, jnp.zeros(2), jnp.zeros(2), t1=0.5, dt=1e-3, save_every=50))(P)
+    np.testing.assert_allclose(a.q, v.q, atol=1e-13)
+    np.testing.assert_allclose(a.tau, v.tau, atol=1e-12)
+
+
+def test_batch_over_gains():
+    a = sj.base_parameters(sj.default_arm())
+    ctrls = [
+        sj.ComputedTorque(np.array([0.5, 0.5]), a, Kp=np.array([w**2, w**2 / 2]), Kd=np.array([2 * w, w]))
+        for w in (3.0, 6.0, 9.0)
+    ]
+    stacked = jax.tree.map(lambda *xs: jnp.stack(xs), *ctrls)  # every leaf batched
+    # or batch the gains only: a prefix tree of axes, and the shared leaves unbatched
+    ctrl = eqx.tree_at(lambda c: (c.reference, c.a_hat), stacked, (ctrls[0].reference, ctrls[0].a_hat))
+    axes = jax.tree.map(lambda _: None, ctrl)
+    axes = eqx.tree_at(lambda c: (c.Kp, c.Kd), axes, (0, 0), is_leaf=lambda x: x is None)
+    full = sj.simulate_batch(
+        sj.default_arm(),
+        stacked,
+        np.zeros(2),
+        np.zeros(2),
+        t1=1.0,
+        dt=1e-3,
+        save_every=100,
+        in_axes=(None, 0, None, None),
+    )
+    tr = sj.simulate_batch(
+        sj.default_arm(),
+        ctrl,
+        np.zeros(2),
+        np.zeros(2),
+        t1=1.0,
+        dt=1e-3,
+        save_every=100,
+        in_axes=(None, axes, None, None),
+    )
+    np.testing.assert_allclose(tr.q, full.q, atol=1e-14)
+    err = jnp.abs(tr.q[:, -1] - 0.5).max(axis=1)
+    assert err.shape == (3,) and bool(err[2] < err[1] < err[0])
+
+
+def test_one_diverging_member_is_flagged_and_others_intact():
+    arms = [sj.default_arm()] * 4
+    P = sj.stack_params(arms)
+    q0 = np.zeros((4, 2))
+    qd0 = np.zeros((4, 2))
+    qd0[2] = [1e5, 0.0]  # beyond the state bound from the start
+    a = sj.base_parameters(sj.default_arm())
+    # an unstable "controller": positive feedback makes member 3 blow up
+    Kp_bad = jnp.array([[30.0, 10.0], [30.0, 10.0], [30.0, 10.0], [-1e4, -1e4]])
+
+    class PD(sj.Controller):
+        Kp: jax.Array
+
+        def __call__(self, t, q, qd, z):
+            return -self.Kp * (q - 0.3) - 5.0 * qd + sj.gravity_torque(a, q), z
+
+    tr = sj.simulate_batch(P, PD(Kp_bad), q0, qd0, t1=2.0, dt=1e-3, save_every=100, in_axes=(0, 0, 0, 0))
+    np.testing.assert_array_equal(tr.diverged, [False, False, True, True])
+    assert bool(jnp.all(jnp.isfinite(tr.q))) and bool(jnp.all(jnp.isfinite(tr.tau)))
+    ref = sj.simulate(sj.default_arm(), PD(Kp_bad[0]), np.zeros(2), np.zeros(2), t1=2.0, dt=1e-3, save_every=100)
+    np.testing.assert_array_equal(tr.q[0], ref.q)
+    np.testing.assert_array_equal(tr.q[1], ref.q)
+    assert not bool(ref.diverged)
+
+
+def test_gradients_through_simulate_match_finite_differences():
+    p = sj.default_arm()
+    a = sj.base_parameters(p)
+    ref = sj.Quintic(np.zeros(2), np.array([0.6, -0.4]), 0.5)
+
+    def loss(m2, kp, q0):
+        plant = p.replace(m2=m2)
+        c = sj.ComputedTorque(ref, a, Kp=kp, Kd=2 * jnp.sqrt(kp))
+        tr = sj.simulate(plant, c, q0, jnp.zeros(2), t1=0.6, dt=2e-3, save_every=10)
+        return jnp.sum((tr.q - tr.info["q_d"]) ** 2)
+
+    args = (jnp.asarray(3.3), jnp.array([40.0, 30.0]), jnp.array([0.05, -0.02]))
+    grads = jax.jit(jax.grad(loss, argnums=(0, 1, 2)))(*args)
+    f = jax.jit(loss)
+    eps = 1e-6
+    fd_m2 = (f(args[0] + eps, *args[1:]) - f(args[0] - eps, *args[1:])) / (2 * eps)
+    np.testing.assert_allclose(grads[0], fd_m2, rtol=1e-5)
+    for i in range(2):
+        d = jnp.zeros(2).at[i].set(eps)
+        fd_k = (f(args[0], args[1] + d, args[2]) - f(args[0], args[1] - d, args[2])) / (2 * eps)
+        fd_q = (f(args[0], args[1], args[2] + d) - f(args[0], args[1], args[2] - d)) / (2 * eps)
+        np.testing.assert_allclose(grads[1][i], fd_k, rtol=1e-5)
+        np.testing.assert_allclose(grads[2][i], fd_q, rtol=1e-5)
+
+
+def test_adaptive_solver_and_saturation():
+    p = sj.default_arm()
+    ctrl = sj.GravityPD(
+        np.array([0.5, 0.5]), sj.base_parameters(p), Kp=np.array([300.0, 100.0]), Kd=np.array([20.0, 5.0])
+    )
+    fixed = sj.simulate(p, ctrl, np.zeros(2), np.zeros(2), t1=1.0, dt=1e-4, save_every=1000)
+    adapt = sj.simulate(
+        p,
+        ctrl,
+        np.zeros(2),
+        np.zeros(2),
+        t1=1.0,
+        dt=1e-3,
+        save_every=100,
+        solver=diffrax.Tsit5(),
+        stepsize_controller=diffrax.PIDController(rtol=1e-10, atol=1e-10),
+    )
+    assert bool(adapt.solver_ok)
+    np.testing.assert_allclose(adapt.q[-1], fixed.q[-1], atol=1e-8)
+    sat = sj.simulate(p, ctrl, np.zeros(2), np.zeros(2), t1=1.0, dt=1e-3, save_every=10, tau_max=np.array([30.0, 8.0]))
+    assert float(jnp.abs(sat.tau[:, 0]).max()) <= 30.0 and float(jnp.abs(sat.tau[:, 1]).max()) <= 8.0
+    assert float(jnp.abs(fixed.tau[:, 0]).max()) > 30.0  # the limit was active
+
+
+def test_sensor_model_is_reproducible_and_realistic():
+    p = sj.default_arm()
+    ctrl = sj.GravityPD(np.array([0.5, 0.5]), sj.base_parameters(p), Kp=np.array([50.0, 20.0]), Kd=np.array([8.0, 3.0]))
+    run = jax.jit(lambda s: sj.simulate(p, ctrl, np.zeros(2), np.zeros(2), t1=2.0, dt=1e-3, save_every=10, sensor=s))
+    s1 = sj.Sensor(counts_per_rev=2**12, noise_std=1e-4, key=jax.random.key(1))
+    a, b = run(s1), run(s1)
+    np.testing.assert_array_equal(a.q, b.q)
+    c = run(sj.Sensor(counts_per_rev=2**12, noise_std=1e-4, key=jax.random.key(2)))
+    assert float(jnp.abs(c.q - a.q).max()) > 0
+    ideal = run(sj.Sensor(velocity="exact"))
+    cont = sj.simulate(p, ctrl, np.zeros(2), np.zeros(2), t1=2.0, dt=1e-3, save_every=10)
+    # zero-order hold at 1 kHz changes little; quantization + noise + differencing more, but bounded
+    assert float(jnp.abs(ideal.q - cont.q).max()) < 2e-3  # one-sample delay during the transient
+    assert float(jnp.abs(ideal.q[-1] - cont.q[-1]).max()) < 5e-5
+    assert 1e-6 < float(jnp.abs(a.q[-1] - 0.5).max()) < 5e-3
+    # the measured angles are on the encoder grid
+    res = 2 * np.pi / 2**12
+    q_meas = s1.measure_angle(jnp.array([0.123456, -1.0]), 3)
+    np.testing.assert_allclose(np.round(np.asarray(q_meas) / res) * res, q_meas, atol=1e-15)
+
+
+@pytest.mark.parametrize(
+    "kwargs,match",
+    [
+        (dict(t1=1.0, dt=0.0), "dt must be positive"),
+        (dict(t1=1.0, dt=-1e-3), "dt must be positive"),
+        (dict(t1=1e-4, dt=1e-3), "t1 must be at least dt"),
+        (dict(t1=1.0, dt=1e-3, save_every=0), "save_every"),
+        (dict(t1=1.0, dt=1e-3, tau_max=np.array([-1.0, 1.0])), "tau_max"),
+    ],
+)
+def test_bad_simulation_arguments(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        sj.simulate(sj.default_arm(), None, np.zeros(2), np.zeros(2), **kwargs)
+
+
+def test_bad_state_shapes_and_types():
+    p = sj.default_arm()
+    with pytest.raises(ValueError, match=r"q0 must have shape \(2,\)"):
+        sj.simulate(p, None, np.zeros(3), np.zeros(2), t1=1.0, dt=1e-3)
+    with pytest.raises(ValueError, match=r"qd0 must have shape \(2,\)"):
+        sj.simulate(p, None, np.zeros(2), np.zeros((2, 2)), t1=1.0, dt=1e-3)
+    with pytest.raises(ValueError, match="simulate_batch"):
+        sj.simulate(sj.stack_params([p, p]), None, np.zeros(2), np.zeros(2), t1=1.0, dt=1e-3)
+    with pytest.raises(ValueError, match="share one batch size"):
+        sj.simulate_batch(
+            sj.stack_params([p, p]), None, np.zeros((3, 2)), np.zeros(2), t1=1.0, dt=1e-3, in_axes=(0, None, 0, None)
+        )
+    with pytest.raises(ValueError, match="controller must be"):
+        sj.simulate(p, "pd", np.zeros(2), np.zeros(2), t1=1.0, dt=1e-3)
+
+
+def test_float32_simulation():
+    p = sj.default_arm(dtype=jnp.float32)
+    tr = sj.simulate(
+        p, None, jnp.array([0.3, 0.2], jnp.float32), jnp.zeros(2, jnp.float32), t1=0.5, dt=1e-3, save_every=50
+    )
+    assert tr.q.dtype == jnp.float32
+    ref = sj.simulate(sj.default_arm(), None, np.array([0.3, 0.2]), np.zeros(2), t1=0.5, dt=1e-3, save_every=50)
+    np.testing.assert_allclose(tr.q, ref.q, atol=1e-4)
