@@ -17,6 +17,11 @@ gradients carry no information. `boundary_layer = phi > 0` replaces it by the sa
 $\mathrm{sat}(s/\phi)$: continuous, chatter-free, differentiable, with the error confined to
 $|s_i| \le \phi$. Use `phi > 0` for gradients (gain tuning) and adaptive solvers; `phi = 0`
 is the pure `sgn` law of the notes.
+
+Inside the layer the law is a high-gain loop: $s$ relaxes with rate about $K_i/(\phi\,m)$
+($m$ the effective inertia, $m_{22}$ for joint 2). With fixed steps keep
+$\Delta t\,K_i/(\phi\,m) \lesssim 1$; a thinner layer makes the integrator itself oscillate and the
+torque chatters again (on the default arm with $K_2 = 5$, $\Delta t = 1$ ms: $\phi \ge 0.05$).
 """
 
 from __future__ import annotations
