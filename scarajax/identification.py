@@ -36,6 +36,7 @@ import jax.flatten_util
 import jax.numpy as jnp
 import numpy as np
 import optax
+import optimistix as optx
 from jaxtyping import Array, ArrayLike, Float
 
 from .dynamics import forward_dynamics
@@ -137,13 +138,8 @@ def least_squares(
         raise ValueError(f"least_squares: A must be (m, 7) and y (m,); got {A.shape}, {y.shape}")
     m = A.shape[0]
     w = jnp.ones(m, A.dtype) if weights is None else jnp.asarray(weights, A.dtype)
-    sw = jnp.sqrt(w)
-    Aw, yw = A * sw[:, None], y * sw
-    scale = jnp.linalg.norm(Aw, axis=0)
-    scale = jnp.where(scale > 0, scale, 1.0)
-    U, s, Vt = jnp.linalg.svd(Aw / scale, full_matrices=False)
+    a, s, Vt, scale, keep, s_inv, r = _svd_solve(A, y, w, tol)
     s_np, vt_np = np.asarray(s), np.asarray(Vt)
-    keep = s > tol * s[0]
     combos = unidentifiable_combinations(vt_np, s_np, np.asarray(scale), tol)
     if combos:
         msg = (
@@ -155,10 +151,6 @@ def least_squares(
                 msg + ". Use richer excitation, or on_unidentifiable='warn' for the minimum-norm estimate."
             )
         warnings.warn(msg, stacklevel=2)
-    s_inv = jnp.where(keep, 1.0 / jnp.where(keep, s, 1.0), 0.0)
-    theta = Vt.T @ (s_inv * (U.T @ yw))
-    a = theta / scale
-    r = Aw @ a - yw
     rank = int(np.sum(np.asarray(keep)))
     dof = max(m - rank, 1)
     sigma2 = (r @ r) / dof
@@ -213,8 +205,18 @@ def theta_from_consistent(a: Float[Array, "7"]) -> Float[Array, "7"]:
 
 
 def _minimize(loss, x0, optimizer, steps: int):
-    """Run an optax optimizer for `steps` iterations in one `lax.scan`; returns (x, losses)."""
-    value_and_grad = optax.value_and_grad_from_state(loss)
+    """Run an optax optimizer for `steps` iterations in one `lax.scan`; returns (x, losses).
+
+    Line-search optimizers (L-BFGS) get the value and the objective through optax's extra
+    arguments and reuse the value and gradient they stored; others simply ignore them.
+    """
+    optimizer = optax.with_extra_args_support(optimizer)
+    state0 = optimizer.init(x0)
+    if optax.tree_utils.tree_get_all_with_path(state0, "value"):
+        value_and_grad = optax.value_and_grad_from_state(loss)
+    else:
+        plain = jax.value_and_grad(loss)
+        value_and_grad = lambda x, state: plain(x)  # noqa: E731
 
     def step(carry, _):
         x, state = carry
@@ -222,7 +224,7 @@ def _minimize(loss, x0, optimizer, steps: int):
         updates, state = optimizer.update(grad, state, x, value=value, grad=grad, value_fn=loss)
         return (optax.apply_updates(x, updates), state), value
 
-    (x, _), losses = jax.lax.scan(step, (x0, optimizer.init(x0)), None, length=steps)
+    (x, _), losses = jax.lax.scan(step, (x0, state0), None, length=steps)
     return x, losses
 
 
@@ -278,8 +280,9 @@ def identify(
     - `physical`: keep the estimate physically consistent (gradient methods).
     - `a0`: initial estimate for the gradient methods (default: the least-squares estimate,
       itself from the filtered derivatives, projected to the consistent set if `physical`).
-    - `optimizer`: an optax optimizer (default `optax.lbfgs()`); `steps` its iterations
-      (default 300 for equation error, 200 for output error).
+    - `optimizer`: an optax optimizer; default `optax.lbfgs()` for equation error and
+      Levenberg-Marquardt (optimistix) on the residuals for output error. `steps`: its
+      iterations (default 300 for equation error, 200 for output error, at most).
     - `segment`: samples per shooting segment for output error.
     - `interpolation`: how the torque is held between samples in the output-error simulation:
       `"zoh"` (as a digital controller applies it) or `"linear"`.
@@ -295,8 +298,8 @@ def identify(
     ls = least_squares(A, y, weights=w, on_unidentifiable=on_unidentifiable)
     if method == "least_squares":
         return ls
-    optimizer = optax.lbfgs() if optimizer is None else optimizer
     if method == "gradient":
+        optimizer = optax.lbfgs() if optimizer is None else optimizer
         steps = 300 if steps is None else steps
         sw = jnp.sqrt(w)
         Aw, yw = A * sw[:, None], y * sw
@@ -319,19 +322,80 @@ def identify(
         return _equation_error_result(to_a(x), Aw, yw, "gradient", dict(loss=np.asarray(losses)), ls)
     start = ls.a if a0 is None else jnp.asarray(a0, A.dtype)
     return _output_error(
-        dataset, start, q, qd, optimizer, 200 if steps is None else steps, segment, interpolation, physical, ls
+        dataset,
+        start,
+        q,
+        qd,
+        optimizer,
+        200 if steps is None else steps,
+        segment,
+        interpolation,
+        physical,
+        ls,
+        _sample_step(dataset),
     )
 
 
-def _output_error(ds, a_start, q_f, qd_f, optimizer, steps, segment, interpolation, physical, ls):
-    t = jnp.asarray(ds.t)
+def _sample_step(ds) -> float:
+    dt_all = np.diff(np.asarray(ds.t))
+    dt = float(np.median(dt_all))
+    if not np.allclose(dt_all, dt, rtol=1e-6, atol=0):
+        raise ValueError("identify(method='output_error') needs uniformly sampled data")
+    return dt
+
+
+def fit_output_error(
+    dataset,
+    a_start: Float[ArrayLike, "7"],
+    *,
+    dt: float,
+    window: int = 51,
+    order: int = 3,
+    segment: int = 200,
+    optimizer: optax.GradientTransformation | None = None,
+    steps: int = 200,
+    interpolation: Literal["zoh", "linear"] = "zoh",
+    physical: bool = False,
+) -> Float[Array, "7"]:
+    """The output-error estimate alone, as a pure function: jit it, or `jax.vmap` it over
+    logs (e.g. noise seeds). `dt` is the (uniform) sample step; initial segment states come
+    from Savitzky-Golay filtering of `q`. See [`identify`][] for the full result."""
+    from .filtering import differentiate
+
+    q_f, qd_f, _ = differentiate(dataset.t, dataset.q, window=window, order=order)
+    return _output_error(
+        dataset, jnp.asarray(a_start), q_f, qd_f, optimizer, steps, segment, interpolation, physical, None, dt
+    )[0]
+
+
+def fit_least_squares(dataset, *, window: int = 51, order: int = 3, weights=None) -> Float[Array, "7"]:
+    """The least-squares estimate alone, as a pure function (jit / `jax.vmap` over logs);
+    derivatives by Savitzky-Golay filtering unless the log has them. No rank checks: use
+    [`identify`][] for diagnostics."""
+    q, qd, qdd = _needs_derivatives(dataset, window, order)
+    A = stack_regressor(q, qd, qdd)
+    y = jnp.asarray(dataset.tau).reshape(-1)
+    w = _row_weights(weights, q.shape[0], A.dtype) if weights is not None else jnp.ones_like(y)
+    return _svd_solve(A, y, w, 1e-7)[0]
+
+
+def _svd_solve(A, y, w, tol):
+    """Column-scaled SVD least squares (jittable): returns a, s, Vt, scale, keep, residual."""
+    sw = jnp.sqrt(w)
+    Aw, yw = A * sw[:, None], y * sw
+    scale = jnp.linalg.norm(Aw, axis=0)
+    scale = jnp.where(scale > 0, scale, 1.0)
+    U, s, Vt = jnp.linalg.svd(Aw / scale, full_matrices=False)
+    keep = s > tol * s[0]
+    s_inv = jnp.where(keep, 1.0 / jnp.where(keep, s, 1.0), 0.0)
+    a = (Vt.T @ (s_inv * (U.T @ yw))) / scale
+    return a, s, Vt, scale, keep, s_inv, Aw @ a - yw
+
+
+def _output_error(ds, a_start, q_f, qd_f, optimizer, steps, segment, interpolation, physical, ls, dt):
     q_meas = jnp.asarray(ds.q)
     tau = jnp.asarray(ds.tau)
     n = q_meas.shape[0]
-    dt_all = jnp.diff(t)
-    dt = float(np.median(np.asarray(dt_all)))
-    if not np.allclose(np.asarray(dt_all), dt, rtol=1e-6, atol=0):
-        raise ValueError("identify(method='output_error') needs uniformly sampled data")
     L = int(min(segment, n))
     if L < 3:
         raise ValueError(f"identify: segment must be at least 3 samples; got {segment}")
@@ -387,8 +451,26 @@ def _output_error(ds, a_start, q_f, qd_f, optimizer, steps, segment, interpolati
         q0=x0_q,
         v0=x0_qd / v_scale,
     )
-    x, losses = jax.jit(lambda x0: _minimize(loss, x0, optimizer, steps))(x0)
+    if optimizer is None:
+        # Output error is a nonlinear least-squares problem: Levenberg-Marquardt (optimistix)
+        # on the residual vector converges in tens of iterations where first-order methods
+        # crawl along the valley between parameters and segment initial states.
+        def solve(x0):
+            sol = optx.least_squares(
+                lambda x, _: residuals(x),
+                optx.LevenbergMarquardt(rtol=1e-10, atol=1e-12),
+                x0,
+                max_steps=steps,
+                throw=False,
+            )
+            return sol.value, jnp.stack([loss(x0), loss(sol.value)])
+
+        x, losses = jax.jit(solve)(x0)
+    else:
+        x, losses = jax.jit(lambda x0: _minimize(loss, x0, optimizer, steps))(x0)
     a, _, _ = unpack(x)
+    if ls is None:  # the pure fit: no diagnostics
+        return a, x, losses
     r = residuals(x)
     # Gauss-Newton covariance over all unknowns (parameters and segment initial states),
     # then the block of a: sigma^2 (J^T J)^-1 with J = d residual / d a_all.
