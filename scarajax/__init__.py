@@ -82,3 +82,9 @@ from .control.linear import observer_gain as observer_gain
 from .control.linear import place_poles as place_poles
 from .control.linear import static_gain as static_gain
 from .control.linear import transfer_function as transfer_function
+from .control.sliding_example import SecondOrderSlidingExample as SecondOrderSlidingExample  # noqa: E402
+from .dataset import Dataset as Dataset  # noqa: E402
+from .filtering import butter_filtfilt as butter_filtfilt  # noqa: E402
+from .filtering import differentiate as differentiate  # noqa: E402
+from .filtering import savgol_filter as savgol_filter  # noqa: E402
+from .measurement import measure as measure  # noqa: E402

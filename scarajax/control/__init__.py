@@ -23,3 +23,8 @@ from .lyapunov import gravity_pd_V as gravity_pd_V
 from .lyapunov import gravity_pd_Vdot as gravity_pd_Vdot
 from .sliding import SlidingMode as SlidingMode
 from .task import ResolvedAcceleration as ResolvedAcceleration
+
+# isort: split
+from .sliding_example import PhaseTrajectory as PhaseTrajectory
+from .sliding_example import SecondOrderSlidingExample as SecondOrderSlidingExample
+from .sliding_example import SlidingEigen as SlidingEigen
