@@ -10,6 +10,16 @@ from .control import InverseDynamicsFFPD as InverseDynamicsFFPD
 from .control import ResolvedAcceleration as ResolvedAcceleration
 from .control import SelfTuning as SelfTuning
 from .control import SlidingMode as SlidingMode
+from .control.linear import LinearModel as LinearModel
+from .control.linear import StateFeedback as StateFeedback
+from .control.linear import linearize as linearize
+from .control.linear import lqr as lqr
+from .control.linear import observer_gain as observer_gain
+from .control.linear import place_poles as place_poles
+from .control.linear import static_gain as static_gain
+from .control.linear import transfer_function as transfer_function
+from .control.sliding_example import SecondOrderSlidingExample as SecondOrderSlidingExample
+from .dataset import Dataset as Dataset
 from .dynamics import METHODS as METHODS
 from .dynamics import coriolis_centrifugal as coriolis_centrifugal
 from .dynamics import coriolis_matrix as coriolis_matrix
@@ -24,6 +34,18 @@ from .dynamics import mass_matrix as mass_matrix
 from .dynamics import mass_matrix_dot as mass_matrix_dot
 from .dynamics import potential_energy as potential_energy
 from .dynamics import skew_symmetry_matrix as skew_symmetry_matrix
+from .excitation import optimize_excitation as optimize_excitation
+from .excitation import random_excitation as random_excitation
+from .excitation import regressor_condition as regressor_condition
+from .filtering import butter_filtfilt as butter_filtfilt
+from .filtering import differentiate as differentiate
+from .filtering import savgol_filter as savgol_filter
+from .identification import IdentificationResult as IdentificationResult
+from .identification import fit_least_squares as fit_least_squares
+from .identification import fit_output_error as fit_output_error
+from .identification import identify as identify
+from .identification import least_squares as least_squares
+from .identification import stack_regressor as stack_regressor
 from .kinematics import base_to_link2 as base_to_link2
 from .kinematics import dh_transform as dh_transform
 from .kinematics import forward_kinematics as forward_kinematics
@@ -39,6 +61,7 @@ from .kinematics import manipulability as manipulability
 from .kinematics import mdh_transform as mdh_transform
 from .kinematics import reachable as reachable
 from .kinematics import tip_from_transforms as tip_from_transforms
+from .measurement import measure as measure
 from .mjcf import to_mjcf as to_mjcf
 from .newton_euler import newton_euler as newton_euler
 from .params import BASE_PARAMETER_NAMES as BASE_PARAMETER_NAMES
@@ -55,6 +78,9 @@ from .params import unstack_params as unstack_params
 from .params import validate_params as validate_params
 from .reaction_forces import inverse_dynamics_reaction_forces as inverse_dynamics_reaction_forces
 from .regressor import regressor as regressor
+from .sequential import identify_sequential as identify_sequential
+from .sequential import sequential_tests as sequential_tests
+from .sequential import static_gravity as static_gravity
 from .simulation import RK4 as RK4
 from .simulation import Sensor as Sensor
 from .simulation import Trajectory as Trajectory
@@ -74,17 +100,3 @@ from .trajectories import TaskSample as TaskSample
 from .trajectories import sinusoid as sinusoid
 
 __version__ = "0.1.0"
-from .control.linear import LinearModel as LinearModel  # noqa: E402
-from .control.linear import StateFeedback as StateFeedback
-from .control.linear import linearize as linearize
-from .control.linear import lqr as lqr
-from .control.linear import observer_gain as observer_gain
-from .control.linear import place_poles as place_poles
-from .control.linear import static_gain as static_gain
-from .control.linear import transfer_function as transfer_function
-from .control.sliding_example import SecondOrderSlidingExample as SecondOrderSlidingExample  # noqa: E402
-from .dataset import Dataset as Dataset  # noqa: E402
-from .filtering import butter_filtfilt as butter_filtfilt  # noqa: E402
-from .filtering import differentiate as differentiate  # noqa: E402
-from .filtering import savgol_filter as savgol_filter  # noqa: E402
-from .measurement import measure as measure  # noqa: E402
