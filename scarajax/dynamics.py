@@ -11,6 +11,14 @@ The closed-form functions take either the physical parameters (`ArmParams`) or a
 base-parameter vector `a` of shape `(7,)` (for instance an estimate `a_hat` returned by
 identification), so that a controller's model and the true plant use the same code.
 All functions are written for one arm and one state; batch with `jax.vmap`.
+
+**Speed.** `forward_dynamics` and the closed-form inverse dynamics are the inner loop of every
+batched simulation, so they are written on scalars (one `jnp.stack` at the end: under `vmap`
+each intermediate stack/slice would be a concatenate or strided gather over the batch) and
+take their trigonometry from one float64 `sincos` per joint angle (`scarajax._trig`: XLA's
+float64 `sin`/`cos` are scalar calls costing ~50 multiply-adds each on CPU), with
+$C_{12} = C_1C_2 - S_1S_2$ instead of a third call. Values agree with the textbook
+`jnp.cos`/`jnp.sin` form to rounding.
 """
 
 from __future__ import annotations
@@ -22,6 +30,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Bool, Float
 
 from ._checks import as_vector, require_single
+from ._trig import sincos
 from .params import ArmParams, as_base_parameters
 
 Method = Literal["closed_form", "lagrange", "newton_euler", "reaction_forces"]
@@ -41,13 +50,33 @@ def _base(p: ParamsLike, func: str) -> Array:
     return a
 
 
+def _trig(q: Array) -> tuple[Array, Array, Array, Array, Array]:
+    """`(S1, C1, S2, C2, C12)` of one joint state, from two `sincos` (see the module)."""
+    s1, c1 = sincos(q[0])
+    s2, c2 = sincos(q[1])
+    return s1, c1, s2, c2, c1 * c2 - s1 * s2
+
+
+def _mass_entries(a: Array, c2: Array) -> tuple[Array, Array, Array]:
+    """`(M11, M12 = M21, M22)` of the inertia matrix, given `C2`."""
+    c = a[0] * c2
+    return 2 * c + a[1], c + a[2], a[2] + 0 * c  # `0 * c`: M22 gets the batch shape of c
+
+
+def _bias_entries(a: Array, trig, qd: Array) -> tuple[Array, Array]:
+    """`h + D qd + g` per joint (every torque but the inertial one), from `_trig`."""
+    _, c1, s2, _, c12 = trig
+    s = a[0] * s2
+    h1, h2 = -s * (qd[1] ** 2 + 2 * qd[0] * qd[1]), s * qd[0] ** 2
+    return h1 + a[3] * qd[0] + (a[5] * c1 + a[6] * c12), h2 + a[4] * qd[1] + a[6] * c12
+
+
 def mass_matrix(p: ParamsLike, q: Float[ArrayLike, "2"]) -> Float[Array, "2 2"]:
     r"""Inertia matrix $M(q)$ (symmetric positive definite for a physical arm), kg m^2."""
     a = _base(p, "mass_matrix")
     q = as_vector(q, 2, "q", "mass_matrix")
-    M12, m11, m22 = a[0], a[1], a[2]
-    c = M12 * jnp.cos(q[1])
-    return jnp.stack([jnp.stack([2 * c + m11, c + m22]), jnp.stack([c + m22, m22 + 0 * c])])
+    m11, m12, m22 = _mass_entries(a, sincos(q[1])[1])
+    return jnp.stack([m11, m12, m12, m22]).reshape(2, 2)
 
 
 def coriolis_matrix(p: ParamsLike, q: Float[ArrayLike, "2"], qd: Float[ArrayLike, "2"]) -> Float[Array, "2 2"]:
@@ -60,8 +89,8 @@ def coriolis_matrix(p: ParamsLike, q: Float[ArrayLike, "2"], qd: Float[ArrayLike
     a = _base(p, "coriolis_matrix")
     q = as_vector(q, 2, "q", "coriolis_matrix")
     qd = as_vector(qd, 2, "qd", "coriolis_matrix")
-    s = a[0] * jnp.sin(q[1])
-    return jnp.stack([jnp.stack([-s * qd[1], -s * (qd[0] + qd[1])]), jnp.stack([s * qd[0], 0 * s])])
+    s = a[0] * sincos(q[1])[0]
+    return jnp.stack([-s * qd[1], -s * (qd[0] + qd[1]), s * qd[0], 0 * s]).reshape(2, 2)
 
 
 def coriolis_centrifugal(p: ParamsLike, q: Float[ArrayLike, "2"], qd: Float[ArrayLike, "2"]) -> Float[Array, "2"]:
@@ -69,7 +98,7 @@ def coriolis_centrifugal(p: ParamsLike, q: Float[ArrayLike, "2"], qd: Float[Arra
     a = _base(p, "coriolis_centrifugal")
     q = as_vector(q, 2, "q", "coriolis_centrifugal")
     qd = as_vector(qd, 2, "qd", "coriolis_centrifugal")
-    s = a[0] * jnp.sin(q[1])
+    s = a[0] * sincos(q[1])[0]
     return jnp.stack([-s * (qd[1] ** 2 + 2 * qd[0] * qd[1]), s * qd[0] ** 2])
 
 
@@ -77,7 +106,7 @@ def gravity_torque(p: ParamsLike, q: Float[ArrayLike, "2"]) -> Float[Array, "2"]
     r"""Gravity torques $g(q) = [g_1 C_1 + g_2 C_{12},\ g_2 C_{12}]$, N m."""
     a = _base(p, "gravity_torque")
     q = as_vector(q, 2, "q", "gravity_torque")
-    C1, C12 = jnp.cos(q[0]), jnp.cos(q[0] + q[1])
+    _, C1, _, _, C12 = _trig(q)
     return jnp.stack([a[5] * C1 + a[6] * C12, a[6] * C12])
 
 
@@ -99,11 +128,16 @@ def potential_energy(p: ParamsLike, q: Float[ArrayLike, "2"]) -> Float[Array, ""
     (zero at the base height), so that $g(q) = \partial P / \partial q$."""
     a = _base(p, "potential_energy")
     q = as_vector(q, 2, "q", "potential_energy")
-    return a[5] * jnp.sin(q[0]) + a[6] * jnp.sin(q[0] + q[1])
+    S1, C1, S2, C2, _ = _trig(q)
+    return a[5] * S1 + a[6] * (S1 * C2 + C1 * S2)
 
 
 def _closed_form(a: Array, q: Array, qd: Array, qdd: Array) -> Array:
-    return mass_matrix(a, q) @ qdd + coriolis_centrifugal(a, q, qd) + a[3:5] * qd + gravity_torque(a, q)
+    """`M(q) qdd + h + D qd + g` on scalars, stacked once (see the module's note on speed)."""
+    trig = _trig(q)
+    m11, m12, m22 = _mass_entries(a, trig[3])
+    b1, b2 = _bias_entries(a, trig, qd)
+    return jnp.stack([(m11 * qdd[0] + m12 * qdd[1]) + b1, (m12 * qdd[0] + m22 * qdd[1]) + b2])
 
 
 def inverse_dynamics(
@@ -165,13 +199,22 @@ def forward_dynamics(
     p: ParamsLike, q: Float[ArrayLike, "2"], qd: Float[ArrayLike, "2"], tau: Float[ArrayLike, "2"]
 ) -> Float[Array, "2"]:
     r"""Joint accelerations $\ddot q = M(q)^{-1}(\tau - h(q, \dot q) - D\dot q - g(q))$, by a
-    2x2 solve (no general inverse)."""
+    2x2 solve (no general inverse).
+
+    The inner loop of the simulator: written on scalars with one `sincos` per angle (see the
+    module); the same arithmetic as `solve2(mass_matrix(p, q), tau - bias)`.
+    """
     a = _base(p, "forward_dynamics")
     q = as_vector(q, 2, "q", "forward_dynamics")
     qd = as_vector(qd, 2, "qd", "forward_dynamics")
     tau = as_vector(tau, 2, "tau", "forward_dynamics")
-    bias = coriolis_centrifugal(a, q, qd) + a[3:5] * qd + gravity_torque(a, q)
-    return solve2(mass_matrix(a, q), tau - bias)
+    trig = _trig(q)
+    m11, m12, m22 = _mass_entries(a, trig[3])
+    b1, b2 = _bias_entries(a, trig, qd)
+    r1, r2 = tau[0] - b1, tau[1] - b2
+    det = m11 * m22 - m12 * m12
+    # divide before stacking: a consumer taking the stack apart again then sees plain scalars
+    return jnp.stack([(m22 * r1 - m12 * r2) / det, (m11 * r2 - m12 * r1) / det])
 
 
 def mass_matrix_dot(p: ParamsLike, q: Float[ArrayLike, "2"], qd: Float[ArrayLike, "2"]) -> Float[Array, "2 2"]:

@@ -15,6 +15,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Float
 
 from ._checks import as_vector
+from ._trig import sincos
 
 
 def regressor(
@@ -40,19 +41,31 @@ def regressor(
     qd = as_vector(qd, 2, "qd", "regressor")
     qd_r = as_vector(qd_r, 2, "qd_r", "regressor")
     qdd_r = as_vector(qdd_r, 2, "qdd_r", "regressor")
-    S2, C2 = jnp.sin(q[1]), jnp.cos(q[1])
-    C1, C12 = jnp.cos(q[0]), jnp.cos(q[0] + q[1])
-    z = jnp.zeros_like(S2)
-    row1 = jnp.stack(
-        [
-            C2 * (2 * qdd_r[0] + qdd_r[1]) - S2 * (qd[1] * qd_r[0] + (qd[0] + qd[1]) * qd_r[1]),
-            qdd_r[0],
-            qdd_r[1],
-            qd[0],
-            z,
-            C1,
-            C12,
-        ]
-    )
-    row2 = jnp.stack([C2 * qdd_r[0] + S2 * qd[0] * qd_r[0], z, qdd_r[0] + qdd_r[1], z, qd[1], z, C12])
-    return jnp.stack([row1, row2])
+    # one float64 sincos per angle and C12 = C1 C2 - S1 S2 (see `scarajax.dynamics`, Speed):
+    # the adaptive controllers evaluate this at every solver stage
+    S1, C1 = sincos(q[0])
+    S2, C2 = sincos(q[1])
+    C12 = C1 * C2 - S1 * S2
+    y11 = C2 * (2 * qdd_r[0] + qdd_r[1]) - S2 * (qd[1] * qd_r[0] + (qd[0] + qd[1]) * qd_r[1])
+    y21 = C2 * qdd_r[0] + S2 * qd[0] * qd_r[0]
+    # Assembled by indexed updates of a zero matrix rather than by jnp.stack, for speed under
+    # vmap (measured 1.5x on batched adaptive control): XLA's CPU backend emits a stack of
+    # computed entries as one scalar loop that recomputes, per entry, the trigonometry the
+    # entries share; each update is instead its own vectorized loop. (The cheap entries come
+    # first: XLA turns the first update of the zeros into a pad, another per-element loop.)
+    entries = {
+        (0, 1): qdd_r[0],
+        (0, 2): qdd_r[1],
+        (0, 3): qd[0],
+        (1, 2): qdd_r[0] + qdd_r[1],
+        (1, 4): qd[1],
+        (0, 0): y11,
+        (0, 5): C1,
+        (0, 6): C12,
+        (1, 0): y21,
+        (1, 6): C12,
+    }
+    Y = jnp.zeros((2, 7), jnp.result_type(S2, qd, qd_r, qdd_r))
+    for (i, j), v in entries.items():
+        Y = Y.at[i, j].set(v)
+    return Y

@@ -84,6 +84,36 @@ class RK4(diffrax.AbstractERK):
         del terms
         return 4
 
+    def step(self, terms, t0, t1, y0, args, solver_state, made_jump):
+        """One classical RK4 step, written out.
+
+        The same method as the tableau above (which diffrax's generic ERK would run), but
+        without its machinery: that loops over the stages in a `while_loop`, keeps the stage
+        increments in a stacked buffer updated in place, and forms each stage by a dot
+        product with a row of the tableau, its zeros included. Written out, the four stages
+        and the update fuse with the vector field into a few elementwise loops. This made
+        the batched simulation about 1.3x faster forward and cheaper to differentiate.
+        """
+        del solver_state, made_jump
+        control = terms.contr(t0, t1)
+        tm = t0 + 0.5 * (t1 - t0)
+
+        def k(t, y):  # a stage increment h f(t, y) (`vf_prod`, as diffrax's ERK does)
+            return terms.vf_prod(t, y, args, control)
+
+        def shift(kk, c):
+            return jax.tree.map(lambda y, d: y + c * d, y0, kk)
+
+        k1 = k(t0, y0)
+        k2 = k(tm, shift(k1, 0.5))
+        k3 = k(tm, shift(k2, 0.5))
+        k4 = k(t1, shift(k3, 1.0))
+        y1 = jax.tree.map(lambda y, a, b, c, d: y + (a + 2 * (b + c) + d) / 6, y0, k1, k2, k3, k4)
+        y_error = jax.tree.map(jnp.zeros_like, y1)  # as b_error = 0: no error estimate
+        # first and last stage for the Hermite interpolation (only built if dense output is used)
+        dense_info = dict(y0=y0, y1=y1, k=jax.tree.map(lambda a, b: jnp.stack([a, b]), k1, k4))
+        return y1, y_error, dense_info, None, diffrax.RESULTS.successful
+
 
 # --------------------------------------------------------------------------------------------
 
@@ -195,21 +225,88 @@ def _finite_and_bounded(y: PyTree, max_state: float) -> Array:
     return ok
 
 
-def _guard(y: PyTree, max_state: float) -> tuple[Array, PyTree]:
-    """(ok, y_safe): y where ok, zeros elsewhere (the first `where` of the double-where)."""
-    ok = _finite_and_bounded(y, max_state)
-    return ok, jax.tree.map(lambda v: jnp.where(ok, v, jnp.zeros_like(v)), y)
+# --------------------------------------------------------------------------------------------
+# The integrator's state is kept "split": every scalar component of (q, qd, z) is its own leaf.
+#
+# Why: under vmap over a batch, a per-arm vector such as qdd = stack([qdd1, qdd2]) becomes a
+# (B, 2) concatenate, and XLA's CPU backend emits a concatenate fusion as a scalar loop that
+# picks an operand per element: it neither vectorizes that loop nor shares the work common to
+# the components (the trigonometry), so it recomputes it per component. With one leaf per
+# component the stack in the vector field is immediately taken apart again (slice of
+# concatenate, which XLA folds away) and every loop is a plain vectorized elementwise one:
+# about 2x faster batched. The arrays are re-assembled per arm for the controller and the
+# dynamics, and for the returned trajectory.
 
 
-def _continuous_field(plant, controller, tau_max, max_state):
-    def f(t, y, args=None):
-        ok, ys = _guard(y, max_state)
-        q, qd, z = ys
+class _Layout(eqx.Module):
+    """The pytree structure, shapes and dtypes of one arm's state `(q, qd, z)`."""
+
+    treedef: Any = eqx.field(static=True)
+    shapes: tuple[tuple[int, ...], ...] = eqx.field(static=True)
+    dtypes: tuple[Any, ...] = eqx.field(static=True)
+
+    @staticmethod
+    def of(y: PyTree, n_lead: int) -> _Layout:
+        leaves, treedef = jax.tree.flatten(y)
+        return _Layout(treedef, tuple(v.shape[n_lead:] for v in leaves), tuple(v.dtype for v in leaves))
+
+    def split(self, y: PyTree, lead: tuple[int, ...] = ()) -> tuple[Array, ...]:
+        """Leaves shaped `(*lead, *shape)` -> a flat tuple of arrays shaped `lead`."""
+        cols = []
+        for v, shape in zip(jax.tree.leaves(y), self.shapes, strict=True):
+            flat = v.reshape(lead + (int(np.prod(shape)),))
+            cols.extend(flat[..., i] for i in range(flat.shape[-1]))
+        return tuple(cols)
+
+    def merge(self, cols: tuple[Array, ...], lead: tuple[int, ...] = ()) -> PyTree:
+        """Inverse of `split`.
+
+        Small vectors (q, qd) are assembled by indexed updates, larger leaves by one stack.
+        Both give the same values; the difference is speed under vmap (measured): a stacked
+        (B, 2) vector that the controller uses elementwise is a concatenate fusion (see above),
+        which made computed-torque control ~1.6x slower, while updates cost a pass over the
+        buffer per entry, which is slower than the stack for the 7 entries of an adaptive
+        estimate consumed by matrix products.
+        """
+        leaves, i = [], 0
+        for shape, dtype in zip(self.shapes, self.dtypes, strict=True):
+            n = int(np.prod(shape))
+            if n == 0:
+                leaf = jnp.zeros(lead + shape, dtype)
+            elif n <= 2:
+                leaf = jnp.zeros(lead + (n,), dtype)
+                for j in range(n):
+                    leaf = leaf.at[..., j].set(cols[i + j])
+            else:
+                leaf = jnp.stack(cols[i : i + n], axis=-1)
+            leaves.append(leaf.reshape(lead + shape))
+            i += n
+        return jax.tree.unflatten(self.treedef, leaves)
+
+
+def _guard(cols: tuple[Array, ...], n_bounded: int, max_state: float) -> tuple[Array, tuple[Array, ...]]:
+    """`_finite_and_bounded` on a split state (the first `n_bounded` components are q and qd),
+    as elementwise tests; returns (ok, cols where ok, zeros elsewhere): the first `where` of
+    the double-where."""
+    ok = jnp.asarray(True)
+    for i, c in enumerate(cols):
+        ok = ok & jnp.isfinite(c)
+        if i < n_bounded:
+            ok = ok & (jnp.abs(c) <= max_state)
+    return ok, tuple(jnp.where(ok, c, jnp.zeros_like(c)) for c in cols)
+
+
+def _continuous_field(plant, controller, tau_max, max_state, layout: _Layout):
+    """The closed-loop vector field of one arm, on its split state."""
+
+    def f(t, cols, args=None):
+        ok, cols = _guard(cols, 4, max_state)
+        q, qd, z = layout.merge(cols)
         tau, zdot = controller(t, q, qd, z)
         tau = _saturate(tau, tau_max)
         qdd = forward_dynamics(plant, q, qd, tau)
-        dy = (qd, qdd, zdot)
-        return jax.tree.map(lambda v: jnp.where(ok, v, jnp.zeros_like(v)), dy)
+        dy = layout.split((qd, qdd, zdot))
+        return tuple(jnp.where(ok, v, jnp.zeros_like(v)) for v in dy)  # the second `where`
 
     return f
 
@@ -418,18 +515,22 @@ def _simulate(
         y0 = jax.vmap(init, in_axes=(ax_c, ax_q, ax_qd), axis_size=B)(controller, q0, qd0)
 
     if sensor is None:
+        lead = () if batch is None else (B,)
+        layout = _Layout.of(y0, len(lead))
 
-        def vf_single(t, y, p, c):
-            return _continuous_field(p, c, tau_max, max_state)(t, y)
+        def vf_single(t, cols, p, c):
+            return _continuous_field(p, c, tau_max, max_state, layout)(t, cols)
 
         if batch is None:
             vf = lambda t, y, args: vf_single(t, y, plant, controller)  # noqa: E731
         else:
             vmapped = jax.vmap(vf_single, in_axes=(None, 0, ax_p, ax_c))
             vf = lambda t, y, args: vmapped(t, y, plant, controller)  # noqa: E731
+        cols0 = layout.split(y0, lead)
         ts, ys, solver_ok = _solve_continuous(
-            vf, y0, n_steps, n_saves, save_every, dt, solver, stepsize_controller, max_steps, adjoint
+            vf, cols0, n_steps, n_saves, save_every, dt, solver, stepsize_controller, max_steps, adjoint
         )
+        ys = layout.merge(ys, (n_saves + 1, *lead))
 
         def post(p, c, yy):
             return jax.vmap(lambda t, y: _post(p, c, tau_max, t, y))(ts, yy)
@@ -484,14 +585,16 @@ def _solve_sampled(
     dtype = jax.tree.leaves(y0)[0].dtype
 
     def plant_field(t, x, args):
+        # the plant state split in its four components, as in continuous mode (see _Layout)
         p, tau = args
-        ok, xs = _guard((x[0], x[1], ()), max_state)
-        qdd = forward_dynamics(p, xs[0], xs[1], tau)
-        return jax.tree.map(lambda v: jnp.where(ok, v, jnp.zeros_like(v)), (xs[1], qdd))
+        ok, (q1, q2, v1, v2) = _guard(x, 4, max_state)
+        qdd = forward_dynamics(p, jnp.stack([q1, q2]), jnp.stack([v1, v2]), tau)
+        return tuple(jnp.where(ok, v, jnp.zeros_like(v)) for v in (v1, v2, qdd[0], qdd[1]))
 
     def sample(p, c, idx, t, k, y, q_prev):
         """One controller sample and one plant interval for one arm."""
-        ok, (q, qd, z) = _guard(y, max_state)
+        ok = _finite_and_bounded(y, max_state)
+        q, qd, z = jax.tree.map(lambda v: jnp.where(ok, v, jnp.zeros_like(v)), y)
         s = eqx.tree_at(lambda s: s.key, sensor, jax.random.fold_in(sensor.key, idx))
         q_m = s.measure_angle(q, k + 1)
         qd_m = (q_m - q_prev) / dt if sensor.velocity == "finite_difference" else qd
@@ -503,14 +606,15 @@ def _solve_sampled(
             t,
             t + dt,
             dt,
-            (q, qd),
+            (q[0], q[1], qd[0], qd[1]),
             args=(p, tau),
             stepsize_controller=stepsize_controller,
             adjoint=adjoint,
             throw=False,
             max_steps=4 if isinstance(stepsize_controller, diffrax.ConstantStepSize) else 4096,
         )
-        q1, qd1 = (v[-1] for v in sol.ys)
+        x1 = [v[-1] for v in sol.ys]
+        q1, qd1 = jnp.stack(x1[:2]), jnp.stack(x1[2:])
         z1 = jax.tree.map(lambda a, b: a + jnp.where(ok, dt * b, jnp.zeros_like(b)), z, zdot)
         y1 = jax.tree.map(lambda new, old: jnp.where(ok, new, old), (q1, qd1, z1), y)
         info = c.diagnostics(t, q_m, qd_m, z)

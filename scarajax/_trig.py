@@ -1,0 +1,103 @@
+r"""A vectorizable float64 `sincos` for the hot dynamics (internal).
+
+Why: on CPU, XLA lowers float64 `sin`/`cos` to a scalar libm-style routine per element
+(~10 ns each here, against ~0.2 ns for a multiply-add), so the four trigonometric calls of one
+evaluation of the arm's dynamics cost several times all its arithmetic: a batched RK4 rollout
+spent over 80 % of its time in them. This module computes `sin` and `cos` together from one
+argument reduction with plain multiply-adds and selects, which XLA fuses with the surrounding
+arithmetic and vectorizes.
+
+The algorithm is fdlibm's (as in FreeBSD's `k_sin.c`, `k_cos.c`, `e_rem_pio2.c`):
+Cody-Waite reduction $x = n\pi/2 + r$, $|r| \le \pi/4$, with $\pi/2$ split in three 33-bit
+parts (each product $n\cdot$part is exact for $|n| < 2^{20}$), the reduced argument kept as a
+double-double $r = y_0 + y_1$, then the minimax kernels on $[-\pi/4, \pi/4]$ and the quadrant
+of $n$. Accuracy: within 1 ulp of the exact value for $|x| < 2^{19}\pi/2 \approx 8\cdot10^5$
+(checked against libm in the tests); beyond that (fdlibm switches to Payne-Hanek there) the
+result is that of an argument within about one ulp of $x$, far below any meaningful angle.
+Non-finite inputs give NaN, as `jnp.sin` does.
+
+Other dtypes (float32, complex) use `jnp.sin`/`jnp.cos`, which XLA already vectorizes.
+Derivatives are exact (`d sin = cos dx`, `d cos = -sin dx`) through a custom JVP, so
+gradients do not differentiate the polynomial approximation.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array, ArrayLike
+
+# Argument reduction constants (fdlibm e_rem_pio2.c).
+_INVPIO2 = 6.36619772367581382433e-01  # 2/pi
+_PIO2_1 = 1.57079632673412561417e00  # first 33 bits of pi/2
+_PIO2_2 = 6.07710050630396597660e-11  # second 33 bits of pi/2
+_PIO2_2T = 2.02226624879595063154e-21  # pi/2 - (_PIO2_1 + _PIO2_2)
+_PIO2_3 = 2.02226624871116645580e-21  # third 33 bits of pi/2
+_PIO2_3T = 8.47842766036889956997e-32  # pi/2 - (_PIO2_1 + _PIO2_2 + _PIO2_3)
+
+# Minimax kernels on [-pi/4, pi/4] (fdlibm k_sin.c, k_cos.c).
+_S1, _S2, _S3 = -1.66666666666666324348e-01, 8.33333333332248946124e-03, -1.98412698298579493134e-04
+_S4, _S5, _S6 = 2.75573137070700676789e-06, -2.50507602534068634195e-08, 1.58969099521155010221e-10
+_C1, _C2, _C3 = 4.16666666666666019037e-02, -1.38888888888741095749e-03, 2.48015872894767294178e-05
+_C4, _C5, _C6 = -2.75573143513906633035e-07, 2.08757232129817482790e-09, -1.13596475577881948265e-11
+
+
+def _sincos_f64(x: Array) -> tuple[Array, Array]:
+    fn = jnp.round(x * _INVPIO2)  # nearest multiple of pi/2 (ties to even: either is fine)
+    # Cody-Waite in rounds, each subtracting the next 33-bit part of pi/2 (fdlibm's medium
+    # case). r1 is exact; round 2 keeps its rounding error in w2, so (r2, w2) is good to
+    # ~118 bits. fdlibm's branches become selects: round 3 is taken only after a large
+    # cancellation (r2 ~ 2^-49 |x|), where r2 itself was exact, as fdlibm requires.
+    r1 = x - fn * _PIO2_1
+    w = fn * _PIO2_2
+    r2 = r1 - w
+    w2 = fn * _PIO2_2T - ((r1 - r2) - w)
+    w = fn * _PIO2_3
+    r3 = r2 - w
+    w3 = fn * _PIO2_3T - ((r2 - r3) - w)
+    deep = jnp.abs(r2 - w2) < 2.0**-49 * jnp.abs(x)
+    r = jnp.where(deep, r3, r2)
+    w = jnp.where(deep, w3, w2)
+    y0 = r - w  # the reduced argument as a double-double y0 + y1, |y0| <= pi/4
+    y1 = (r - y0) - w
+
+    z = y0 * y0
+    zz = z * z
+    # sin kernel with the tail y1
+    rs = _S2 + z * (_S3 + z * _S4) + z * zz * (_S5 + z * _S6)
+    v = z * y0
+    ks = y0 - ((z * (0.5 * y1 - v * rs) - y1) - v * _S1)
+    # cos kernel with the tail y1
+    rc = z * (_C1 + z * (_C2 + z * _C3)) + zz * zz * (_C4 + z * (_C5 + z * _C6))
+    hz = 0.5 * z
+    wc = 1.0 - hz
+    kc = wc + (((1.0 - wc) - hz) + (z * rc - y0 * y1))
+
+    # quadrant n mod 4, in floating point (exact; no integer conversion that could overflow)
+    quad = fn - 4.0 * jnp.floor(fn * 0.25)
+    odd = (quad == 1.0) | (quad == 3.0)
+    s = jnp.where(odd, kc, ks)
+    c = jnp.where(odd, ks, kc)
+    s = jnp.where(quad >= 2.0, -s, s)
+    c = jnp.where((quad == 1.0) | (quad == 2.0), -c, c)
+    return s, c
+
+
+@jax.custom_jvp
+def _sincos_fast(x: Array) -> tuple[Array, Array]:
+    return _sincos_f64(x)
+
+
+@_sincos_fast.defjvp
+def _sincos_fast_jvp(primals, tangents):
+    (x,), (dx,) = primals, tangents
+    s, c = _sincos_fast(x)
+    return (s, c), (c * dx, -s * dx)
+
+
+def sincos(x: ArrayLike) -> tuple[Array, Array]:
+    """`(sin(x), cos(x))` elementwise; fast and vectorizable for float64 (see the module)."""
+    x = jnp.asarray(x)
+    if x.dtype == jnp.float64:
+        return _sincos_fast(x)
+    return jnp.sin(x), jnp.cos(x)
