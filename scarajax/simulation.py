@@ -19,10 +19,11 @@ Two modes:
   forward-Euler step of its rate (the usual discrete implementation).
 
 **Batches.** [`simulate`][] is written for one arm and composes with `jax.vmap` (over plants,
-initial states, controller gains). [`simulate_batch`][] is the faster batched path for
-fixed steps: one diffrax solve whose state is the whole batch, the per-arm vector field
-`vmap`ped inside the ODE term (measured here about 1.6x faster than `vmap` of `diffeqsolve`).
-With fixed steps both give the same numbers. With an adaptive step-size controller the
+initial states, controller gains). [`simulate_batch`][] is the other batched path: one
+diffrax solve whose state is the whole batch, the per-arm vector field `vmap`ped inside the
+ODE term. With fixed steps both give the same numbers; which is faster depends on the batch
+size and the controller, and `experiments/bench_throughput.py` measures both side by side
+(at B = 256 passive rollouts on the 2-core CPU here, `jax.vmap(simulate)` was the faster). With an adaptive step-size controller the
 batched solve takes, for every member, the steps the hardest member needs (the error norm is
 taken over the whole batch), and `vmap` over `diffeqsolve` also runs in lockstep; neither
 lets one member step independently.
