@@ -1,0 +1,47 @@
+"""The vectorizable float64 sincos used by the dynamics agrees with libm to 1 ulp."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from scarajax._trig import sincos
+
+_f = jax.jit(sincos)
+
+
+def _ulps(a, b):
+    return np.abs(a - b) / np.spacing(np.maximum(np.abs(a), np.abs(b)))
+
+
+def test_sincos_within_one_ulp_of_libm():
+    rng = np.random.default_rng(0)
+    x = np.concatenate([rng.uniform(-lim, lim, 100_000) for lim in (1e-6, 1.0, 10.0, 1e4, 8e5)])
+    k = np.arange(-20_000, 20_000)
+    near = k * (np.pi / 2)  # the doubles nearest the multiples of pi/2: the worst cancellation
+    x = np.concatenate([x, near, np.nextafter(near, np.inf), np.nextafter(near, -np.inf)])
+    s, c = (np.asarray(v) for v in _f(x))
+    assert _ulps(s, np.sin(x)).max() <= 1.0
+    assert _ulps(c, np.cos(x)).max() <= 1.0
+
+
+def test_sincos_far_arguments_and_non_finite():
+    x = np.random.default_rng(1).uniform(-1e12, 1e12, 10_000)
+    s, c = (np.asarray(v) for v in _f(x))
+    # beyond the Cody-Waite range the error stays far below the rounding of x itself
+    assert np.abs(s - np.sin(x)).max() < 1e-3 * np.spacing(1e12)
+    assert np.abs(c - np.cos(x)).max() < 1e-3 * np.spacing(1e12)
+    s, c = _f(np.array([np.inf, -np.inf, np.nan]))
+    assert bool(jnp.all(jnp.isnan(s))) and bool(jnp.all(jnp.isnan(c)))
+
+
+def test_sincos_derivatives_and_other_dtypes():
+    x = jnp.linspace(-7.0, 7.0, 101)
+    ds = jax.vmap(jax.grad(lambda v: sincos(v)[0]))(x)
+    dc = jax.vmap(jax.grad(lambda v: sincos(v)[1]))(x)
+    np.testing.assert_allclose(ds, np.cos(x), rtol=0, atol=1e-15)
+    np.testing.assert_allclose(dc, -np.sin(x), rtol=0, atol=1e-15)
+    d2 = jax.vmap(jax.grad(jax.grad(lambda v: sincos(v)[0])))(x)
+    np.testing.assert_allclose(d2, -np.sin(x), rtol=0, atol=1e-15)
+    s32, c32 = sincos(jnp.float32(0.5))
+    assert s32.dtype == jnp.float32 and c32.dtype == jnp.float32
+    np.testing.assert_allclose([s32, c32], [np.sin(0.5), np.cos(0.5)], rtol=1e-6)
