@@ -1,6 +1,6 @@
 """Throughput of batched rollouts: sample-steps per second (batch size x steps / wall time).
 
-    python experiments/bench_throughput.py [--quick] [--out DIR]
+    python experiments/bench_throughput.py [--quick] [--out DIR] [--mjx | --no-mjx]
 
 Engines, all float64, RK4 at dt = 1 ms, on the same B random arms and initial states:
 
@@ -12,11 +12,14 @@ Engines, all float64, RK4 at dt = 1 ms, on the same B random arms and initial st
   MJX (`jax.vmap` of `mjx.step` in a `lax.scan`, the models batched over the fields that vary
   between arms, MuJoCo's RK4 integrator);
 - (b) closed loop: computed torque and Slotine-Li adaptive control on the same batch;
-- (c) forward + backward: `jax.value_and_grad` of a tracking loss w.r.t. the CT gains.
+- (c) forward + backward: `jax.value_and_grad` of a tracking loss w.r.t. the CT gains, with
+  simulate's default adjoint (diffrax's recursive checkpointing) and, in the full run, with a
+  checkpoint at every step.
 
 Each timing is the best of a few repeats after a warm-up call (compile time reported apart),
 with `block_until_ready`. The machine is shared, so compare engines by the ratios of one run.
-quick=True: B = 256, 200 steps, one repeat; full: B = 8192, 1000 steps, three repeats.
+quick=True: B = 256, 200 steps, one repeat, MJX left out (pass mjx=True / --mjx to include it);
+full: B = 8192, 1000 steps, three repeats.
 """
 
 from __future__ import annotations
@@ -30,6 +33,7 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+import diffrax  # noqa: E402
 import equinox as eqx  # noqa: E402
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
@@ -242,7 +246,7 @@ def _mjx(models, q0, qd0, n_steps: int, repeats: int, results: dict):
         roll,
         (fields, q0, qd0),
         len(models) * n_steps,
-        repeats,
+        1,  # one timed call after the warm-up: on CPU a full-size call takes minutes
         results,
         batching=f"models batched by jax.vmap over the mjx.Model fields that vary: {sorted(fields)}",
         dtype=str(d0.qpos.dtype),
@@ -253,7 +257,10 @@ def _mjx(models, q0, qd0, n_steps: int, repeats: int, results: dict):
 # --------------------------------------------------------------------------------------------
 
 
-def main(quick: bool = False, out: str | None = None) -> dict:
+def main(quick: bool = False, out: str | None = None, mjx: bool | None = None) -> dict:
+    """`mjx`: include MJX (default: not in quick mode, where its ~20 s CPU compile alone would
+    take a third of the minute the quick run is meant to fit in)."""
+    mjx = not quick if mjx is None else mjx
     path = out_dir("bench_throughput", out)
     B, n_steps, repeats = (256, 200, 1) if quick else (8192, 1000, 3)
     t1 = n_steps * DT
@@ -283,14 +290,17 @@ def main(quick: bool = False, out: str | None = None) -> dict:
         "hand_rk4_soa_sincos", lambda a, x, v: _hand_rk4_soa(a, x, v, n_steps), (a, q0, qd0), n, repeats, passive
     )
     q_mj, qd_mj, models = _mujoco(P, q0, qd0, n_steps, repeats, passive)
-    q_mjx, _ = _mjx(models, q0, qd0, n_steps, repeats, passive)
+    if mjx:
+        q_mjx, _ = _mjx(models, q0, qd0, n_steps, repeats, passive)
+    else:
+        passive["mjx"] = dict(sample_steps_per_s=None, skipped="not run (quick mode; main(..., mjx=True) runs it)")
     agreement = {
         "max_abs_dq_ours_vs_mujoco": float(np.abs(np.asarray(q_ours) - q_mj).max()),
         "max_abs_dqd_ours_vs_mujoco": float(np.abs(np.asarray(qd_ours) - qd_mj).max()),
         "max_abs_dq_vmap_vs_ours": float(np.abs(np.asarray(q_vm) - np.asarray(q_ours)).max()),
         "max_abs_dq_hand_vs_mujoco": float(np.abs(np.asarray(q_hand) - q_mj).max()),
         "max_abs_dq_hand_soa_vs_mujoco": float(np.abs(np.asarray(q_soa) - q_mj).max()),
-        "max_abs_dq_mjx_vs_mujoco": float(np.abs(np.asarray(q_mjx) - q_mj).max()),
+        "max_abs_dq_mjx_vs_mujoco": float(np.abs(np.asarray(q_mjx) - q_mj).max()) if mjx else None,
         "diverged": int(np.sum(np.asarray(div))),
     }
 
@@ -304,7 +314,7 @@ def main(quick: bool = False, out: str | None = None) -> dict:
     ref = sj.Quintic(np.zeros(2), np.array([0.8, -0.6]), 0.8 * t1)
     Kp, Kd = sj.ComputedTorque.critically_damped(20.0)
     ct = sj.ComputedTorque(ref, a_hat, Kp=Kp, Kd=Kd)
-    ad = sj.Adaptive(ref, a_hat, Lambda=10.0, K_D=20.0, Gamma=1.0)
+    ad = sj.Adaptive(ref, a_hat, Lambda=10.0, K_D=5.0, Gamma=0.1)
 
     def axes_of(c, field):
         axes = jax.tree.map(lambda _: None, c)
@@ -326,11 +336,17 @@ def main(quick: bool = False, out: str | None = None) -> dict:
     # (c) gradient of a tracking loss w.r.t. the CT gains (saved every 10 steps for the loss)
     save = 10
 
-    def loss(Kp, Kd, P, q0, qd0):
-        c = eqx.tree_at(lambda c: (c.Kp, c.Kd), ct, (Kp, Kd))
-        tr = sj.simulate_batch(P, c, q0, qd0, t1=t1, dt=DT, save_every=save, in_axes=(0, ct_axes, 0, 0))
-        return jnp.mean(jnp.sum((tr.q - tr.info["q_d"]) ** 2, axis=(-1, -2)))
+    def make_loss(adjoint=None):
+        def loss(Kp, Kd, P, q0, qd0):
+            c = eqx.tree_at(lambda c: (c.Kp, c.Kd), ct, (Kp, Kd))
+            tr = sj.simulate_batch(
+                P, c, q0, qd0, t1=t1, dt=DT, save_every=save, in_axes=(0, ct_axes, 0, 0), adjoint=adjoint
+            )
+            return jnp.mean(jnp.sum((tr.q - tr.info["q_d"]) ** 2, axis=(-1, -2)))
 
+        return loss
+
+    loss = make_loss()  # diffrax's default recursive checkpointing (simulate's default)
     largs = (Kp, Kd, P, qc0, qdc0)
     _run_jax("forward", loss, largs, n, repeats, grad, save_every=save)
     _, (g_kp, g_kd) = _run_jax("forward_backward", jax.value_and_grad(loss, argnums=(0, 1)), largs, n, repeats, grad)
@@ -340,13 +356,26 @@ def main(quick: bool = False, out: str | None = None) -> dict:
     fd = (f_loss(Kp.at[0].add(eps), *largs[1:]) - f_loss(Kp.at[0].add(-eps), *largs[1:])) / (2 * eps)
     grad["forward_backward"]["dloss_dKp0"] = float(g_kp[0])
     grad["forward_backward"]["dloss_dKp0_central_difference"] = float(fd)
+    if not quick:
+        # the same gradient with a checkpoint at every step of a save interval: no recomputation
+        # beyond one forward pass, for memory ~ all the steps' states (B x steps x 4 floats)
+        every = diffrax.RecursiveCheckpointAdjoint(checkpoints=save + 1)
+        _run_jax(
+            "forward_backward_every_step_checkpointed",
+            jax.value_and_grad(make_loss(every), argnums=(0, 1)),
+            largs,
+            n,
+            repeats,
+            grad,
+            adjoint=f"diffrax.RecursiveCheckpointAdjoint(checkpoints={save + 1})",
+        )
 
     # ratios and goals
     r = {k: v["sample_steps_per_s"] for k, v in passive.items()}
     ours_rate = r["scarajax.simulate_batch"]
     ratios = {
         "ours_over_mujoco_rollout": ours_rate / r["mujoco.rollout"],
-        "ours_over_mjx": ours_rate / r["mjx"],
+        "ours_over_mjx": ours_rate / r["mjx"] if mjx else None,
         "vmap_simulate_over_mujoco_rollout": r["jax.vmap(scarajax.simulate)"] / r["mujoco.rollout"],
         "hand_rk4_over_mujoco_rollout": r["hand_rk4_vmap_scan"] / r["mujoco.rollout"],
         "hand_rk4_soa_over_mujoco_rollout": r["hand_rk4_soa_sincos"] / r["mujoco.rollout"],
@@ -357,6 +386,11 @@ def main(quick: bool = False, out: str | None = None) -> dict:
         "adaptive_over_passive": closed["adaptive"]["sample_steps_per_s"] / ours_rate,
         "gradient_over_forward": grad["forward_backward"]["sample_steps_per_s"] / grad["forward"]["sample_steps_per_s"],
     }
+    if "forward_backward_every_step_checkpointed" in grad:
+        ratios["gradient_every_step_checkpointed_over_forward"] = (
+            grad["forward_backward_every_step_checkpointed"]["sample_steps_per_s"]
+            / grad["forward"]["sample_steps_per_s"]
+        )
     goals = {
         "ours_over_mujoco_rollout >= 25": ratios["ours_over_mujoco_rollout"] >= 25,
         "closed_loop_over_passive >= 0.5 (computed torque)": ratios["computed_torque_over_passive"] >= 0.5,
@@ -389,16 +423,21 @@ def main(quick: bool = False, out: str | None = None) -> dict:
     write_json(path / "bench_throughput.json", result)
 
     print(f"B = {B}, {n_steps} steps of {DT * 1e3:g} ms, float64, {_threads()} threads (best of {repeats})")
-    print(f"{'engine':34s} {'M sample-steps/s':>17s} {'time s':>8s} {'compile s':>9s}")
+    print(f"{'engine':40s} {'M sample-steps/s':>17s} {'time s':>8s} {'compile s':>9s} {'XLA temp MiB':>12s}")
     for group in (passive, closed, grad):
         for k, v in group.items():
+            if v["sample_steps_per_s"] is None:
+                print(f"{k:40s} {v['skipped']}")
+                continue
             comp = v.get("compile_s", v.get("model_creation_s", float("nan")))
-            print(f"{k:34s} {v['sample_steps_per_s'] / 1e6:17.3f} {v['seconds']:8.3f} {comp:9.2f}")
+            temp = (v.get("xla_memory") or {}).get("temp_size_in_bytes")
+            temp = "-" if temp is None else f"{temp / 2**20:.1f}"
+            print(f"{k:40s} {v['sample_steps_per_s'] / 1e6:17.3f} {v['seconds']:8.3f} {comp:9.2f} {temp:>12s}")
     print("(mujoco.rollout: the last column is model creation, excluded from its rate)")
     for k, v in ratios.items():
-        print(f"  {k:40s} {v:8.2f}")
+        print(f"  {k:48s} {'-' if v is None else f'{v:8.2f}':>8s}")
     for k, v in goals.items():
-        print(f"  goal {k:50s} {'met' if v else 'NOT met'}")
+        print(f"  goal {k:52s} {'met' if v else 'NOT met'}")
     print(f"agreement with mujoco: {agreement}")
     print(f"peak RSS {rss / 1024:.0f} MiB; results in {path}")
     return result
@@ -408,5 +447,8 @@ if __name__ == "__main__":
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--out", default=None)
+    ap.add_argument(
+        "--mjx", action=argparse.BooleanOptionalAction, default=None, help="include MJX (default: not with --quick)"
+    )
     a = ap.parse_args()
-    main(quick=a.quick, out=a.out)
+    main(quick=a.quick, out=a.out, mjx=a.mjx)

@@ -50,10 +50,19 @@ def _base(p: ParamsLike, func: str) -> Array:
     return a
 
 
+def _unstack(v: Array) -> tuple[Array, ...]:
+    """The entries of a short vector, taken by one `split` rather than by indexing each: in
+    reverse mode the split transposes to one concatenate, which XLA folds against the stack
+    the cotangent meets, where each index would transpose to a pad of its own (measured:
+    the pads took ~30 % of a batched gradient's time)."""
+    return tuple(jnp.squeeze(x, 0) for x in jnp.split(v, v.shape[0]))
+
+
 def _trig(q: Array) -> tuple[Array, Array, Array, Array, Array]:
     """`(S1, C1, S2, C2, C12)` of one joint state, from two `sincos` (see the module)."""
-    s1, c1 = sincos(q[0])
-    s2, c2 = sincos(q[1])
+    q1, q2 = _unstack(q)
+    s1, c1 = sincos(q1)
+    s2, c2 = sincos(q2)
     return s1, c1, s2, c2, c1 * c2 - s1 * s2
 
 
@@ -66,9 +75,10 @@ def _mass_entries(a: Array, c2: Array) -> tuple[Array, Array, Array]:
 def _bias_entries(a: Array, trig, qd: Array) -> tuple[Array, Array]:
     """`h + D qd + g` per joint (every torque but the inertial one), from `_trig`."""
     _, c1, s2, _, c12 = trig
+    v1, v2 = _unstack(qd)
     s = a[0] * s2
-    h1, h2 = -s * (qd[1] ** 2 + 2 * qd[0] * qd[1]), s * qd[0] ** 2
-    return h1 + a[3] * qd[0] + (a[5] * c1 + a[6] * c12), h2 + a[4] * qd[1] + a[6] * c12
+    h1, h2 = -s * (v2**2 + 2 * v1 * v2), s * v1**2
+    return h1 + a[3] * v1 + (a[5] * c1 + a[6] * c12), h2 + a[4] * v2 + a[6] * c12
 
 
 def mass_matrix(p: ParamsLike, q: Float[ArrayLike, "2"]) -> Float[Array, "2 2"]:
@@ -137,7 +147,8 @@ def _closed_form(a: Array, q: Array, qd: Array, qdd: Array) -> Array:
     trig = _trig(q)
     m11, m12, m22 = _mass_entries(a, trig[3])
     b1, b2 = _bias_entries(a, trig, qd)
-    return jnp.stack([(m11 * qdd[0] + m12 * qdd[1]) + b1, (m12 * qdd[0] + m22 * qdd[1]) + b2])
+    u1, u2 = _unstack(qdd)
+    return jnp.stack([(m11 * u1 + m12 * u2) + b1, (m12 * u1 + m22 * u2) + b2])
 
 
 def inverse_dynamics(
@@ -211,7 +222,8 @@ def forward_dynamics(
     trig = _trig(q)
     m11, m12, m22 = _mass_entries(a, trig[3])
     b1, b2 = _bias_entries(a, trig, qd)
-    r1, r2 = tau[0] - b1, tau[1] - b2
+    t1, t2 = _unstack(tau)
+    r1, r2 = t1 - b1, t2 - b2
     det = m11 * m22 - m12 * m12
     # divide before stacking: a consumer taking the stack apart again then sees plain scalars
     return jnp.stack([(m22 * r1 - m12 * r2) / det, (m11 * r2 - m12 * r1) / det])

@@ -48,24 +48,17 @@ def regressor(
     C12 = C1 * C2 - S1 * S2
     y11 = C2 * (2 * qdd_r[0] + qdd_r[1]) - S2 * (qd[1] * qd_r[0] + (qd[0] + qd[1]) * qd_r[1])
     y21 = C2 * qdd_r[0] + S2 * qd[0] * qd_r[0]
-    # Assembled by indexed updates of a zero matrix rather than by jnp.stack, for speed under
-    # vmap (measured 1.5x on batched adaptive control): XLA's CPU backend emits a stack of
-    # computed entries as one scalar loop that recomputes, per entry, the trigonometry the
-    # entries share; each update is instead its own vectorized loop. (The cheap entries come
-    # first: XLA turns the first update of the zeros into a pad, another per-element loop.)
-    entries = {
-        (0, 1): qdd_r[0],
-        (0, 2): qdd_r[1],
-        (0, 3): qd[0],
-        (1, 2): qdd_r[0] + qdd_r[1],
-        (1, 4): qd[1],
-        (0, 0): y11,
-        (0, 5): C1,
-        (0, 6): C12,
-        (1, 0): y21,
-        (1, 6): C12,
-    }
-    Y = jnp.zeros((2, 7), jnp.result_type(S2, qd, qd_r, qdd_r))
-    for (i, j), v in entries.items():
+    # The entries without trigonometry are stacked; those with it are set by indexed updates.
+    # For speed under vmap (measured ~2x on batched adaptive control): XLA's CPU backend emits
+    # a stack of computed entries as one scalar loop that recomputes, per entry, the
+    # trigonometry the entries share, whereas each update is its own vectorized loop.
+    z = jnp.zeros_like(qd[0] + qd_r[0] + qdd_r[0])
+    Y = jnp.stack(
+        [
+            jnp.stack([z, qdd_r[0], qdd_r[1], qd[0], z, z, z]),
+            jnp.stack([z, z, qdd_r[0] + qdd_r[1], z, qd[1], z, z]),
+        ]
+    )
+    for (i, j), v in {(0, 0): y11, (0, 5): C1, (0, 6): C12, (1, 0): y21, (1, 6): C12}.items():
         Y = Y.at[i, j].set(v)
     return Y

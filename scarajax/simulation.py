@@ -23,10 +23,10 @@ initial states, controller gains). [`simulate_batch`][] is the other batched pat
 diffrax solve whose state is the whole batch, the per-arm vector field `vmap`ped inside the
 ODE term. With fixed steps both give the same numbers; which is faster depends on the batch
 size and the controller, and `experiments/bench_throughput.py` measures both side by side
-(at B = 256 passive rollouts on the 2-core CPU here, `jax.vmap(simulate)` was the faster). With an adaptive step-size controller the
-batched solve takes, for every member, the steps the hardest member needs (the error norm is
-taken over the whole batch), and `vmap` over `diffeqsolve` also runs in lockstep; neither
-lets one member step independently.
+(at B = 256 passive rollouts on the 2-core CPU here, `jax.vmap(simulate)` was the faster).
+With an adaptive step-size controller the batched solve takes, for every member, the steps
+the hardest member needs (the error norm is taken over the whole batch), and `vmap` over
+`diffeqsolve` also runs in lockstep; neither lets one member step independently.
 
 **Divergence.** A run whose state becomes non-finite or leaves `|q|, |qd| <= max_state` is
 frozen where it left (its derivative is set to zero through a double `where`, so no NaN
@@ -92,8 +92,9 @@ class RK4(diffrax.AbstractERK):
         without its machinery: that loops over the stages in a `while_loop`, keeps the stage
         increments in a stacked buffer updated in place, and forms each stage by a dot
         product with a row of the tableau, its zeros included. Written out, the four stages
-        and the update fuse with the vector field into a few elementwise loops. This made
-        the batched simulation about 1.3x faster forward and cheaper to differentiate.
+        and the update fuse with the vector field into a few elementwise loops. Measured on
+        B = 8192 arms (2-core CPU): 1.1x faster passive rollouts, 2.4x faster computed-torque
+        control and 1.8x faster gradients through it.
         """
         del solver_state, made_jump
         control = terms.contr(t0, t1)
@@ -235,8 +236,8 @@ def _finite_and_bounded(y: PyTree, max_state: float) -> Array:
 # the components (the trigonometry), so it recomputes it per component. With one leaf per
 # component the stack in the vector field is immediately taken apart again (slice of
 # concatenate, which XLA folds away) and every loop is a plain vectorized elementwise one:
-# about 2x faster batched. The arrays are re-assembled per arm for the controller and the
-# dynamics, and for the returned trajectory.
+# about 3x faster batched passive rollouts here. The arrays are re-assembled per arm for the
+# controller and the dynamics (see `merge`), and for the returned trajectory.
 
 
 class _Layout(eqx.Module):
@@ -255,8 +256,9 @@ class _Layout(eqx.Module):
         """Leaves shaped `(*lead, *shape)` -> a flat tuple of arrays shaped `lead`."""
         cols = []
         for v, shape in zip(jax.tree.leaves(y), self.shapes, strict=True):
-            flat = v.reshape(lead + (int(np.prod(shape)),))
-            cols.extend(flat[..., i] for i in range(flat.shape[-1]))
+            n = int(np.prod(shape))
+            if n:  # one split, not an index per entry: see `dynamics._unstack`
+                cols.extend(jnp.squeeze(x, -1) for x in jnp.split(v.reshape(lead + (n,)), n, axis=-1))
         return tuple(cols)
 
     def merge(self, cols: tuple[Array, ...], lead: tuple[int, ...] = ()) -> PyTree:

@@ -33,7 +33,7 @@ def test_bench_throughput_quick(tmp_path):
     spec = importlib.util.spec_from_file_location("experiments_bench_throughput", EXPERIMENTS / "bench_throughput.py")
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
-    result = mod.main(quick=True, out=str(tmp_path))
+    result = mod.main(quick=True, out=str(tmp_path), mjx=True)  # quick leaves MJX out by default
 
     data = json.loads((tmp_path / "bench_throughput.json").read_text())
     assert set(data) >= {"config", "passive", "closed_loop", "gradient", "agreement", "ratios", "goals", "memory"}
