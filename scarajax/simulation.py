@@ -120,6 +120,24 @@ class RK4(diffrax.AbstractERK):
 # --------------------------------------------------------------------------------------------
 
 
+class _ConstantSteps(diffrax.ConstantStepSize):
+    """`diffrax.ConstantStepSize` with the number of steps rounded rather than ceiled.
+
+    diffrax takes `ceil((t1 - t0) / nextafter(dt0))` steps. Away from `t = 0` the float
+    difference `t1 - t0` of an interval of `n` steps is often a few ulps above `n dt0` (at
+    `t0 = 0.12`, `0.13 - 0.12 = 0.010000000000000009`), and the interval then gets `n + 1`
+    unequal steps (the first `dt0`, the others `(t1 - t0 - dt0) / n`): measured, a run saved
+    every 5 steps drifted from the same run saved every step by up to 1e-5 rad under adaptive
+    control. Rounding gives the intended grid; the steps are then equal fractions of
+    `t1 - t0`, as in diffrax.
+    """
+
+    def init(self, terms, t0, t1, y0, dt0, args, func, error_order):
+        t_next, (done, _, t0_sim, t1_sim) = super().init(terms, t0, t1, y0, dt0, args, func, error_order)
+        n = jnp.maximum(jnp.round((t1 - t0) / dt0), 1).astype(jnp.int32)
+        return t0 + (t1 - t0) / n, (done, n, t0_sim, t1_sim)
+
+
 class Sensor(eqx.Module):
     r"""Measurement model for sampled-data simulation.
 
@@ -321,7 +339,9 @@ def _post(plant, controller, tau_max, t, y):
     return _saturate(tau, tau_max), controller.diagnostics(t, q, qd, z)
 
 
-def _solve_continuous(vf, y0, n_steps, n_saves, save_every, dt, solver, stepsize_controller, max_steps, adjoint):
+def _solve_continuous(
+    vf, y0, n_steps, n_saves, save_every, dt, solver, stepsize_controller, max_steps, adjoint, t_start=0.0
+):
     """Integrate save interval by save interval: a `lax.scan` over the intervals, one diffrax
     solve per interval ending in `SaveAt(t1=True)`.
 
@@ -333,14 +353,15 @@ def _solve_continuous(vf, y0, n_steps, n_saves, save_every, dt, solver, stepsize
     """
     dtype = jax.tree.leaves(y0)[0].dtype
     span = save_every * dt
-    ts = (jnp.arange(n_saves + 1) * span).astype(dtype)
+    t_start = jnp.asarray(t_start, dtype)
+    ts = t_start + (jnp.arange(n_saves + 1) * span).astype(dtype)
     constant = isinstance(stepsize_controller, diffrax.ConstantStepSize)
     if max_steps is None:
         max_steps = save_every + 1 if constant else 64 * save_every
     term = diffrax.ODETerm(vf)
 
     def interval(y, k):
-        t0 = (k * span).astype(dtype)  # times in the state's dtype, so float32 runs stay float32
+        t0 = t_start + (k * span).astype(dtype)  # times in the state's dtype, so float32 runs stay float32
         sol = diffrax.diffeqsolve(
             term,
             solver,
@@ -360,6 +381,26 @@ def _solve_continuous(vf, y0, n_steps, n_saves, save_every, dt, solver, stepsize
     y_end, (ys, oks) = jax.lax.scan(interval, y0, jnp.arange(n_saves))
     ys = jax.tree.map(lambda a, b: jnp.concatenate([a[None], b]), y0, ys)
     return ts, ys, jnp.all(oks)
+
+
+def _check_plant(plant) -> None:
+    """One arm: `ArmParams` without batch axes, or a base-parameter vector `(7,)`."""
+    if isinstance(plant, ArmParams):
+        if plant.batch_shape != ():
+            raise ValueError(
+                f"simulate: plant is a batch with shape {plant.batch_shape}; use simulate_batch or jax.vmap"
+            )
+    elif isinstance(plant, (jax.Array, np.ndarray)):
+        # the motion depends on the arm only through its base parameters, so an identified
+        # model `a` (7,) can be simulated directly
+        if plant.shape != (7,) or not jnp.issubdtype(plant.dtype, jnp.floating):
+            raise ValueError(
+                f"simulate: plant as a base-parameter vector must be a float array of shape (7,); got {plant.shape}"
+            )
+    else:
+        raise ValueError(
+            f"simulate: plant must be ArmParams or a base-parameter vector (7,), got {type(plant).__name__}"
+        )
 
 
 def simulate(
@@ -382,7 +423,9 @@ def simulate(
     r"""Simulate one arm in closed loop from `(q0, qd0)` over `[0, t1]`.
 
     **Arguments:**
-    - `plant`: the true arm (`ArmParams`, one arm).
+    - `plant`: the true arm (`ArmParams`, one arm), or a base-parameter vector
+      $a = [M_{12}, m_{11}, m_{22}, D_1, D_2, g_1, g_2]$ of shape `(7,)` (an identified model:
+      the motion depends on the arm only through $a$).
     - `controller`: any [`Controller`][]; `None` applies zero torque (a passive rollout).
     - `q0, qd0`: initial joint angles and velocities, shape `(2,)`.
     - `t1`: final time (s); `dt`: step (s), both Python numbers. The run has
@@ -399,10 +442,7 @@ def simulate(
 
     **Returns:** a [`Trajectory`][]. Never raises for a diverging run: check `traj.diverged`.
     """
-    if not isinstance(plant, ArmParams):
-        raise ValueError(f"simulate: plant must be ArmParams, got {type(plant).__name__}")
-    if plant.batch_shape != ():
-        raise ValueError(f"simulate: plant is a batch with shape {plant.batch_shape}; use simulate_batch or jax.vmap")
+    _check_plant(plant)
     return _simulate(
         plant,
         controller,
@@ -479,13 +519,20 @@ def _simulate(
     max_state=1e4,
     max_steps=None,
     adjoint=None,
+    t_start=0.0,
+    z0=None,
 ) -> Trajectory:
+    # `t_start` (may be traced) shifts the time axis: the run covers [t_start, t_start + t1];
+    # `z0` replaces the controller's initial state. Both serve truncated backpropagation in
+    # `scarajax.tuning`, which chains runs segment by segment (continuous mode only).
     n_steps, n_saves, t1, dt = _steps(t1, dt, save_every)
     controller = _ZeroTorque() if controller is None else controller
     if not isinstance(controller, Controller):
         raise ValueError(f"simulate: controller must be a scarajax Controller or None; got {type(controller).__name__}")
     solver = RK4() if solver is None else solver
     stepsize_controller = diffrax.ConstantStepSize() if stepsize_controller is None else stepsize_controller
+    if type(stepsize_controller) is diffrax.ConstantStepSize:
+        stepsize_controller = _ConstantSteps()  # the intended fixed-step grid (see the class)
     adjoint = diffrax.RecursiveCheckpointAdjoint() if adjoint is None else adjoint
     if sensor is not None and not isinstance(sensor, Sensor):
         raise ValueError(f"simulate: sensor must be a Sensor or None; got {type(sensor).__name__}")
@@ -516,6 +563,10 @@ def _simulate(
         y0 = init(controller, q0, qd0)
     else:
         y0 = jax.vmap(init, in_axes=(ax_c, ax_q, ax_qd), axis_size=B)(controller, q0, qd0)
+    if z0 is not None:
+        if jax.tree.structure(z0) != jax.tree.structure(y0[2]):
+            raise ValueError("simulate: z0 must have the structure of the controller's init_state")
+        y0 = (y0[0], y0[1], jax.tree.map(lambda a, b: jnp.asarray(b, a.dtype), y0[2], z0))
 
     if sensor is None:
         lead = () if batch is None else (B,)
@@ -531,7 +582,7 @@ def _simulate(
             vf = lambda t, y, args: vmapped(t, y, plant, controller)  # noqa: E731
         cols0 = layout.split(y0, lead)
         ts, ys, solver_ok = _solve_continuous(
-            vf, cols0, n_steps, n_saves, save_every, dt, solver, stepsize_controller, max_steps, adjoint
+            vf, cols0, n_steps, n_saves, save_every, dt, solver, stepsize_controller, max_steps, adjoint, t_start
         )
         ys = layout.merge(ys, (n_saves + 1, *lead))
 
@@ -545,6 +596,8 @@ def _simulate(
             tau, info = jax.vmap(post, in_axes=(ax_p, ax_c, 0))(plant, controller, ys)
             solver_ok = jnp.broadcast_to(solver_ok, (B,))
     else:
+        if t_start is not None and not (isinstance(t_start, (int, float)) and t_start == 0):
+            raise ValueError("simulate: a run started at t_start != 0 is supported in continuous mode only (no sensor)")
         ts, ys, tau, info, solver_ok = _solve_sampled(
             plant,
             controller,

@@ -232,3 +232,18 @@ def test_float32_simulation():
     assert tr.q.dtype == jnp.float32
     ref = sj.simulate(sj.default_arm(), None, np.array([0.3, 0.2]), np.zeros(2), t1=0.5, dt=1e-3, save_every=50)
     np.testing.assert_allclose(tr.q, ref.q, atol=1e-4)
+
+
+def test_saving_does_not_change_the_step_grid():
+    # regression: with diffrax's ConstantStepSize an interval of n steps away from t = 0 could
+    # get n + 1 unequal steps (float t1 - t0 a few ulps above n dt), so a run saved every 5
+    # steps drifted from the same run saved every step (1e-5 rad under adaptive control)
+    p = sj.default_arm()
+    a = sj.base_parameters(p)
+    ref = sj.Quintic(jnp.zeros(2), jnp.array([0.6, -0.4]), 0.2)
+    c = sj.Adaptive(ref, 0.8 * a, Lambda=jnp.array([3.0, 3.0]), K_D=jnp.array([2.0, 1.0]), Gamma=0.5)
+    every = sj.simulate(p, c, jnp.zeros(2), jnp.zeros(2), t1=0.3, dt=2e-3, save_every=1)
+    for save in (3, 5):
+        tr = sj.simulate(p, c, jnp.zeros(2), jnp.zeros(2), t1=0.3, dt=2e-3, save_every=save)
+        np.testing.assert_allclose(tr.q, every.q[::save], rtol=0, atol=1e-14)
+        np.testing.assert_allclose(tr.z, every.z[::save], rtol=0, atol=1e-13)

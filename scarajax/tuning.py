@@ -1,0 +1,589 @@
+r"""Controller gains tuned by differentiating through closed-loop rollouts.
+
+[`tune`][] minimizes a loss of the simulated run (see `scarajax.losses`) over a controller's
+gains with any optax optimizer, the gradient taken through [`simulate`][] (diffrax, RK4) by
+reverse-mode autodiff. Over a batch of plants (perturbed arms, for robust tuning) the
+per-plant losses are reduced by their mean, their worst case, or their CVaR (the mean of the
+worst `1 - alpha` fraction).
+
+**Positive gains.** Gains are optimized through an unconstrained parameterization, so every
+iterate is a valid controller: a scalar or diagonal (vector) gain as $K = e^{\theta}$ (which
+also makes an optimizer's steps relative changes, suiting gains that span decades), a full
+symmetric positive definite matrix gain as $K = L L^T$ with $L$ lower triangular and
+$L_{ii} = e^{\theta_{ii}}$.
+
+**Long horizons.** The gradient of a rollout loss through $T/dt$ steps can grow or decay
+exponentially with $T$ (a stiff or unstable closed loop multiplies the state sensitivity at
+every step). Three remedies are offered:
+
+- `truncate=K`: truncated backpropagation through time; the run is simulated in segments of
+  `K` steps and the gradient is not propagated through the state handed from one segment to
+  the next (the gains still act in every segment). The forward run, and so the loss, is
+  unchanged; the gradient becomes a biased but bounded estimate.
+- `clip_norm`: the gradient is clipped to this global norm (`optax.clip_by_global_norm`).
+- [`gradient_norm_vs_horizon`][]: prints and returns the gradient norm for a list of
+  horizons, the diagnostic that tells whether either is needed.
+
+A non-finite loss or gradient (a member of the batch diverging badly) skips the update
+(`optax.apply_if_finite`) instead of corrupting the gains.
+
+**Discontinuous controllers.** Sliding mode with the pure `sgn` switching function
+(`boundary_layer = 0`) has a torque that jumps across $s = 0$: the trajectory's derivative
+with respect to the gains then contains Dirac terms at the switching instants that a
+fixed-step solver does not see, so the autodiff gradient is wrong (and chattering makes the
+loss itself rough). `tune` therefore requires `boundary_layer > 0` for `SlidingMode`, whose
+saturation is Lipschitz and whose gradient is the true one.
+
+[`random_search`][] is the gradient-free baseline: log-uniform samples in a box of gains,
+evaluated in one batched run, the best kept.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable, Sequence
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from jaxtyping import Array, ArrayLike, Float, PyTree
+
+from .control import (
+    Adaptive,
+    ComputedTorque,
+    Controller,
+    GravityPD,
+    InverseDynamicsFBPD,
+    InverseDynamicsFFPD,
+    ResolvedAcceleration,
+    SelfTuning,
+    SlidingMode,
+)
+from .params import ArmParams
+from .simulation import Trajectory, _check_plant, _simulate, _steps, simulate
+
+# The gains tuned by default, per controller class (the servo gains; models and references
+# are not gains). Any other array field can be named with `gains=`.
+DEFAULT_GAINS: dict[type, tuple[str, ...]] = {
+    GravityPD: ("Kp", "Kd"),
+    InverseDynamicsFFPD: ("Kp", "Kd"),
+    InverseDynamicsFBPD: ("Kp", "Kd"),
+    ComputedTorque: ("Kp", "Kd"),
+    ResolvedAcceleration: ("Kp", "Kd"),
+    SlidingMode: ("Lambda", "K"),
+    Adaptive: ("Lambda", "K_D", "Gamma"),
+}
+
+RISKS = ("mean", "max", "cvar")
+
+
+def default_gains(controller: Controller) -> tuple[str, ...]:
+    """The gain fields [`tune`][] optimizes for this controller when `gains` is not given."""
+    for cls, names in DEFAULT_GAINS.items():
+        if isinstance(controller, cls):
+            return names
+    if isinstance(controller, SelfTuning):
+        raise ValueError("default_gains: name the SelfTuning fields to tune with gains=(...)")
+    raise ValueError(f"default_gains: no default gains for {type(controller).__name__}; pass gains=(...)")
+
+
+# --- the positive parameterization ------------------------------------------------------------
+
+
+def _to_theta(K: Array, name: str) -> Array:
+    K = np.asarray(K, dtype=float)
+    if K.ndim <= 1:
+        if not np.all(K > 0):
+            raise ValueError(f"tune: gain {name} must be positive to be tuned in log space; got {K.tolist()}")
+        return jnp.log(jnp.asarray(K))
+    if K.ndim == 2 and K.shape[0] == K.shape[1]:
+        try:
+            L = np.linalg.cholesky(0.5 * (K + K.T))
+        except np.linalg.LinAlgError:
+            msg = f"tune: matrix gain {name} must be symmetric positive definite; got {K.tolist()}"
+            raise ValueError(msg) from None
+        return jnp.asarray(np.tril(L, -1) + np.diag(np.log(np.diag(L))))
+    raise ValueError(f"tune: gain {name} must be a scalar, a vector or a square matrix; got shape {K.shape}")
+
+
+def _from_theta(theta: Array) -> Array:
+    if theta.ndim <= 1:
+        return jnp.exp(theta)
+    L = jnp.tril(theta, -1) + jnp.diag(jnp.exp(jnp.diag(theta)))
+    return L @ L.T
+
+
+def gains_of(controller: Controller, gains: Sequence[str]) -> dict[str, Array]:
+    """The named gain arrays of a controller."""
+    return {n: getattr(controller, n) for n in gains}
+
+
+def with_gains(controller: Controller, values: dict[str, ArrayLike]) -> Controller:
+    """A copy of `controller` with the named gain fields replaced (shapes kept; no re-validation,
+    so it can be used under `jit`)."""
+    names = tuple(values)
+    return eqx.tree_at(
+        lambda c: tuple(getattr(c, n) for n in names),
+        controller,
+        tuple(jnp.asarray(values[n], dtype=jnp.result_type(getattr(controller, n))) for n in names),
+    )
+
+
+def _check_gain_names(controller: Controller, gains: Sequence[str] | None) -> tuple[str, ...]:
+    if not isinstance(controller, Controller):
+        raise ValueError(f"tune: controller must be a scarajax Controller; got {type(controller).__name__}")
+    gains = default_gains(controller) if gains is None else tuple(gains)
+    if not gains:
+        raise ValueError("tune: gains must name at least one field")
+    for n in gains:
+        v = getattr(controller, n, None)
+        if not isinstance(v, jax.Array | np.ndarray):
+            raise ValueError(f"tune: gains names {n!r}, which is not an array field of {type(controller).__name__}")
+    if isinstance(controller, SlidingMode):
+        phi = np.asarray(controller.boundary_layer)
+        if not np.all(phi > 0):
+            raise ValueError(
+                "tune: SlidingMode with boundary_layer = 0 (pure sgn) has no usable gradient; "
+                "tune its boundary-layer form (boundary_layer > 0; see scarajax.tuning)"
+            )
+    return gains
+
+
+# --- rollouts ----------------------------------------------------------------------------------
+
+
+def _batch_of(plant: ArmParams | ArrayLike) -> tuple[PyTree, int | None]:
+    """The plant and its batch size (None for one arm)."""
+    if isinstance(plant, ArmParams):
+        shape = plant.batch_shape
+    else:
+        plant = jnp.asarray(plant)
+        if plant.shape[-1:] != (7,):
+            raise ValueError(f"tune: plant must be ArmParams or base parameters (..., 7); got shape {plant.shape}")
+        shape = plant.shape[:-1]
+    if len(shape) > 1:
+        raise ValueError(f"tune: plant may have at most one batch axis; got batch shape {shape}")
+    return plant, (shape[0] if shape else None)
+
+
+def _stitch(segs: Trajectory) -> Trajectory:
+    """Segments stacked on a leading axis (each with its start sample) -> one trajectory."""
+
+    def cat(a):  # (n_seg, n+1, ...) -> (n_seg * n + 1, ...)
+        body = a[:, :-1].reshape((a.shape[0] * (a.shape[1] - 1),) + a.shape[2:])
+        return jnp.concatenate([body, a[-1, -1:]])
+
+    return Trajectory(
+        t=cat(segs.t),
+        q=cat(segs.q),
+        qd=cat(segs.qd),
+        tau=cat(segs.tau),
+        z=jax.tree.map(cat, segs.z),
+        info=jax.tree.map(cat, segs.info),
+        diverged=jnp.any(segs.diverged),
+        solver_ok=jnp.all(segs.solver_ok),
+    )
+
+
+def rollout(
+    plant: ArmParams | Float[Array, "7"],
+    controller: Controller,
+    q0: Float[ArrayLike, "2"],
+    qd0: Float[ArrayLike, "2"],
+    *,
+    t1: float,
+    dt: float,
+    truncate: int | None = None,
+    **kwargs,
+) -> Trajectory:
+    """One closed-loop run of one arm, as [`simulate`][], optionally in segments of `truncate`
+    steps with the gradient stopped between them (truncated backpropagation; the forward run
+    is the same). `kwargs` go to `simulate` (`save_every`, `tau_max`, `solver`, ...; no sensor
+    with `truncate`)."""
+    if truncate is None:
+        return simulate(plant, controller, q0, qd0, t1=t1, dt=dt, **kwargs)
+    _check_plant(plant)
+    n_steps, _, t1, dt = _steps(t1, dt, kwargs.get("save_every", 1))
+    save_every = kwargs.get("save_every", 1)
+    if kwargs.get("sensor") is not None:
+        raise ValueError("tune: truncate is supported in continuous mode only (no sensor)")
+    if not (isinstance(truncate, int | np.integer) and 1 <= truncate <= n_steps):
+        raise ValueError(f"tune: truncate must be an integer number of steps in [1, {n_steps}]; got {truncate!r}")
+    if n_steps % truncate or truncate % save_every:
+        raise ValueError(
+            f"tune: truncate={truncate} must divide the {n_steps} steps and be a multiple of save_every={save_every}"
+        )
+    n_seg = n_steps // truncate
+    span = truncate * dt
+    q0, qd0 = jnp.asarray(q0), jnp.asarray(qd0)
+    z0 = controller.init_state(q0, qd0)
+
+    def segment(carry, k):
+        q, qd, z = jax.lax.stop_gradient(carry)
+        tr = _simulate(plant, controller, q, qd, None, t1=span, dt=dt, t_start=k * span, z0=z, **kwargs)
+        end = (tr.q[-1], tr.qd[-1], jax.tree.map(lambda a: a[-1], tr.z))
+        return end, tr
+
+    _, segs = jax.lax.scan(segment, (q0, qd0, z0), jnp.arange(n_seg, dtype=q0.dtype))
+    return _stitch(segs)
+
+
+def _reduce(losses: Array, risk: str, alpha: float) -> Array:
+    if risk == "mean":
+        return jnp.mean(losses)
+    if risk == "max":
+        return jnp.max(losses)
+    k = max(1, math.ceil((1 - alpha) * losses.shape[0]))
+    return jnp.mean(jax.lax.top_k(losses, k)[0])  # CVaR_alpha: mean of the worst k
+
+
+def _check_risk(risk: str, alpha: float) -> None:
+    if risk not in RISKS:
+        raise ValueError(f"tune: risk must be one of {RISKS}; got {risk!r}")
+    if not (0.0 <= alpha < 1.0):
+        raise ValueError(f"tune: alpha must be in [0, 1); got {alpha!r}")
+
+
+def _state_axes(q0, qd0, B):
+    q0, qd0 = jnp.asarray(q0), jnp.asarray(qd0)
+    if not jnp.issubdtype(q0.dtype, jnp.floating):
+        q0 = q0.astype(jnp.result_type(float))
+    qd0 = qd0.astype(q0.dtype)
+    axes = []
+    for name, x in (("q0", q0), ("qd0", qd0)):
+        if x.shape == (2,):
+            axes.append(None)
+        elif B is not None and x.shape == (B, 2):
+            axes.append(0)
+        else:
+            want = "(2,)" if B is None else f"(2,) or ({B}, 2)"
+            raise ValueError(f"tune: {name} must have shape {want}; got {x.shape}")
+    return q0, qd0, tuple(axes)
+
+
+def batch_loss(
+    controller: Controller,
+    plant: ArmParams | ArrayLike,
+    loss: Callable[[Trajectory], Array],
+    q0: ArrayLike,
+    qd0: ArrayLike,
+    *,
+    t1: float,
+    dt: float,
+    truncate: int | None = None,
+    **kwargs,
+) -> Float[Array, "*B"]:
+    """The loss of every plant of a batch (or of one plant) under `controller`: shape `(B,)`
+    or `()`. Differentiable w.r.t. the controller; `kwargs` go to `simulate`."""
+    plant, B = _batch_of(plant)
+    q0, qd0, (ax_q, ax_qd) = _state_axes(q0, qd0, B)
+
+    def one(p, x, v):
+        return loss(rollout(p, controller, x, v, t1=t1, dt=dt, truncate=truncate, **kwargs))
+
+    if B is None:
+        return one(plant, q0, qd0)
+    return jax.vmap(one, in_axes=(0, ax_q, ax_qd))(plant, q0, qd0)
+
+
+# --- tune ---------------------------------------------------------------------------------------
+
+
+class TuneResult(eqx.Module):
+    """The outcome of [`tune`][] or [`random_search`][].
+
+    **Fields:** `controller` (with the best gains found), `gains` (name -> array),
+    `loss_history (k,)` the reduced loss after each evaluation (for `tune`: at the initial
+    gains and after every step; for `random_search`: the best so far after each batch),
+    `rollouts_history (k,)` the closed-loop runs simulated up to each entry, `grad_norm_history`
+    (the gradient norm before clipping at every step; empty for random search),
+    `initial_loss`, `final_loss`, `rollouts`, `seconds` (wall time, compilation excluded),
+    `compile_seconds`, `method`.
+    """
+
+    controller: Controller
+    gains: dict[str, Array]
+    loss_history: np.ndarray
+    rollouts_history: np.ndarray
+    grad_norm_history: np.ndarray
+    initial_loss: float
+    final_loss: float
+    rollouts: int
+    seconds: float
+    compile_seconds: float
+    method: str
+
+    def as_dict(self) -> dict:
+        """Plain-Python summary (for JSON)."""
+        return dict(
+            method=self.method,
+            gains={k: np.asarray(v).tolist() for k, v in self.gains.items()},
+            initial_loss=float(self.initial_loss),
+            final_loss=float(self.final_loss),
+            rollouts=int(self.rollouts),
+            seconds=float(self.seconds),
+            compile_seconds=float(self.compile_seconds),
+            loss_history=[float(x) for x in self.loss_history],
+            rollouts_history=[int(x) for x in self.rollouts_history],
+            grad_norm_history=[float(x) for x in self.grad_norm_history],
+        )
+
+
+def tune(
+    controller: Controller,
+    plant: ArmParams | Float[ArrayLike, "*B 7"],
+    loss: Callable[[Trajectory], Array],
+    optimizer: optax.GradientTransformation,
+    *,
+    steps: int,
+    t1: float,
+    dt: float,
+    q0: Float[ArrayLike, "*B 2"],
+    qd0: Float[ArrayLike, "*B 2"] | None = None,
+    gains: Sequence[str] | None = None,
+    risk: str = "mean",
+    alpha: float = 0.9,
+    truncate: int | None = None,
+    clip_norm: float | None = None,
+    progress: Callable[[int, float, float], None] | None = None,
+    **kwargs,
+) -> TuneResult:
+    r"""Tune a controller's gains by gradient descent through closed-loop rollouts.
+
+    **Arguments:**
+    - `controller`: the controller to tune (its current gains are the starting point; they
+      must be positive / positive definite).
+    - `plant`: the true arm (`ArmParams` or base parameters `(7,)`, e.g. an identified model),
+      or a batch `(B,)` of them for robust tuning.
+    - `loss`: `Trajectory -> scalar` for one run (see `scarajax.losses`).
+    - `optimizer`: any optax optimizer (e.g. `optax.adam(0.05)`); it acts on the log-gains.
+    - `steps`: optimizer steps; `t1`, `dt`: the horizon and the RK4 step (s); `q0`, `qd0`:
+      initial state `(2,)`, or `(B, 2)` per plant (`qd0` default zero).
+    - `gains`: the field names to tune (default [`default_gains`][]).
+    - `risk`: how the batch's losses are reduced: `"mean"`, `"max"`, or `"cvar"` (mean of the
+      worst `1 - alpha` fraction).
+    - `truncate`: truncated backpropagation in segments of this many steps (see the module).
+    - `clip_norm`: clip the gradient to this global norm.
+    - `progress`: called as `progress(step, loss, grad_norm)` after every step.
+    - `kwargs`: passed to `simulate` (`save_every`, `tau_max`, `sensor`, `solver`, ...).
+
+    **Returns:** a [`TuneResult`][]; `result.controller` has the gains with the lowest loss
+    seen (the last iterate is evaluated too).
+    """
+    gains = _check_gain_names(controller, gains)
+    if not (isinstance(steps, int | np.integer) and steps >= 1):
+        raise ValueError(f"tune: steps must be a positive integer; got {steps!r}")
+    _check_risk(risk, alpha)
+    if clip_norm is not None and not (np.isfinite(clip_norm) and clip_norm > 0):
+        raise ValueError(f"tune: clip_norm must be positive; got {clip_norm!r}")
+    if not isinstance(optimizer, optax.GradientTransformation):
+        raise ValueError(f"tune: optimizer must be an optax GradientTransformation; got {type(optimizer).__name__}")
+    plant, B = _batch_of(plant)
+    qd0 = jnp.zeros_like(jnp.asarray(q0, dtype=jnp.result_type(float))) if qd0 is None else qd0
+    _steps(t1, dt, kwargs.get("save_every", 1))  # validate the horizon before compiling
+
+    theta0 = {n: _to_theta(getattr(controller, n), n).astype(getattr(controller, n).dtype) for n in gains}
+    tx = optimizer if clip_norm is None else optax.chain(optax.clip_by_global_norm(clip_norm), optimizer)
+    tx = optax.apply_if_finite(tx, max_consecutive_errors=10**9)
+
+    def objective(theta):
+        c = with_gains(controller, {n: _from_theta(v) for n, v in theta.items()})
+        per = batch_loss(c, plant, loss, q0, qd0, t1=t1, dt=dt, truncate=truncate, **kwargs)
+        return per if B is None else _reduce(per, risk, alpha)
+
+    value_and_grad = jax.value_and_grad(objective)
+
+    @eqx.filter_jit
+    def step(theta, opt_state):
+        value, g = value_and_grad(theta)
+        gnorm = optax.tree.norm(g)
+        updates, opt_state = tx.update(g, opt_state, theta)
+        return optax.apply_updates(theta, updates), opt_state, value, gnorm
+
+    evaluate = eqx.filter_jit(objective)
+    theta, opt_state = theta0, tx.init(theta0)
+    t_start = time.perf_counter()
+    step_c = step.lower(theta, opt_state).compile() if hasattr(step, "lower") else step
+    compile_s = time.perf_counter() - t_start
+
+    runs = 1 if B is None else B
+    losses, grad_norms, thetas = [], [], []
+    t_start = time.perf_counter()
+    for k in range(int(steps)):
+        new_theta, opt_state, value, gnorm = step_c(theta, opt_state)
+        losses.append(float(value))
+        grad_norms.append(float(gnorm))
+        thetas.append(theta)
+        theta = new_theta
+        if progress is not None:
+            progress(k + 1, losses[-1], grad_norms[-1])
+    last = float(evaluate(theta))
+    seconds = time.perf_counter() - t_start
+    losses.append(last)
+    thetas.append(theta)
+
+    finite = np.where(np.isfinite(losses), losses, np.inf)
+    best = int(np.argmin(finite))
+    best_gains = {n: _from_theta(v) for n, v in thetas[best].items()}
+    return TuneResult(
+        controller=with_gains(controller, best_gains),
+        gains=best_gains,
+        loss_history=np.asarray(losses),
+        rollouts_history=runs * np.arange(1, len(losses) + 1),
+        grad_norm_history=np.asarray(grad_norms),
+        initial_loss=losses[0],
+        final_loss=float(finite[best]),
+        rollouts=runs * len(losses),
+        seconds=seconds,
+        compile_seconds=compile_s,
+        method="gradient",
+    )
+
+
+def gradient_norm_vs_horizon(
+    controller: Controller,
+    plant: ArmParams | ArrayLike,
+    loss: Callable[[Trajectory], Array],
+    horizons: Sequence[float],
+    *,
+    dt: float,
+    q0: ArrayLike,
+    qd0: ArrayLike | None = None,
+    gains: Sequence[str] | None = None,
+    truncate: int | None = None,
+    verbose: bool = True,
+    **kwargs,
+) -> dict[str, list[float]]:
+    r"""The loss and the norm of its gradient w.r.t. the (log-)gains for each horizon `T`
+    (one compilation per horizon). Printed as a table when `verbose`. A norm growing
+    exponentially with `T` calls for `truncate` or `clip_norm` in [`tune`][]; one collapsing
+    to zero means the loss has stopped seeing the gains (a shorter horizon or another loss).
+
+    **Returns:** `dict(horizon=[...], loss=[...], grad_norm=[...])`.
+    """
+    gains = _check_gain_names(controller, gains)
+    plant, B = _batch_of(plant)
+    qd0 = jnp.zeros_like(jnp.asarray(q0, dtype=jnp.result_type(float))) if qd0 is None else qd0
+    theta0 = {n: _to_theta(getattr(controller, n), n) for n in gains}
+    out = dict(horizon=[], loss=[], grad_norm=[])
+    for T in horizons:
+
+        def objective(theta, T=T):
+            c = with_gains(controller, {n: _from_theta(v) for n, v in theta.items()})
+            per = batch_loss(c, plant, loss, q0, qd0, t1=T, dt=dt, truncate=truncate, **kwargs)
+            return jnp.mean(per)
+
+        value, g = jax.jit(jax.value_and_grad(objective))(theta0)
+        out["horizon"].append(float(T))
+        out["loss"].append(float(value))
+        out["grad_norm"].append(float(optax.tree.norm(g)))
+    if verbose:
+        note = "" if truncate is None else f"  truncate={truncate}"
+        print(f"{'horizon s':>10s} {'loss':>12s} {'|grad|':>12s}{note}")
+        for T, v, n in zip(out["horizon"], out["loss"], out["grad_norm"], strict=True):
+            print(f"{T:10.3f} {v:12.4e} {n:12.4e}")
+    return out
+
+
+# --- random search --------------------------------------------------------------------------------
+
+
+def random_search(
+    controller: Controller,
+    plant: ArmParams | ArrayLike,
+    loss: Callable[[Trajectory], Array],
+    box: dict[str, tuple[float, float]],
+    n: int,
+    key: Array,
+    *,
+    t1: float,
+    dt: float,
+    q0: ArrayLike,
+    qd0: ArrayLike | None = None,
+    batch_size: int = 64,
+    risk: str = "mean",
+    alpha: float = 0.9,
+    **kwargs,
+) -> TuneResult:
+    """The gradient-free baseline: `n` gain sets drawn log-uniformly in `box`
+    (name -> `(low, high)`, applied to every element of a scalar or vector gain), each
+    evaluated on the plant (or the batch, reduced by `risk`), `batch_size` candidates per
+    batched run. Returns the best, with the best-so-far loss after each batch."""
+    if not box:
+        raise ValueError("random_search: box must name at least one gain")
+    names = _check_gain_names(controller, tuple(box))
+    for nme in names:
+        lo, hi = box[nme]
+        if not (0 < lo <= hi and np.isfinite(hi)):
+            raise ValueError(f"random_search: box[{nme!r}] must satisfy 0 < low <= high; got {box[nme]!r}")
+        if np.ndim(getattr(controller, nme)) > 1:
+            raise ValueError(f"random_search: gain {nme} is a matrix; only scalar and vector gains are sampled")
+    if not (isinstance(n, int | np.integer) and n >= 1):
+        raise ValueError(f"random_search: n must be a positive integer; got {n!r}")
+    if not (isinstance(batch_size, int | np.integer) and batch_size >= 1):
+        raise ValueError(f"random_search: batch_size must be a positive integer; got {batch_size!r}")
+    _check_risk(risk, alpha)
+    plant, B = _batch_of(plant)
+    qd0 = jnp.zeros_like(jnp.asarray(q0, dtype=jnp.result_type(float))) if qd0 is None else qd0
+
+    def draw(k):
+        out = {}
+        for i, nme in enumerate(names):
+            lo, hi = box[nme]
+            shape = jnp.shape(getattr(controller, nme))
+            u = jax.random.uniform(jax.random.fold_in(k, i), shape, dtype=jnp.result_type(float))
+            out[nme] = jnp.exp(np.log(lo) + u * (np.log(hi) - np.log(lo)))
+        return out
+
+    def candidate_loss(values):
+        c = with_gains(controller, values)
+        per = batch_loss(c, plant, loss, q0, qd0, t1=t1, dt=dt, **kwargs)
+        return per if B is None else _reduce(per, risk, alpha)
+
+    @jax.jit
+    def evaluate(keys):
+        values = jax.vmap(draw)(keys)
+        return values, jax.vmap(candidate_loss)(values)
+
+    keys = jax.vmap(lambda i: jax.random.fold_in(key, i))(jnp.arange(n))
+    n_batches = -(-n // batch_size)
+    pad = n_batches * batch_size - n
+    keys = jnp.concatenate([keys, jnp.repeat(keys[-1:], pad, axis=0)]) if pad else keys
+    t_start = time.perf_counter()
+    compiled = evaluate.lower(keys[:batch_size]).compile()
+    compile_s = time.perf_counter() - t_start
+    runs = 1 if B is None else B
+    best_loss, best_values = np.inf, None
+    history, rollouts = [], []
+    t_start = time.perf_counter()
+    for b in range(n_batches):
+        values, ls = compiled(keys[b * batch_size : (b + 1) * batch_size])
+        ls = np.asarray(ls)
+        valid = min(batch_size, n - b * batch_size)
+        ls = np.where(np.isfinite(ls[:valid]), ls[:valid], np.inf)
+        i = int(np.argmin(ls))
+        if ls[i] < best_loss:
+            best_loss = float(ls[i])
+            best_values = {k: v[i] for k, v in values.items()}
+        history.append(best_loss)
+        rollouts.append(runs * (b * batch_size + valid))
+    seconds = time.perf_counter() - t_start
+    if best_values is None:
+        raise ValueError("random_search: every candidate gave a non-finite loss")
+    initial = float(eqx.filter_jit(candidate_loss)(gains_of(controller, names)))
+    return TuneResult(
+        controller=with_gains(controller, best_values),
+        gains=best_values,
+        loss_history=np.asarray(history),
+        rollouts_history=np.asarray(rollouts),
+        grad_norm_history=np.zeros(0),
+        initial_loss=initial,
+        final_loss=best_loss,
+        rollouts=runs * n,
+        seconds=seconds,
+        compile_seconds=compile_s,
+        method="random_search",
+    )

@@ -1,0 +1,193 @@
+"""Gain tuning through rollouts: the loss goes down, gains stay positive, the gradient is the
+finite-difference one, truncated backpropagation leaves the forward run alone, robust
+reductions, the random-search baseline, and bad input."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+import pytest
+
+import scarajax as sj
+from scarajax import losses, tuning
+
+DT = 2e-3
+T1 = 0.3  # short horizons keep the compiled gradients small
+SAVE = 5
+FD_RTOL = 1e-5  # central differences with h = 1e-5 on log-gains (truncation ~h^2, rounding ~1e-11/h)
+
+
+@pytest.fixture(scope="module")
+def setup():
+    p = sj.default_arm()
+    a = sj.base_parameters(p)
+    ref = sj.Quintic(jnp.zeros(2), jnp.array([0.6, -0.4]), 0.2)
+    return p, a, ref
+
+
+LOSS = losses.TrackingError() + 1e-7 * losses.Effort()
+
+
+def controllers(a, ref):
+    return {
+        "GravityPD": sj.GravityPD(sj.SetPoint(jnp.array([0.6, -0.4])), a, Kp=jnp.array([30.0, 30.0]), Kd=5.0),
+        "ComputedTorque": sj.ComputedTorque(ref, 0.9 * a, Kp=jnp.array([25.0, 25.0]), Kd=jnp.array([4.0, 4.0])),
+        "SlidingMode": sj.SlidingMode(
+            ref, 0.9 * a, Lambda=jnp.array([3.0, 3.0]), K=jnp.array([2.0, 1.0]), boundary_layer=0.05
+        ),
+        "Adaptive": sj.Adaptive(ref, 0.8 * a, Lambda=jnp.array([3.0, 3.0]), K_D=jnp.array([2.0, 1.0]), Gamma=0.5),
+    }
+
+
+@pytest.mark.parametrize("name", ["GravityPD", "ComputedTorque", "SlidingMode", "Adaptive"])
+def test_tuning_lowers_the_loss_and_keeps_gains_positive(setup, name):
+    p, a, ref = setup
+    c = controllers(a, ref)[name]
+    r = tuning.tune(c, p, LOSS, optax.adam(0.2), steps=4, t1=T1, dt=DT, q0=jnp.zeros(2), save_every=SAVE)
+    assert r.final_loss < 0.9 * r.initial_loss, r.loss_history
+    assert r.loss_history.shape == (5,) and r.grad_norm_history.shape == (4,)
+    for g, v in r.gains.items():
+        assert np.all(np.asarray(v) > 0), (g, v)
+        assert np.shape(v) == np.shape(getattr(c, g))
+    if name == "Adaptive":
+        assert "Gamma" in r.gains and not np.allclose(r.gains["Gamma"], c.Gamma)
+    # the returned controller carries the best gains and reproduces the reported loss
+    again = float(tuning.batch_loss(r.controller, p, LOSS, jnp.zeros(2), jnp.zeros(2), t1=T1, dt=DT, save_every=SAVE))
+    assert again == pytest.approx(r.final_loss, rel=1e-12)
+
+
+def test_gradient_matches_finite_differences(setup):
+    p, a, ref = setup
+    c = controllers(a, ref)["ComputedTorque"]
+
+    def f(theta):
+        cc = tuning.with_gains(c, {"Kp": jnp.exp(theta[:2]), "Kd": jnp.exp(theta[2:])})
+        return tuning.batch_loss(cc, p, LOSS, jnp.zeros(2), jnp.zeros(2), t1=T1, dt=DT, save_every=SAVE)
+
+    theta = jnp.log(jnp.array([25.0, 25.0, 4.0, 4.0]))
+    g = np.asarray(jax.jit(jax.grad(f))(theta))
+    fj = jax.jit(f)
+    h = 1e-5
+    fd = np.array([(fj(theta.at[i].add(h)) - fj(theta.at[i].add(-h))) / (2 * h) for i in range(4)])
+    np.testing.assert_allclose(g, fd, rtol=FD_RTOL, atol=FD_RTOL * np.abs(fd).max())
+
+
+def test_matrix_gain_parameterization_is_positive_definite():
+    K = np.array([[40.0, 5.0], [5.0, 20.0]])
+    theta = tuning._to_theta(K, "K")
+    np.testing.assert_allclose(tuning._from_theta(theta), K, rtol=1e-13)
+    for seed in range(5):
+        t = jax.random.normal(jax.random.key(seed), (2, 2)) * 3
+        Kt = np.asarray(tuning._from_theta(t))
+        assert np.allclose(Kt, Kt.T) and np.all(np.linalg.eigvalsh(Kt) > 0)
+    with pytest.raises(ValueError, match="positive definite"):
+        tuning._to_theta(np.array([[1.0, 2.0], [2.0, 1.0]]), "K")
+
+
+def test_truncated_backpropagation(setup):
+    p, a, ref = setup
+    c = controllers(a, ref)["Adaptive"]  # a controller with a state handed between segments
+    kw = dict(t1=T1, dt=DT, save_every=SAVE)
+    full = tuning.rollout(p, c, jnp.zeros(2), jnp.zeros(2), **kw)
+    seg = tuning.rollout(p, c, jnp.zeros(2), jnp.zeros(2), truncate=50, **kw)
+    assert seg.q.shape == full.q.shape
+    np.testing.assert_allclose(seg.t, full.t, rtol=0, atol=1e-15)
+    np.testing.assert_allclose(seg.q, full.q, rtol=0, atol=1e-12)  # the forward run is the same
+    np.testing.assert_allclose(seg.z, full.z, rtol=0, atol=1e-12)
+
+    def grad(truncate):
+        def f(Kp):
+            return LOSS(
+                tuning.rollout(
+                    p, tuning.with_gains(c, {"K_D": Kp}), jnp.zeros(2), jnp.zeros(2), truncate=truncate, **kw
+                )
+            )
+
+        return np.asarray(jax.jit(jax.grad(f))(c.K_D))
+
+    g_full, g_one, g_trunc = grad(None), grad(150), grad(30)
+    np.testing.assert_allclose(g_one, g_full, rtol=1e-10)  # one segment: the full gradient
+    assert np.all(np.isfinite(g_trunc)) and not np.allclose(g_trunc, g_full, rtol=1e-3)
+    with pytest.raises(ValueError, match="divide"):
+        tuning.rollout(p, c, jnp.zeros(2), jnp.zeros(2), truncate=40, **kw)
+
+
+def test_robust_reductions():
+    x = jnp.arange(10.0)
+    assert float(tuning._reduce(x, "mean", 0.9)) == pytest.approx(4.5)
+    assert float(tuning._reduce(x, "max", 0.9)) == 9.0
+    assert float(tuning._reduce(x, "cvar", 0.8)) == pytest.approx(8.5)  # mean of the worst 2
+
+
+def test_robust_tuning_over_a_batch_and_random_search(setup):
+    p, a, ref = setup
+    c = controllers(a, ref)["ComputedTorque"]
+    plants = jax.vmap(lambda s: p.replace(m2=p.m2 * s))(jnp.array([0.7, 1.0, 1.5]))
+    r = tuning.tune(
+        c,
+        plants,
+        LOSS,
+        optax.adam(0.2),
+        steps=3,
+        t1=T1,
+        dt=DT,
+        q0=jnp.zeros(2),
+        save_every=SAVE,
+        risk="cvar",
+        alpha=0.5,
+    )
+    per = tuning.batch_loss(r.controller, plants, LOSS, jnp.zeros(2), jnp.zeros(2), t1=T1, dt=DT, save_every=SAVE)
+    assert per.shape == (3,)
+    assert r.final_loss == pytest.approx(float(jnp.sort(per)[-2:].mean()), rel=1e-12)
+    assert r.final_loss < r.initial_loss and r.rollouts == 3 * 4
+
+    rs = tuning.random_search(
+        c,
+        p,
+        LOSS,
+        {"Kp": (10.0, 400.0), "Kd": (2.0, 40.0)},
+        12,
+        jax.random.key(1),
+        t1=T1,
+        dt=DT,
+        q0=jnp.zeros(2),
+        save_every=SAVE,
+        batch_size=8,
+    )
+    assert rs.rollouts == 12 and rs.rollouts_history.tolist() == [8, 12]
+    assert np.all(np.diff(rs.loss_history) <= 0)
+    for v, (lo, hi) in ((rs.gains["Kp"], (10, 400)), (rs.gains["Kd"], (2, 40))):
+        assert np.all((np.asarray(v) >= lo) & (np.asarray(v) <= hi))
+    again = float(tuning.batch_loss(rs.controller, p, LOSS, jnp.zeros(2), jnp.zeros(2), t1=T1, dt=DT, save_every=SAVE))
+    assert again == pytest.approx(rs.final_loss, rel=1e-12)
+
+
+def test_gradient_norm_diagnostic(setup, capsys):
+    p, a, ref = setup
+    c = controllers(a, ref)["ComputedTorque"]
+    d = tuning.gradient_norm_vs_horizon(c, p, LOSS, [0.1, 0.3], dt=DT, q0=jnp.zeros(2), save_every=SAVE)
+    assert d["horizon"] == [0.1, 0.3] and all(np.isfinite(d["grad_norm"]))
+    assert "|grad|" in capsys.readouterr().out
+
+
+def test_bad_input(setup):
+    p, a, ref = setup
+    c = controllers(a, ref)
+    kw = dict(steps=1, t1=T1, dt=DT, q0=jnp.zeros(2))
+    sgn = sj.SlidingMode(ref, a, Lambda=3.0, K=1.0)
+    with pytest.raises(ValueError, match="boundary_layer"):
+        tuning.tune(sgn, p, LOSS, optax.adam(0.1), **kw)
+    with pytest.raises(ValueError, match="steps"):
+        tuning.tune(c["ComputedTorque"], p, LOSS, optax.adam(0.1), **{**kw, "steps": 0})
+    with pytest.raises(ValueError, match="risk"):
+        tuning.tune(c["ComputedTorque"], p, LOSS, optax.adam(0.1), risk="median", **kw)
+    with pytest.raises(ValueError, match="not an array field"):
+        tuning.tune(c["ComputedTorque"], p, LOSS, optax.adam(0.1), gains=("reference",), **kw)
+    with pytest.raises(ValueError, match="optimizer"):
+        tuning.tune(c["ComputedTorque"], p, LOSS, "adam", **kw)
+    with pytest.raises(ValueError, match="q0"):
+        tuning.tune(c["ComputedTorque"], p, LOSS, optax.adam(0.1), **{**kw, "q0": jnp.zeros(3)})
+    with pytest.raises(ValueError, match="box"):
+        tuning.random_search(
+            c["ComputedTorque"], p, LOSS, {"Kp": (0.0, 1.0)}, 4, jax.random.key(0), t1=T1, dt=DT, q0=jnp.zeros(2)
+        )
