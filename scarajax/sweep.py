@@ -1,0 +1,380 @@
+r"""Parameter sweeps: a controller's performance over a grid of one or two parameters.
+
+Each grid axis names a plant field (`"m2"`, `"D1"`, any of `l1 l2 d1 d2 m1 m2 I1 I2 D1 D2 g`)
+or a field of the controller (`"Kp"`, `"Kd"`, `"Lambda"`, `"K"`, a dotted path such as
+`"reference.T"`); prefix with `plant.` or `controller.` to be explicit. A grid value replaces
+the field (a scalar is broadcast to the field's shape, so `Kp = 50` is `Kp = [50, 50]`), or,
+with `relative`, multiplies it. All grid points run as one vmapped batch through
+[`simulate`][] and are reduced to the per-run metrics of
+[`scarajax.robustness.trajectory_metrics`][].
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+from collections.abc import Collection, Mapping
+from pathlib import Path
+from typing import Any
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import ArrayLike, Float
+
+from .control.base import Controller
+from .params import PHYSICAL_FIELDS, ArmParams
+from .robustness import METRICS, _jsonable, initial_state, trajectory_metrics
+from .simulation import Sensor, _steps, simulate
+
+_FLAGS = ("diverged", "solver_ok", "success")
+
+
+@dataclasses.dataclass(frozen=True)
+class SweepResult:
+    """The outcome of [`sweep`][].
+
+    **Fields:**
+    - `axes`: axis name -> its grid values, in axis order (one or two entries).
+    - `metric`: the name of the metric in `values`.
+    - `values`: that metric on the grid, shape `(len(axis 0),)` or `(len(axis 0), len(axis 1))`.
+    - `metrics`: every metric and flag on the grid ([`METRICS`][], `diverged`, `solver_ok`,
+      `success`), each of the grid's shape.
+    - `relative`: the axes whose values are factors on the nominal value.
+    - `config`: the run's settings.
+    """
+
+    axes: dict[str, np.ndarray]
+    metric: str
+    values: np.ndarray
+    metrics: dict[str, np.ndarray]
+    relative: tuple[str, ...]
+    config: dict[str, Any]
+
+    @property
+    def names(self) -> tuple[str, ...]:
+        return tuple(self.axes)
+
+    @property
+    def shape(self) -> tuple[int, ...]:
+        return self.values.shape
+
+    def as_dict(self) -> dict[str, Any]:
+        """JSON-ready (non-finite numbers become `None`)."""
+        return _jsonable(
+            dict(
+                axes={k: v for k, v in self.axes.items()},
+                metric=self.metric,
+                values=self.values,
+                metrics=self.metrics,
+                relative=list(self.relative),
+                config=self.config,
+            )
+        )
+
+
+class _Axis(eqx.Module):
+    """Where one grid axis writes: `target` is "plant" or "controller", `path` the attributes."""
+
+    name: str = eqx.field(static=True)
+    target: str = eqx.field(static=True)
+    path: tuple[str, ...] = eqx.field(static=True)
+    relative: bool = eqx.field(static=True)
+
+
+def _get(obj, path):
+    for p in path:
+        obj = getattr(obj, p)
+    return obj
+
+
+def _resolve(name: str, plant: ArmParams, controller: Controller, relative: bool) -> _Axis:
+    if not isinstance(name, str) or not name:
+        raise ValueError(f"sweep: grid names must be non-empty strings; got {name!r}")
+    parts = name.split(".")
+    if parts[0] in ("plant", "controller") and len(parts) > 1:
+        targets, parts = (parts[0],), parts[1:]
+    else:
+        targets = ("plant", "controller")
+    for target in targets:
+        if target == "plant":
+            if len(parts) == 1 and parts[0] in PHYSICAL_FIELDS:
+                return _Axis(name, "plant", tuple(parts), relative)
+            continue
+        try:
+            leaf = _get(controller, parts)
+        except AttributeError:
+            continue
+        if not isinstance(leaf, jax.Array) or not jnp.issubdtype(leaf.dtype, jnp.floating):
+            raise ValueError(
+                f"sweep: grid name {name!r} is a field of {type(controller).__name__} but not a float array "
+                f"(got {type(leaf).__name__}); sweep its array fields"
+            )
+        return _Axis(name, "controller", tuple(parts), relative)
+    fields = [f.name for f in dataclasses.fields(controller) if isinstance(getattr(controller, f.name), jax.Array)]
+    raise ValueError(
+        f"sweep: unknown grid name {name!r}: neither a plant field {PHYSICAL_FIELDS} nor a field of "
+        f"{type(controller).__name__} (its array fields: {fields})"
+    )
+
+
+def _set(axis: _Axis, plant: ArmParams, controller: Controller, value):
+    obj = plant if axis.target == "plant" else controller
+    old = _get(obj, axis.path)
+    v = jnp.asarray(value, old.dtype)
+    new = old * v if axis.relative else jnp.broadcast_to(v, old.shape)
+    obj = eqx.tree_at(lambda o: _get(o, axis.path), obj, new)
+    return (obj, controller) if axis.target == "plant" else (plant, obj)
+
+
+def _check_plant_values(axis: _Axis, plant: ArmParams, values: np.ndarray) -> None:
+    """A `ValueError` (from `ArmParams`) naming the field if a grid value makes the plant unphysical."""
+    field = axis.path[0]
+    new = getattr(plant, field) * values if axis.relative else values
+    fields = {f: np.broadcast_to(np.asarray(getattr(plant, f)), values.shape) for f in PHYSICAL_FIELDS}
+    fields[field] = np.asarray(new)
+    try:
+        ArmParams(**fields)
+    except ValueError as err:
+        raise ValueError(f"sweep: grid[{axis.name!r}] makes the plant invalid: {err}") from None
+
+
+def _grid_batch(axes, plant, controller, q0, qd0, points, *, t1, dt, save_every, tau_max, sensor, max_state, solver):
+    def one(v):
+        p, c = plant, controller
+        for j, axis in enumerate(axes):
+            p, c = _set(axis, p, c, v[j])
+        traj = simulate(
+            p,
+            c,
+            q0,
+            qd0,
+            t1=t1,
+            dt=dt,
+            save_every=save_every,
+            tau_max=tau_max,
+            sensor=sensor,
+            max_state=max_state,
+            solver=solver,
+        )
+        return trajectory_metrics(traj, p, max_state=max_state)
+
+    return jax.vmap(one)(points)
+
+
+_grid_batch_jit = eqx.filter_jit(_grid_batch)
+
+
+def sweep(
+    controller: Controller,
+    plant: ArmParams,
+    grid: Mapping[str, Float[ArrayLike, " k"]],
+    *,
+    t1: float,
+    dt: float,
+    q0: Float[ArrayLike, "2"] | None = None,
+    qd0: Float[ArrayLike, "2"] | None = None,
+    metric: str = "rms_error",
+    relative: bool | Collection[str] = False,
+    tolerance: float = 1e-2,
+    save_every: int = 1,
+    tau_max: Float[ArrayLike, "*2"] | None = None,
+    sensor: Sensor | None = None,
+    max_state: float = 1e4,
+    solver=None,
+) -> SweepResult:
+    r"""Run `controller` on `plant` at every point of a one- or two-parameter grid.
+
+    **Arguments:**
+    - `controller`, `plant` (one arm): the nominal closed loop.
+    - `grid`: an ordered dict name -> 1-D values, one or two entries (see the module
+      docstring for the names). `{"m2": [2, 3, 4], "Kp": [25, 100, 400]}` is a 3 x 3 grid.
+    - `t1`, `dt`, `save_every`, `tau_max`, `sensor`, `max_state`, `solver`: as for
+      [`simulate`][]; `q0, qd0` default to the controller's joint reference at `t = 0`.
+    - `metric`: the metric in `result.values`, one of [`METRICS`][] or a flag
+      (`"diverged"`, `"success"`); all are in `result.metrics`.
+    - `relative`: `True` (every axis) or the names of the axes whose values multiply the
+      nominal value instead of replacing it.
+    - `tolerance`: `success` is `final_error < tolerance` in a run that did not diverge.
+
+    Plant values are checked (a value that makes the arm unphysical raises `ValueError`);
+    controller values are not, so a sweep may go past a gain's stable range on purpose: such
+    points are flagged `diverged` and leave the others untouched.
+
+    **Returns:** a [`SweepResult`][].
+    """
+    if not isinstance(controller, Controller):
+        raise ValueError(f"sweep: controller must be a scarajax Controller; got {type(controller).__name__}")
+    if not isinstance(plant, ArmParams) or plant.batch_shape != ():
+        raise ValueError("sweep: plant must be one arm (ArmParams without a batch shape)")
+    if not isinstance(grid, Mapping) or not 1 <= len(grid) <= 2:
+        got = len(grid) if isinstance(grid, Mapping) else type(grid).__name__
+        raise ValueError(f"sweep: grid must be a dict of one or two axes (name -> values); got {got}")
+    if metric not in (*METRICS, *_FLAGS):
+        raise ValueError(f"sweep: metric must be one of {(*METRICS, *_FLAGS)}; got {metric!r}")
+    if not (isinstance(tolerance, (int, float, np.floating)) and tolerance > 0):
+        raise ValueError(f"sweep: tolerance must be a positive number; got tolerance={tolerance!r}")
+    names = list(grid)
+    if isinstance(relative, bool):
+        rel = set(names) if relative else set()
+    else:
+        rel = set(relative)
+        if not rel <= set(names):
+            raise ValueError(f"sweep: relative names {sorted(rel - set(names))} are not grid axes {names}")
+    axes = tuple(_resolve(name, plant, controller, name in rel) for name in names)
+    if len(axes) == 2 and (axes[0].target, axes[0].path) == (axes[1].target, axes[1].path):
+        raise ValueError(f"sweep: both grid axes address the same field ({names})")
+    values = []
+    for axis in axes:
+        v = np.asarray(grid[axis.name], dtype=np.float64)
+        if v.ndim != 1 or v.size == 0 or not np.all(np.isfinite(v)):
+            raise ValueError(
+                f"sweep: grid[{axis.name!r}] must be a non-empty 1-D array of finite values; got shape {v.shape}"
+            )
+        if axis.target == "plant":
+            _check_plant_values(axis, plant, v)
+        values.append(v)
+    _steps(t1, dt, save_every)
+    q0, qd0 = initial_state(controller, q0, qd0, "sweep")
+    mesh = np.meshgrid(*values, indexing="ij")
+    shape = mesh[0].shape
+    points = jnp.asarray(np.stack([m.ravel() for m in mesh], axis=-1), plant.m2.dtype)  # (points, axes)
+
+    out = _grid_batch_jit(
+        axes,
+        plant,
+        controller,
+        q0,
+        qd0,
+        points,
+        t1=float(t1),
+        dt=float(dt),
+        save_every=int(save_every),
+        tau_max=tau_max,
+        sensor=sensor,
+        max_state=float(max_state),
+        solver=solver,
+    )
+    metrics = {k: np.asarray(v).reshape(shape) for k, v in out.items()}
+    metrics["success"] = ~metrics["diverged"] & metrics["solver_ok"] & (metrics["final_error"] < tolerance)
+    config = dict(
+        t1=float(t1),
+        dt=float(dt),
+        save_every=int(save_every),
+        q0=np.asarray(q0).tolist(),
+        qd0=np.asarray(qd0).tolist(),
+        tolerance=float(tolerance),
+        controller=type(controller).__name__,
+        sensor=sensor is not None,
+        tau_max=None if tau_max is None else np.asarray(tau_max).tolist(),
+    )
+    return SweepResult(
+        axes={a.name: v for a, v in zip(axes, values, strict=True)},
+        metric=metric,
+        values=metrics[metric],
+        metrics=metrics,
+        relative=tuple(a.name for a in axes if a.relative),
+        config=config,
+    )
+
+
+_LABELS = {
+    "rms_error": "RMS tracking error",
+    "max_error": "max tracking error",
+    "final_error": "final tracking error",
+    "peak_torque": "peak torque (N m)",
+    "diverged": "diverged",
+    "success": "success",
+    "solver_ok": "solver ok",
+}
+
+
+def plot_heatmap(
+    result: SweepResult,
+    path: str | os.PathLike,
+    *,
+    metric: str | None = None,
+    log: bool = False,
+    title: str | None = None,
+) -> Path:
+    """Plot a sweep: a heat map for a 2-D grid, a line for a 1-D grid; write it to `path`.
+
+    Diverged grid points are marked with a red `x` (and left blank in the heat map). `metric`
+    defaults to `result.metric`; `log` puts the colour scale (2-D) or the y axis (1-D) on a
+    log scale; an axis whose values are geometrically spaced over a decade or more (e.g.
+    `np.geomspace`) is drawn on a log scale. Matplotlib is imported here, and the figure is drawn on its own Agg canvas
+    (no pyplot, no global backend switch), so it works without a display.
+
+    **Returns:** the path written.
+    """
+    if not isinstance(result, SweepResult):
+        raise ValueError(f"plot_heatmap: result must be a SweepResult; got {type(result).__name__}")
+    metric = result.metric if metric is None else metric
+    if metric not in result.metrics:
+        raise ValueError(f"plot_heatmap: metric must be one of {sorted(result.metrics)}; got {metric!r}")
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.colors import LogNorm
+    from matplotlib.figure import Figure
+
+    z = np.asarray(result.metrics[metric], dtype=np.float64)
+    diverged = np.asarray(result.metrics["diverged"], bool)
+    names = result.names
+    label = _LABELS.get(metric, metric)
+
+    def axis_label(name):
+        return f"{name} (x nominal)" if name in result.relative else name
+
+    def geometric(v):  # positive values evenly spaced on a log scale over a decade or more
+        v = np.asarray(v, np.float64)
+        if v.size < 3 or np.any(v <= 0) or v.max() / v.min() < 10:
+            return False
+        r = np.diff(np.log(v))
+        return bool(np.allclose(r, r[0], rtol=1e-6))
+
+    fig = Figure(figsize=(6.4, 4.8), constrained_layout=True)
+    FigureCanvasAgg(fig)
+    ax = fig.add_subplot()
+    if len(names) == 2:
+        x, y = result.axes[names[1]], result.axes[names[0]]  # rows: axis 0, columns: axis 1
+        shown = np.where(diverged, np.nan, z)
+        norm = None
+        if log:
+            positive = shown[np.isfinite(shown) & (shown > 0)]
+            if positive.size:
+                norm = LogNorm(vmin=positive.min(), vmax=positive.max())
+            shown = np.where(shown > 0, shown, np.nan)
+        mesh = ax.pcolormesh(x, y, shown, shading="nearest", norm=norm, cmap="viridis")
+        fig.colorbar(mesh, ax=ax, label=label)
+        if diverged.any():
+            yy, xx = np.meshgrid(y, x, indexing="ij")
+            ax.plot(xx[diverged], yy[diverged], "rx", label="diverged")
+            ax.legend(loc="best")
+        ax.set_xlabel(axis_label(names[1]))
+        ax.set_ylabel(axis_label(names[0]))
+        if geometric(x):
+            ax.set_xscale("log")
+        if geometric(y):
+            ax.set_yscale("log")
+    else:
+        x = result.axes[names[0]]
+        ax.plot(x, np.where(diverged, np.nan, z), "o-", label=label)
+        if diverged.any():
+            finite = z[~diverged & np.isfinite(z)]
+            y0 = finite.max() if finite.size else 0.0
+            ax.plot(x[diverged], np.full(int(diverged.sum()), y0), "rx", label="diverged")
+        if log:
+            ax.set_yscale("log")
+        if geometric(x):
+            ax.set_xscale("log")
+        ax.set_xlabel(axis_label(names[0]))
+        ax.set_ylabel(label)
+        ax.legend(loc="best")
+        ax.grid(True, alpha=0.3)
+    ax.set_title(title if title is not None else f"{label} ({result.config.get('controller', '')})")
+    path = Path(path)
+    fig.savefig(path, dpi=110)
+    return path
+
+
+__all__ = ["SweepResult", "plot_heatmap", "sweep"]
