@@ -606,13 +606,18 @@ class MonteCarloResult:
       `success`, and for drawn plants `payload` (kg), `resampled`, `clipped`.
     - `summary`: a plain dict (see [`summarize`][]): success rate, divergence count, per-metric
       mean, standard deviation, quantiles and maximum.
-    - `config`: the run's settings; `timing`: wall times (s).
+    - `config`: the run's settings; `timing`: wall times (s), `first_chunk_s` including the
+      compilation (when not cached from an earlier call, nor done ahead by `memory_analysis`).
+    - `resources`: `per_sample_host_bytes` (the per-sample arrays of all controllers kept on
+      the host), `chunk_size`, and with `memory_analysis=True` `xla_chunk_memory`, XLA's
+      account of the compiled chunk in bytes.
     """
 
     samples: dict[str, np.ndarray]
     summary: dict[str, Any]
     config: dict[str, Any]
     timing: dict[str, Any]
+    resources: dict[str, Any] = dataclasses.field(default_factory=dict)
 
     @property
     def n(self) -> int:
@@ -620,10 +625,23 @@ class MonteCarloResult:
 
     def as_dict(self, *, samples: bool = False) -> dict[str, Any]:
         """JSON-ready (non-finite numbers become `None`); the per-sample arrays only if `samples`."""
-        d = dict(summary=self.summary, config=self.config, timing=self.timing)
+        d = dict(summary=self.summary, config=self.config, timing=self.timing, resources=self.resources)
         if samples:
             d["samples"] = self.samples
         return _jsonable(d)
+
+
+def _memory_stats(compiled) -> dict[str, int] | None:
+    """XLA's memory analysis of a compiled function (bytes), where the backend provides it."""
+    compiled = getattr(compiled, "compiled", compiled)  # equinox's wrapper around jax's Compiled
+    try:
+        m = compiled.memory_analysis()
+    except Exception:  # noqa: BLE001 - not every backend implements it
+        return None
+    if m is None:
+        return None
+    keys = ("argument_size_in_bytes", "output_size_in_bytes", "temp_size_in_bytes", "generated_code_size_in_bytes")
+    return {k: int(getattr(m, k)) for k in keys if hasattr(m, k)}
 
 
 class _Progress:
@@ -669,6 +687,7 @@ def monte_carlo(
     progress: bool = True,
     devices: Sequence[jax.Device] | None = None,
     mesh: Mesh | None = None,
+    memory_analysis: bool = False,
 ) -> MonteCarloResult | dict[str, MonteCarloResult]:
     r"""Simulate `controller` on `n` plants drawn around `nominal` and summarize the outcome.
 
@@ -700,6 +719,10 @@ def monte_carlo(
     - `devices` (default `jax.devices()`) or `mesh` (a `jax.sharding.Mesh`; the batch is
       sharded over all its axes): where the chunks run. For several hosts, call
       `jax.distributed.initialize()` on each, then this same call on each.
+    - `memory_analysis`: compile the chunk ahead of the run (JAX reuses that compilation for
+      the run) and report XLA's memory analysis of it (argument, output and temporary bytes,
+      per device) in `result.resources`, to size `chunk_size`; the compilation time is then
+      `timing["compile_s"]`, apart from the run's.
 
     **Returns:** a [`MonteCarloResult`][], or a dict of them for a dict of controllers.
     A diverging sample is flagged in `samples["diverged"]` and leaves the others untouched.
@@ -779,6 +802,14 @@ def monte_carlo(
                     dest[name] = np.empty((n,), v.dtype)
                 dest[name][lo : lo + m] = v[:m]
 
+    xla_memory = compile_s = None
+    if memory_analysis:  # compiled ahead of the run, for XLA's account of the chunk's memory
+        idx0, plants0 = inputs(0)
+        lowered = _run_chunk.lower(g_groups, g_nominal, g_unc, g_key, idx0, plants0, g_tau_max, g_solver, static)
+        xla_memory = _memory_stats(lowered.compile())
+        compile_s = time.perf_counter() - t_start
+        t_start = time.perf_counter()
+
     pending = None
     for k in range(n_chunks):
         idx, chunk_plants = inputs(k)
@@ -813,6 +844,10 @@ def monte_carlo(
         dtype=str(nominal.m2.dtype),
     )
     timing = dict(total_s=total_s, first_chunk_s=first_chunk_s, samples_per_s=n / total_s)
+    if compile_s is not None:
+        timing["compile_s"] = compile_s
+    host_bytes = sum(v.nbytes for group in out.values() for v in group.values()) + sum(v.nbytes for v in draws.values())
+    resources = dict(xla_chunk_memory=xla_memory, per_sample_host_bytes=host_bytes, chunk_size=c)
     results = {}
     for name in controllers:
         s = dict(out[name])
@@ -822,7 +857,11 @@ def monte_carlo(
         cfg = dict(config, controller=type(controllers[name]).__name__)
         cfg["q0"], cfg["qd0"] = (np.asarray(x).tolist() for x in starts[name])
         results[name] = MonteCarloResult(
-            samples=s, summary=summarize(s, tolerance=tolerance, quantiles=quantiles), config=cfg, timing=timing
+            samples=s,
+            summary=summarize(s, tolerance=tolerance, quantiles=quantiles),
+            config=cfg,
+            timing=timing,
+            resources=resources,
         )
     return results["controller"] if single else results
 

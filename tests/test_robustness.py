@@ -35,9 +35,10 @@ from scarajax.robustness import (
 # MuJoCo's mass matrix and bias forces are formed by a different recursion: they agree with the
 # closed form to rounding, relative to the size of the entries.
 _MUJOCO_RTOL = 1e-12
-# Per-sample results of runs that differ only in chunking or devices: the same arithmetic on
-# every sample, so they are expected bit for bit; the bound allows for XLA reordering a
-# reduction inside a differently sized batch.
+# Per-sample results of runs that differ only in chunking or devices: the same operations on
+# every sample, but XLA's CPU code for a batch of another size (per device) may round one
+# operation differently (vector loop or remainder), and the closed loop carries that last-bit
+# difference along the run. Measured: most samples bit for bit, the others within 1e-13.
 _SAME_RUN_RTOL = 1e-12
 
 T1, DT = 0.2, 1e-3
@@ -319,10 +320,14 @@ def test_monte_carlo_chunked_equals_unchunked(mc_chunked):
 def test_monte_carlo_progress_bar(mc_chunked, capsys):
     res, _ = mc_chunked
     ct, nom, unc, key, kw = make_case()
-    again = monte_carlo(ct, nom, unc, N, key, chunk_size=CHUNK, **dict(kw, progress=True))  # compiled already
+    # compiled already; the memory analysis shares that compilation
+    again = monte_carlo(ct, nom, unc, N, key, chunk_size=CHUNK, memory_analysis=True, **dict(kw, progress=True))
     err = capsys.readouterr().err
     assert "3/3 chunks" in err and f"{N}/{N} samples" in err
     _assert_samples_equal(res.samples, again.samples, rtol=0)
+    mem = again.resources["xla_chunk_memory"]
+    assert mem["temp_size_in_bytes"] > 0 and mem["argument_size_in_bytes"] > 0
+    assert again.resources["per_sample_host_bytes"] >= N * (8 * len(METRICS) + 2)
 
 
 def _assert_nested_close(a, b, rtol, path=""):
