@@ -61,6 +61,12 @@ from .kinematics import manipulability as manipulability
 from .kinematics import mdh_transform as mdh_transform
 from .kinematics import reachable as reachable
 from .kinematics import tip_from_transforms as tip_from_transforms
+from .losses import Effort as Effort
+from .losses import FinalError as FinalError
+from .losses import Loss as Loss
+from .losses import Overshoot as Overshoot
+from .losses import SettlingTime as SettlingTime
+from .losses import TrackingError as TrackingError
 from .measurement import measure as measure
 from .mjcf import to_mjcf as to_mjcf
 from .newton_euler import newton_euler as newton_euler
@@ -76,8 +82,15 @@ from .params import random_arm as random_arm
 from .params import stack_params as stack_params
 from .params import unstack_params as unstack_params
 from .params import validate_params as validate_params
+from .pipeline import run_demo as run_demo
 from .reaction_forces import inverse_dynamics_reaction_forces as inverse_dynamics_reaction_forces
 from .regressor import regressor as regressor
+from .robustness import MonteCarloResult as MonteCarloResult
+from .robustness import Uncertainty as Uncertainty
+from .robustness import monte_carlo as monte_carlo
+from .robustness import sample_plants as sample_plants
+from .robustness import trajectory_metrics as trajectory_metrics
+from .robustness import with_payload as with_payload
 from .sequential import identify_sequential as identify_sequential
 from .sequential import sequential_tests as sequential_tests
 from .sequential import static_gravity as static_gravity
@@ -86,6 +99,9 @@ from .simulation import Sensor as Sensor
 from .simulation import Trajectory as Trajectory
 from .simulation import simulate as simulate
 from .simulation import simulate_batch as simulate_batch
+from .sweep import SweepResult as SweepResult
+from .sweep import plot_heatmap as plot_heatmap
+from .sweep import sweep as sweep
 from .trajectories import FourierSeries as FourierSeries
 from .trajectories import JointFromTask as JointFromTask
 from .trajectories import JointReference as JointReference
@@ -98,5 +114,9 @@ from .trajectories import TaskLine as TaskLine
 from .trajectories import TaskReference as TaskReference
 from .trajectories import TaskSample as TaskSample
 from .trajectories import sinusoid as sinusoid
+from .tuning import TuneResult as TuneResult
+from .tuning import gradient_norm_vs_horizon as gradient_norm_vs_horizon
+from .tuning import random_search as random_search
+from .tuning import tune as tune
 
 __version__ = "0.1.0"

@@ -2,6 +2,8 @@ import json
 import subprocess
 import sys
 
+import pytest
+
 import scarajax as sj
 from scarajax.cli import main
 
@@ -77,3 +79,72 @@ def test_identify_bad_inputs_exit_2(tmp_path, capsys):
     err = capsys.readouterr().err
     assert "bad.csv" in err and "tau2" in err
     assert main(["identify", "--data", str(bad), "--window", "40"]) == 2
+
+
+# --- the pipeline subcommands, each with --quick ----------------------------------------------------
+
+
+def test_simulate_tune_montecarlo_chain(tmp_path, capsys):
+    """simulate -> log -> identify -> tune on the identified model -> Monte Carlo with the tuned gains."""
+    log, est, gains, mc, sim = (tmp_path / n for n in ("log.npz", "id.json", "tune.json", "mc.json", "sim.json"))
+    assert (
+        main(["simulate", "--quick", "--controller", "adaptive", "--out", str(sim), "--plot", str(tmp_path / "s.png")])
+        == 0
+    )
+    s = json.loads(sim.read_text())
+    assert s["controller"] == "adaptive" and not s["diverged"] and s["metrics"]["rms_error"] < 0.05
+    assert (tmp_path / "s.png").stat().st_size > 0
+
+    assert main(["identify", "--quick", "--out", str(est)]) == 0  # a simulated log of the default arm
+    a = json.loads(est.read_text())["a"]
+    truth = sj.base_parameters(sj.default_arm())
+    assert all(abs(a[k] - float(v)) < 0.05 * abs(float(v)) for k, v in zip(sj.BASE_PARAMETER_NAMES, truth, strict=True))
+
+    assert main(["tune", "--quick", "--model", str(est), "--out", str(gains), "--quiet"]) == 0
+    t = json.loads(gains.read_text())
+    assert t["final_loss"] < t["initial_loss"] and all(x > 0 for v in t["gains"].values() for x in v)
+
+    assert main(["montecarlo", "--quick", "--model", str(est), "--gains", str(gains), "--out", str(mc), "--quiet"]) == 0
+    m = json.loads(mc.read_text())
+    assert m["summary"]["n"] == 64 and m["config"]
+    printed = capsys.readouterr().out
+    assert "success" in printed and "results written" in printed
+
+
+def test_sweep_and_config_file(tmp_path, capsys):
+    cfg = tmp_path / "sweep.toml"
+    cfg.write_text('[sweep]\nparam = ["Kp=25:400:3", "m2=2:4:2"]\nmetric = "final_error"\nt1 = 0.3\n')
+    out = tmp_path / "sw"
+    assert main(["sweep", "--config", str(cfg), "--out", str(out), "--dt", "0.004"]) == 0
+    data = json.loads((out / "sweep.json").read_text())
+    assert (out / "sweep.png").stat().st_size > 0
+    assert json.dumps(data).count("final_error") >= 1
+    bad = tmp_path / "bad.toml"
+    bad.write_text("no_such_option = 1\n")
+    assert main(["sweep", "--config", str(bad)]) == 2
+    assert "no_such_option" in capsys.readouterr().err
+
+
+def test_subcommands_reject_bad_arguments(tmp_path, capsys):
+    cases = [
+        ["simulate", "--target", "1,2,3"],
+        ["simulate", "--dt", "-1"],
+        ["tune", "--controller", "ff"],
+        ["tune", "--steps", "0"],
+        ["montecarlo", "--n", "0"],
+        ["montecarlo", "--gains", str(tmp_path / "missing.json")],
+        ["sweep", "--param", "m2"],
+        ["tune", "--model", str(tmp_path / "missing.json")],
+        ["demo", "--float32", "--out", str(tmp_path / "d")],
+    ]
+    for argv in cases:
+        assert main(argv) == 2, argv
+        err = capsys.readouterr().err
+        assert "error" in err and "Traceback" not in err, (argv, err)
+
+
+def test_every_subcommand_has_help(capsys):
+    for cmd in ("demo", "info", "simulate", "identify", "tune", "montecarlo", "sweep"):
+        with pytest.raises(SystemExit) as exit_:
+            main([cmd, "--help"])
+        assert exit_.value.code == 0 and "usage" in capsys.readouterr().out, cmd
