@@ -8,7 +8,7 @@ import pytest
 
 EXPERIMENTS = Path(__file__).resolve().parents[1] / "experiments"
 SCRIPTS = sorted(p.stem for p in EXPERIMENTS.glob("*.py") if not p.stem.startswith("_"))
-SLOW = {"bench_throughput"}  # benchmarks run in their own slow case
+SLOW = {"bench_throughput", "bench_montecarlo", "gain_tuning"}  # long: run in their own slow cases
 
 
 def _load(name):
