@@ -42,7 +42,7 @@ from .identification import identify
 from .losses import Effort, Overshoot, TrackingError
 from .measurement import measure
 from .params import BASE_PARAMETER_NAMES, base_parameters, default_arm, is_physically_consistent
-from .robustness import Uncertainty, monte_carlo
+from .robustness import Uncertainty, monte_carlo, with_payload
 from .simulation import Sensor, simulate
 from .trajectories import Quintic
 from .tuning import batch_loss, tune
@@ -448,15 +448,16 @@ def _figures(out, traj, ds, ident, tr, ct0, ct1, p, sim_kw, q_start, mc) -> list
     ax[0].set_xlabel("step")
     ax[0].set_ylabel("loss (identified models)")
     ax[0].set_title("gain tuning")
+    # the tracking error on one perturbed arm (heavier links, a payload), where the gains matter
+    bad = with_payload(p.replace(m1=p.m1 * 1.2, m2=p.m2 * 1.2, I1=p.I1 * 1.2, I2=p.I2 * 1.2), PAYLOAD_MAX)
     for c, style, label in ((ct0, "--", "untuned"), (ct1, "-", "tuned")):
-        run = simulate(p, c, q_start, jnp.zeros(2), **sim_kw)
-        ax[1].plot(np.asarray(run.t), np.asarray(run.q), style, label=[f"q1 {label}", f"q2 {label}"])
-    run = simulate(p, ct0, q_start, jnp.zeros(2), **sim_kw)
-    ax[1].plot(np.asarray(run.t), np.asarray(run.info["q_d"]), ":", color="k", lw=0.8, label=["q_d", None])
+        run = simulate(bad, c, q_start, jnp.zeros(2), **sim_kw)
+        e = np.asarray(run.q - run.info["q_d"])
+        ax[1].plot(np.asarray(run.t), e, style, label=[f"e1 {label}", f"e2 {label}"])
     ax[1].set_xlabel("t (s)")
-    ax[1].set_ylabel("q (rad), true arm")
+    ax[1].set_ylabel("q - q_d (rad)")
     ax[1].legend(fontsize=7)
-    ax[1].set_title("the move on the true arm")
+    ax[1].set_title(f"the move on an arm with +20 % link mass and a {PAYLOAD_MAX} kg payload")
     fig.tight_layout()
     fig.savefig(out / "tuning.png", dpi=120)
     plt.close(fig)
