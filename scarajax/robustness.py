@@ -6,9 +6,10 @@ drawn plants in closed loop as one jit-compiled, vmapped batch per chunk, reduce
 inside the chunk to a few numbers (RMS, maximum and final tracking error, peak torque, a
 divergence flag), and keeps only those and their summary, so `n = 10^6` runs in bounded memory.
 
-**Draws.** Sample `i` depends only on `(key, i)` (through `jax.random.fold_in(key, i)`), never
-on the chunk it falls in or on the device that runs it: chunked, unchunked and sharded runs
-give the same plants. A parameter with relative uncertainty $r$ is
+**Draws.** Sample `i` depends only on `(key, i)` (through `jax.random.fold_in` of the key's
+two streams, parameters and sensor noise, with `i`), never on the chunk it falls in or on the
+device that runs it: chunked, unchunked and sharded runs draw the same plants, bit for bit,
+and their results agree to rounding. A parameter with relative uncertainty $r$ is
 
 $$p = \bar p\,(1 + r u),\qquad u \sim \mathcal U(-1, 1)\ \text{or}\ \mathcal N(0, 1),$$
 
@@ -695,7 +696,10 @@ def monte_carlo(
     over `[0, t1]`, reduced to per-sample metrics by [`trajectory_metrics`][]. The runs go
     `chunk_size` at a time through one jit-compiled `vmap` (compiled once, reused for every
     chunk: the last chunk is padded, never smaller), sharded over the devices of `mesh`.
-    Per-sample results do not depend on `chunk_size`, the devices or `n` (for the first `n`).
+    The draws do not depend on `chunk_size`, the devices or `n` (sample `i` is the same plant
+    in every run); the per-sample results are then the same up to rounding (XLA's code for a
+    batch of another size may round an operation differently, and the closed loop carries the
+    last bit along: measured within 1e-13 relative, most samples bit for bit).
 
     **Arguments:**
     - `controller`: a [`Controller`][], or a dict name -> controller: all are run on the same
