@@ -34,7 +34,10 @@ the same `monte_carlo(...)` on every host (SPMD). Every chunk's inputs are built
 `jax.make_array_from_callback`, which asks each process only for the shards its own devices
 hold (the draw indices are a function of the chunk, so every process can produce them), and
 the per-sample results are replicated at the end of the chunk, so every host ends with all of
-them. One jitted function is compiled per chunk shape and reused for every chunk.
+them. One jitted function is compiled per chunk shape and reused for every chunk. (On CPU
+hosts, JAX needs `jax.config.update("jax_cpu_collectives_implementation", "gloo")` before
+`jax.distributed.initialize()` for the cross-process collectives; the tests run the call in
+two such processes of two devices each and get the single-process results.)
 """
 
 from __future__ import annotations

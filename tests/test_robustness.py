@@ -355,6 +355,59 @@ def test_monte_carlo_sharded_equals_unsharded(mc_chunked, sharded_run):
     _assert_nested_close(out["summary"], json.loads(json.dumps(res.as_dict()["summary"])), _SAME_RUN_RTOL)
 
 
+_TWO_PROCESS_SCRIPT = """
+import sys
+import jax
+jax.config.update("jax_enable_x64", True)
+jax.config.update("jax_cpu_collectives_implementation", "gloo")
+pid, port = int(sys.argv[2]), sys.argv[3]
+jax.distributed.initialize(coordinator_address=f"localhost:{port}", num_processes=2, process_id=pid)
+import importlib.util
+import numpy as np
+spec = importlib.util.spec_from_file_location("case", sys.argv[1])
+case = importlib.util.module_from_spec(spec)
+spec.loader.exec_module(case)
+assert jax.process_count() == 2 and len(jax.devices()) == 4 and len(jax.local_devices()) == 2
+ct, nom, unc, key, kw = case.make_case()
+res = case.monte_carlo(ct, nom, unc, case.N, key, chunk_size=case.CHUNK, **kw)
+assert res.config["processes"] == 2 and res.config["devices"] == 4
+np.savez(sys.argv[4], **res.samples)
+"""
+
+
+@pytest.mark.slow
+def test_monte_carlo_two_processes(mc_chunked, tmp_path):
+    """The multi-host path on one machine: two processes (jax.distributed, gloo collectives on
+    CPU) of two devices each run the same call; each ends with all the per-sample results."""
+    import socket
+
+    res, _ = mc_chunked
+    with socket.socket() as s:
+        s.bind(("localhost", 0))
+        port = str(s.getsockname()[1])
+    script = tmp_path / "two.py"
+    script.write_text(textwrap.dedent(_TWO_PROCESS_SCRIPT))
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2", JAX_PLATFORMS="cpu")
+    outs = [tmp_path / f"p{i}.npz" for i in range(2)]
+    procs = [
+        subprocess.Popen(
+            [sys.executable, str(script), __file__, str(i), port, str(outs[i])],
+            env=env,
+            cwd=ROOT,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+        for i in range(2)
+    ]
+    for p in procs:
+        _, err = p.communicate(timeout=600)
+        assert p.returncode == 0, err[-4000:]
+    a, b = (dict(np.load(o)) for o in outs)
+    _assert_samples_equal(a, b, rtol=0)
+    _assert_samples_equal(res.samples, a)
+
+
 def test_monte_carlo_diverged_member_is_flagged_and_others_intact():
     """Given plants, one with a thousandth of the nominal inertia: computed torque with the
     nominal model is then a ~1000x high-gain loop, unstable at this step."""
