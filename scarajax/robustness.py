@@ -73,7 +73,7 @@ METRICS: tuple[str, ...] = ("rms_error", "max_error", "final_error", "peak_torqu
 QUANTILES: tuple[float, ...] = (0.05, 0.5, 0.95, 0.99)
 """Default quantiles of the summary."""
 
-# A factor must be > 0 for these fields (the others, d_i and D_i, must be >= 0).
+# A factor must be at least `min_factor` for these fields (the others, d_i and D_i, at least 0).
 _POSITIVE = frozenset({"l1", "l2", "m1", "m2", "I1", "I2"})
 
 
