@@ -761,6 +761,9 @@ def _apply_config(parser: argparse.ArgumentParser, argv: Sequence[str] | None, a
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    import jax
+
+    x64 = jax.config.jax_enable_x64  # restored on return: main() may be called in-process
     try:
         if getattr(args, "config", None):
             args = _apply_config(parser, argv, args)
@@ -770,6 +773,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         msg = err.args[0] if isinstance(err, KeyError) and err.args else err
         print(f"scarajax {args.command}: error: {msg}", file=sys.stderr)
         return 2
+    finally:
+        jax.config.update("jax_enable_x64", x64)
 
 
 if __name__ == "__main__":

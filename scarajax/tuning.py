@@ -403,7 +403,6 @@ def tune(
         updates, opt_state = tx.update(g, opt_state, theta)
         return optax.apply_updates(theta, updates), opt_state, value, gnorm
 
-    evaluate = eqx.filter_jit(objective)
     theta, opt_state = theta0, tx.init(theta0)
     t_start = time.perf_counter()
     step_c = step.lower(theta, opt_state).compile() if hasattr(step, "lower") else step
@@ -420,7 +419,9 @@ def tune(
         theta = new_theta
         if progress is not None:
             progress(k + 1, losses[-1], grad_norms[-1])
-    last = float(evaluate(theta))
+    # the loss at the last iterate, from the compiled step (its update is discarded): no
+    # second compilation of the rollout for a forward-only evaluation
+    last = float(step_c(theta, opt_state)[2])
     seconds = time.perf_counter() - t_start
     losses.append(last)
     thetas.append(theta)

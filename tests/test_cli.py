@@ -137,10 +137,13 @@ def test_subcommands_reject_bad_arguments(tmp_path, capsys):
         ["tune", "--model", str(tmp_path / "missing.json")],
         ["demo", "--float32", "--out", str(tmp_path / "d")],
     ]
+    import jax
+
     for argv in cases:
         assert main(argv) == 2, argv
         err = capsys.readouterr().err
         assert "error" in err and "Traceback" not in err, (argv, err)
+        assert jax.config.jax_enable_x64  # main() leaves the caller's precision as it was
 
 
 def test_every_subcommand_has_help(capsys):

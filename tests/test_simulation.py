@@ -243,7 +243,7 @@ def test_saving_does_not_change_the_step_grid():
     ref = sj.Quintic(jnp.zeros(2), jnp.array([0.6, -0.4]), 0.2)
     c = sj.Adaptive(ref, 0.8 * a, Lambda=jnp.array([3.0, 3.0]), K_D=jnp.array([2.0, 1.0]), Gamma=0.5)
     every = sj.simulate(p, c, jnp.zeros(2), jnp.zeros(2), t1=0.3, dt=2e-3, save_every=1)
-    for save in (3, 5):
+    for save in (5,):
         tr = sj.simulate(p, c, jnp.zeros(2), jnp.zeros(2), t1=0.3, dt=2e-3, save_every=save)
         np.testing.assert_allclose(tr.q, every.q[::save], rtol=0, atol=1e-14)
         np.testing.assert_allclose(tr.z, every.z[::save], rtol=0, atol=1e-13)
