@@ -180,7 +180,11 @@ class Dataset(eqx.Module):
         Returns a `Dataset` whose `qd`, `qdd` are replaced by the filtered derivatives (any
         previous values are discarded); `q` is replaced by the smoothed angles when `smooth`
         is true and kept as logged otherwise; `t` and `tau` are unchanged. The filter is zero
-        phase, so `tau` stays aligned with the derivatives. A batch of logs is filtered log by
+        phase, so it adds no lag of its own; but a torque that a digital controller held over
+        each sample interval leads the smooth derivatives at $t_k$ by half a sample (they answer
+        to the mean of the torques held on either side). [`identify`][] pairs them with
+        $(\tau_{k-1} + \tau_k)/2$ for that reason (`torque_hold="zoh"`, its default); when
+        fitting these derivatives yourself, do the same. A batch of logs is filtered log by
         log (`vmap`; the uniform-sampling check is then skipped).
         """
         if jnp.ndim(self.t) > 1:  # a batch of logs: filter each

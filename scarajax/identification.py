@@ -7,15 +7,68 @@ SVD-based least-squares solver, never by the normal equations).
 
 Methods of [`identify`][]:
 
-- `"least_squares"`: batch (weighted) least squares on the stacked regressor, with residuals,
-  the condition number of $A$, parameter covariance and standard errors, and an explicit
-  check of which combinations of $a$ the data do not excite.
+- `"least_squares"`: batch least squares on the stacked regressor, with residuals, the
+  condition number of $A$, parameter covariance and standard errors, and an explicit check of
+  which combinations of $a$ the data do not excite. `weights="per_joint"` makes it a two-step
+  feasible weighted least squares (rows weighted by the inverse residual variance of their joint).
 - `"gradient"`: equation-error fitting of the same torque residual with an optax optimizer
   (L-BFGS by default); it reaches the least-squares answer.
-- `"output_error"`: simulate the arm from the measured torques and fit $a$ to the measured
-  angles by differentiating through the rollouts (diffrax), split into segments with free
-  initial states (multiple shooting) so long logs stay well conditioned. Needs no measured
-  velocities or accelerations.
+- `"output_error"`: simulate the arm from the measured torques (RK4, one step per sample
+  interval) and fit $a$ to the measured angles, split into segments with free initial states
+  (multiple shooting) so long logs stay well conditioned. Needs no measured velocities or
+  accelerations. Solved by Levenberg-Marquardt on the residual vector with the segments'
+  initial states eliminated (Schur complement): an iteration costs one forward-mode pass
+  through the segment rollouts with 11 tangents (7 parameters, 4 initial-state components)
+  and a 7x7 solve, whatever the number of segments, so it vectorizes under `jax.vmap`.
+
+**Output error and torque noise.** Noise in the logged torque is not measurement noise for
+output error: it drives the simulation (an input disturbance), so the angle residual is the
+noise integrated along the segment, strongly correlated in time, plus the angle noise. Two
+residual models (`residual_model`):
+
+- `"white"`: the classical output error, per-joint weights, the residual treated as white.
+  Unbiased only when the torque is (nearly) noise free; with noisy torque its estimates
+  scatter several times more than least squares.
+- `"input_noise"` (default): generalized least squares with the residual covariance of the
+  linearized error system, $\delta x_{l+1} = F_l\,\delta x_l + B_l e_l$, $r_l = \delta q_l + n_l$
+  (torque noise $e$ white per joint, estimated from the second differences of the logged
+  torque; angle noise $n$ white, estimated from what the Savitzky-Golay smoother removes):
+  a Kalman filter along each segment whitens the residual and the Jacobian columns. Because
+  the noise sits in the input, the Jacobian of the simulated angles carries it too, and the
+  fit is biased towards larger inertia (errors in variables: about the torque noise power
+  over the inertial torque power in the band that the weighting keeps, some tenths of a per
+  cent at 1 % noise). The expected score that the noise alone produces is computed by forward-mode
+  differentiation for a few fixed noise draws and the estimate solves the score equation with
+  that offset subtracted. It runs in two phases: the white model from the start (robust far
+  from the answer), then the whitened, bias-corrected fit from its estimate.
+
+**The held torque.** A digital controller holds $\tau_k$ over $[t_k, t_{k+1})$ and logs it.
+The derivatives that a zero-phase filter estimates from the angle samples at $t_k$ are smooth
+across $t_k$: they answer to the mean of the torques held on either side, so the logged
+$\tau_k$ leads the filtered motion by half a sample. Paired as they are, this biases the
+friction by about $-m\,\omega^2\,\Delta t/2$ for a harmonic at $\omega$ on an inertia $m$
+(several per cent of $D$ on a heavy arm at 1 kHz). With `torque_hold="zoh"` (the default) the
+equation-error methods pair the filtered derivatives at $t_k$ with
+$(\tau_{k-1} + \tau_k)/2$ (the first sample keeps $\tau_0$); for a double integrator this is
+exact, since the central second difference of the samples is $\Delta t^2$ times the mean of the
+two held accelerations. `torque_hold="sample"` is for logs whose $\tau_k$ is the instantaneous
+torque at $t_k$ of a continuously varying torque: it is used as it is, and output error
+interpolates it linearly (with `"zoh"` output error holds it, as the controller did).
+Velocities and accelerations that the log itself carries are taken as instantaneous values at
+$t_k$ (under a hold: the right limit, which $\tau_k$ produces), so they are paired with
+$\tau_k$ whatever `torque_hold`.
+
+**Uncertainty.** The joints' torque noise generally differs (a sensor per joint, noise scaled
+to each joint's torque), so the residual variance is estimated per joint,
+$s_j^2 = \sum_{i \in j} r_i^2 / (n - p_j)$ with $p_j$ the leverage of joint $j$'s rows, and the
+covariance of the weighted estimate is the sandwich
+$(A^TWA)^{-1} A^TW\,\mathrm{diag}(s^2)\,WA\,(A^TWA)^{-1}$, which is
+$(A^T\mathrm{diag}(s^{-2})A)^{-1}$ when the rows are weighted by $1/s_j^2$
+(`variance="pooled"` gives the textbook $s^2 (A^TWA)^{-1}$ with one variance for all rows).
+For output error the standard errors are the sandwich with the segments as independent
+clusters (each segment has its own initial state, so its residual depends only on the noise
+inside it); `info["std_gauss_newton"]` keeps the Gauss-Newton value $(J^TW^TWJ)^{-1}$ (which
+is right for the whitened residual and far too small for the white model's).
 
 With `physical=True` the gradient methods keep the estimate physically consistent through a
 reparameterization: $m_{22} = \mathrm{softplus}(\theta_3)$,
@@ -27,32 +80,36 @@ and $D \ge 0$ hold for every value of the unconstrained $\theta$.
 from __future__ import annotations
 
 import warnings
-from typing import Literal
+from typing import Literal, NamedTuple
 
-import diffrax
 import equinox as eqx
 import jax
-import jax.flatten_util
 import jax.numpy as jnp
 import numpy as np
 import optax
-import optimistix as optx
 from jaxtyping import Array, ArrayLike, Float
 
+from ._checks import concrete_or_none
 from .dynamics import forward_dynamics
 from .params import BASE_PARAMETER_NAMES, is_physically_consistent
 from .regressor import regressor
+
+TorqueHold = Literal["zoh", "sample"]
+_TORQUE_HOLDS = ("zoh", "sample")
+_VARIANCES = ("per_joint", "pooled")
+_RESIDUAL_MODELS = ("input_noise", "white")
 
 
 class IdentificationResult(eqx.Module):
     """An estimate of the base parameters with its uncertainty.
 
     **Fields:** `a (7,)` the estimate; `std (7,)` standard errors; `cov (7, 7)` covariance
-    (from the residual variance and $(A^TA)^{-1}$, evaluated at the estimate for every
-    method); `residual_rms (2,)` per joint (N m for equation error, rad for output error);
-    `condition_number` of the column-scaled regressor; `singular_values`; `identifiable (7,)`
-    whether each parameter is determined by the data; `consistent` the physical-consistency
-    check; `method`; `info` extra diagnostics (loss history, iterations, ...).
+    (from per-joint residual variances, see the module docstring; evaluated at the estimate
+    for every method); `residual_rms (2,)` per joint (N m for equation error, rad for output
+    error); `condition_number` of the column-scaled regressor; `singular_values`;
+    `identifiable (7,)` whether each parameter is determined by the data; `consistent` the
+    physical-consistency check; `method`; `info` extra diagnostics (per-joint noise estimate,
+    loss history, iterations, ...).
     """
 
     a: Float[Array, "7"]
@@ -98,10 +155,18 @@ def _row_weights(weights, n: int, dtype) -> Array:
     elif w.shape == (n, 2):
         w = w.reshape(-1)
     else:
-        raise ValueError(f"weights must have shape (2,) (per joint) or ({n}, 2) (per sample); got {w.shape}")
-    if not bool(jnp.all(w > 0)):
+        raise ValueError(
+            f"weights must be 'per_joint', or have shape (2,) (per joint) or ({n}, 2) (per sample); got {w.shape}"
+        )
+    c = concrete_or_none(w)
+    if c is not None and not bool(np.all(c > 0)):
         raise ValueError("weights must be positive")
     return w
+
+
+def _check_option(value, allowed, name: str, func: str) -> None:
+    if value not in allowed:
+        raise ValueError(f"{func}: {name} must be one of {allowed}; got {value!r}")
 
 
 def unidentifiable_combinations(vt: np.ndarray, s: np.ndarray, scale: np.ndarray, tol: float) -> list[str]:
@@ -116,11 +181,71 @@ def unidentifiable_combinations(vt: np.ndarray, s: np.ndarray, scale: np.ndarray
     return out
 
 
+class _Solve(NamedTuple):
+    """Column-scaled SVD solution of a weighted least-squares problem."""
+
+    a: Array  # (7,)
+    s: Array  # (7,) singular values of W^1/2 A / scale
+    U: Array  # (m, 7)
+    Vt: Array  # (7, 7)
+    scale: Array  # (7,) column norms of W^1/2 A
+    keep: Array  # (7,) singular values above the rank tolerance
+    s_inv: Array  # (7,) 1/s on the kept ones, 0 elsewhere
+
+
+def _svd_solve(A, y, w, tol) -> _Solve:
+    """Column-scaled SVD least squares (jittable)."""
+    sw = jnp.sqrt(w)
+    Aw, yw = A * sw[:, None], y * sw
+    scale = jnp.linalg.norm(Aw, axis=0)
+    scale = jnp.where(scale > 0, scale, 1.0)
+    U, s, Vt = jnp.linalg.svd(Aw / scale, full_matrices=False)
+    keep = s > tol * s[0]
+    s_inv = jnp.where(keep, 1.0 / jnp.where(keep, s, 1.0), 0.0)
+    a = (Vt.T @ (s_inv * (U.T @ yw))) / scale
+    return _Solve(a, s, U, Vt, scale, keep, s_inv)
+
+
+def _per_joint_variance(sol: _Solve, r: Array) -> Array:
+    r"""$s_j^2 = \sum_{i \in j} r_i^2 / (n - p_j)$ for rows alternating joint 1, joint 2, with
+    $p_j$ the summed leverages of joint $j$'s rows (they add up to the rank)."""
+    leverage = jnp.sum(jnp.where(sol.keep, sol.U**2, 0.0), axis=1).reshape(-1, 2)
+    r2 = (r**2).reshape(-1, 2)
+    return jnp.sum(r2, axis=0) / jnp.maximum(r2.shape[0] - jnp.sum(leverage, axis=0), 1.0)
+
+
+def _covariance(sol: _Solve, r_w: Array, variance: str, rho: float = 0.0) -> tuple[Array, Array]:
+    """Covariance of the estimate from the weighted residual `r_w`, and the residual variance
+    (per joint, or pooled and repeated), both in the weighted units. `rho`: the correlation of
+    the noise of neighbouring samples of one joint (rows two apart), 0.5 for the centred torque."""
+    U2 = sol.U.reshape(-1, 2, 7) if sol.U.shape[0] % 2 == 0 else sol.U[:, None, :]
+    if variance == "pooled":
+        rank = jnp.sum(sol.keep)
+        s2 = (r_w @ r_w) / jnp.maximum(r_w.shape[0] - rank, 1)
+        sigma2 = jnp.full(U2.shape[1], s2)
+    else:
+        sigma2 = _per_joint_variance(sol, r_w)
+    meat = jnp.einsum("nji,j,njk->ik", U2, sigma2, U2)  # U^T diag(s^2) U
+    if rho:
+        lag = jnp.einsum("nji,j,njk->ik", U2[1:], sigma2, U2[:-1])
+        meat = meat + rho * (lag + lag.T)
+    B = sol.Vt.T * sol.s_inv  # V s^-1
+    cov = (B @ meat @ B.T) / jnp.outer(sol.scale, sol.scale)
+    return cov, sigma2
+
+
+def _noise_floor(var: Array) -> Array:
+    """Keep per-joint variances positive (noise-free logs) without changing real ones."""
+    return var + 1e-12 * jnp.max(var) + jnp.finfo(var.dtype).tiny
+
+
 def least_squares(
     A: Float[ArrayLike, "m 7"],
     y: Float[ArrayLike, " m"],
     *,
     weights: Float[ArrayLike, " m"] | None = None,
+    variance: Literal["per_joint", "pooled"] = "per_joint",
+    noise_correlation: float = 0.0,
     tol: float = 1e-7,
     on_unidentifiable: Literal["raise", "warn"] = "raise",
 ) -> IdentificationResult:
@@ -131,16 +256,30 @@ def least_squares(
     combinations of $a$ the data do not excite: `on_unidentifiable="raise"` (default) raises a
     `ValueError` naming them; `"warn"` warns and returns the minimum-norm estimate, with those
     parameters flagged in `identifiable` and infinite standard errors.
+
+    `variance="per_joint"` (default) takes the rows to alternate joint 1, joint 2 (as
+    [`stack_regressor`][] orders them) and estimates the residual variance of each joint's
+    (weighted) rows separately; the covariance is then the sandwich of the module docstring.
+    `"pooled"`: one residual variance for all rows, $s^2 (A^TWA)^{-1}$.
+    `noise_correlation`: the correlation $\rho$ between the noise of neighbouring samples of
+    one joint (rows two apart), which adds $\rho$ times the lag-one cross products to the
+    middle of the sandwich: $0.5$ when each $y$ is the mean of two neighbouring white samples
+    (the centred torque of `torque_hold="zoh"`), $0$ for white noise.
     """
+    if not 0.0 <= noise_correlation <= 0.5:
+        raise ValueError(f"least_squares: noise_correlation must be in [0, 0.5]; got {noise_correlation!r}")
     A = jnp.asarray(A)
     y = jnp.asarray(y, A.dtype)
     if A.ndim != 2 or A.shape[1] != 7 or y.shape != (A.shape[0],):
         raise ValueError(f"least_squares: A must be (m, 7) and y (m,); got {A.shape}, {y.shape}")
+    _check_option(variance, _VARIANCES, "variance", "least_squares")
     m = A.shape[0]
+    if variance == "per_joint" and m % 2:
+        raise ValueError(f"least_squares: variance='per_joint' needs rows alternating the two joints; got {m} rows")
     w = jnp.ones(m, A.dtype) if weights is None else jnp.asarray(weights, A.dtype)
-    a, s, Vt, scale, keep, s_inv, r = _svd_solve(A, y, w, tol)
-    s_np, vt_np = np.asarray(s), np.asarray(Vt)
-    combos = unidentifiable_combinations(vt_np, s_np, np.asarray(scale), tol)
+    sol = _svd_solve(A, y, w, tol)
+    s_np, vt_np = np.asarray(sol.s), np.asarray(sol.Vt)
+    combos = unidentifiable_combinations(vt_np, s_np, np.asarray(sol.scale), tol)
     if combos:
         msg = (
             "the data do not excite these combinations of the base parameters (singular values "
@@ -151,28 +290,263 @@ def least_squares(
                 msg + ". Use richer excitation, or on_unidentifiable='warn' for the minimum-norm estimate."
             )
         warnings.warn(msg, stacklevel=2)
-    rank = int(np.sum(np.asarray(keep)))
-    dof = max(m - rank, 1)
-    sigma2 = (r @ r) / dof
-    cov_theta = (Vt.T * s_inv**2) @ Vt
-    cov = sigma2 * cov_theta / jnp.outer(scale, scale)
+    rank = int(np.sum(np.asarray(sol.keep)))
     # a parameter is identifiable when it has no component along an unexcited direction
-    weak = Vt[~keep] if combos else jnp.zeros((0, 7), A.dtype)
+    weak = sol.Vt[~sol.keep] if combos else jnp.zeros((0, 7), A.dtype)
     identifiable = jnp.all(jnp.abs(weak) < 1e-6, axis=0) if combos else jnp.ones(7, bool)
-    std = jnp.where(identifiable, jnp.sqrt(jnp.diag(cov)), jnp.inf)
-    res = (A @ a - y).reshape(-1, 2) if m % 2 == 0 else (A @ a - y)[:, None]
+    info = dict(rank=rank, unidentifiable=combos)
+    return _equation_error_result(sol.a, A, y, w, sol, identifiable, variance, noise_correlation, "least_squares", info)
+
+
+def _equation_error_result(a, A, y, w, sol: _Solve, identifiable, variance, rho, method, info) -> IdentificationResult:
+    """Residuals, covariance and standard errors of an equation-error estimate `a`."""
+    r = A @ a - y
+    cov, _ = _covariance(sol, jnp.sqrt(w) * r, variance, rho)
+    res = r.reshape(-1, 2) if r.shape[0] % 2 == 0 else r[:, None]
+    info = dict(info)
+    if variance == "per_joint":
+        # per-joint std of the residual rows (N m); of the sensor noise when the rows are white,
+        # the sensor noise / sqrt(2) for the centred torque (rho = 0.5)
+        info["noise_std"] = jnp.sqrt(_per_joint_variance(sol, r))
     return IdentificationResult(
         a=a,
-        std=std,
+        std=jnp.where(identifiable, jnp.sqrt(jnp.diag(cov)), jnp.inf),
         cov=cov,
         residual_rms=jnp.sqrt(jnp.mean(res**2, axis=0)),
-        condition_number=s[0] / s[-1],
-        singular_values=s,
+        condition_number=sol.s[0] / sol.s[-1],
+        singular_values=sol.s,
         identifiable=identifiable,
         consistent=is_physically_consistent(a),
-        method="least_squares",
-        info=dict(rank=rank, unidentifiable=combos, cov_unit=cov_theta / jnp.outer(scale, scale)),
+        method=method,
+        info=info,
     )
+
+
+# ----------------------------------------------------------------------------------------------
+# Equation error (least squares, gradient)
+
+
+def _centred_torque(tau: Array) -> Array:
+    r"""$(\tau_{k-1} + \tau_k)/2$, the mean of the torques held on either side of $t_k$ (the
+    first sample keeps $\tau_0$)."""
+    return jnp.concatenate([tau[:1], 0.5 * (tau[1:] + tau[:-1])])
+
+
+def _equation_error_data(ds, window: int, order: int, torque_hold: str):
+    """`q, qd, qdd` (the log's own derivatives, or filtered ones), the torque paired with them,
+    and the correlation of neighbouring samples' noise in that torque (0.5 when centred)."""
+    tau = jnp.asarray(ds.tau)
+    if ds.qd is not None and ds.qdd is not None:
+        return ds.q, ds.qd, ds.qdd, tau, 0.0
+    d = ds.with_derivatives(window=window, order=order)
+    if torque_hold == "zoh":
+        return d.q, d.qd, d.qdd, _centred_torque(tau), 0.5
+    return d.q, d.qd, d.qdd, tau, 0.0
+
+
+def _weights_for(weights, A, y, n: int, tol: float) -> Array:
+    """Row weights; `"per_joint"`: the inverse per-joint residual variance of an unweighted fit."""
+    if isinstance(weights, str):
+        if weights != "per_joint":
+            raise ValueError(f"identify: weights must be 'per_joint', an array or None; got {weights!r}")
+        ols = _svd_solve(A, y, jnp.ones_like(y), tol)
+        var = _noise_floor(_per_joint_variance(ols, A @ ols.a - y))
+        return jnp.tile(1.0 / var, n)
+    return _row_weights(weights, n, A.dtype)
+
+
+def identify(
+    dataset,
+    method: Literal["least_squares", "gradient", "output_error"] = "least_squares",
+    *,
+    weights: Literal["per_joint"] | Float[ArrayLike, "*w"] | None = None,
+    variance: Literal["per_joint", "pooled"] = "per_joint",
+    torque_hold: TorqueHold = "zoh",
+    window: int = 51,
+    order: int = 3,
+    physical: bool = False,
+    a0: Float[ArrayLike, "7"] | None = None,
+    optimizer: optax.GradientTransformation | None = None,
+    steps: int | None = None,
+    segment: int = 200,
+    residual_model: Literal["input_noise", "white"] = "input_noise",
+    on_unidentifiable: Literal["raise", "warn"] = "raise",
+) -> IdentificationResult:
+    r"""Estimate the base parameters from a log.
+
+    **Arguments:**
+    - `dataset`: a `scarajax.Dataset` (`t, q, tau`, optionally measured `qd, qdd`).
+    - `method`: `"least_squares"`, `"gradient"` (equation error) or `"output_error"`.
+    - `weights`: of the torque residual: `None` (unweighted), `"per_joint"` (two-step feasible
+      weighted least squares: an unweighted fit estimates each joint's residual variance, and
+      the rows are weighted by its inverse, which is efficient when the joints' torque noise
+      differs), or per-joint `(2,)` / per-sample `(n, 2)` weights.
+    - `variance`: `"per_joint"` (default) or `"pooled"` residual variance for the standard
+      errors (module docstring).
+    - `torque_hold`: `"zoh"` (default) when each logged $\tau_k$ was held over
+      $[t_k, t_{k+1})$ (a digital controller's command), `"sample"` when it is the
+      instantaneous torque at $t_k$; see the module docstring.
+    - `window, order`: Savitzky-Golay differentiation of `q` when `qd, qdd` are not measured
+      (equation-error methods; output error uses them only for the initial states).
+    - `physical`: keep the estimate physically consistent (gradient methods).
+    - `a0`: initial estimate for the gradient methods (default: the least-squares estimate,
+      itself from the filtered derivatives, projected to the consistent set if `physical`).
+    - `optimizer`: an optax optimizer; default `optax.lbfgs()` for equation error and the
+      structured Levenberg-Marquardt (module docstring) for output error. `steps`: its
+      iterations (default 300 for equation error, 10 for output error).
+    - `segment`: samples per shooting segment for output error.
+    - `residual_model`: output error's model of the angle residual, `"input_noise"` (default)
+      or `"white"` (module docstring).
+    """
+    methods = ("least_squares", "gradient", "output_error")
+    _check_option(method, methods, "method", "identify")
+    _check_option(torque_hold, _TORQUE_HOLDS, "torque_hold", "identify")
+    _check_option(variance, _VARIANCES, "variance", "identify")
+    q, qd, qdd, tau, rho = _equation_error_data(dataset, window, order, torque_hold)
+    n = q.shape[0]
+    A = stack_regressor(q, qd, qdd)
+    y = tau.reshape(-1)
+    w = _weights_for(weights, A, y, n, 1e-7)
+    ls = least_squares(A, y, weights=w, variance=variance, noise_correlation=rho, on_unidentifiable=on_unidentifiable)
+    if method == "least_squares":
+        return ls
+    if method == "gradient":
+        optimizer = optax.lbfgs() if optimizer is None else optimizer
+        steps = 300 if steps is None else steps
+        sw = jnp.sqrt(w)
+        Aw, yw = A * sw[:, None], y * sw
+        # optimize in column-normalized coordinates (units of N m at the data's scale)
+        col = jnp.linalg.norm(Aw, axis=0)
+        col = jnp.where(col > 0, col, 1.0)
+        yscale = jnp.sqrt(jnp.mean(yw**2))
+
+        def to_a(x):
+            return consistent_from_theta(x) if physical else x / col * yscale * jnp.sqrt(yw.shape[0])
+
+        if physical:
+            x0 = theta_from_consistent(ls.a if a0 is None else jnp.asarray(a0, A.dtype))
+        else:
+            x0 = (
+                jnp.zeros(7, A.dtype) if a0 is None else jnp.asarray(a0, A.dtype) * col / yscale / jnp.sqrt(yw.shape[0])
+            )
+        loss = lambda x: jnp.mean(((Aw @ to_a(x) - yw) / yscale) ** 2)  # noqa: E731
+        x, losses = jax.jit(lambda x0: _minimize(loss, x0, optimizer, steps))(x0)
+        sol = _svd_solve(A, y, w, 1e-7)
+        info = dict(loss=np.asarray(losses), rank=ls.info["rank"])
+        return _equation_error_result(to_a(x), A, y, w, sol, ls.identifiable, variance, rho, "gradient", info)
+    start = ls.a if a0 is None else jnp.asarray(a0, A.dtype)
+    dt = _sample_step(dataset)
+    _check_option(residual_model, _RESIDUAL_MODELS, "residual_model", "identify")
+    out = jax.jit(
+        lambda ds, a_start, qd_log: _output_error(
+            ds,
+            a_start,
+            dt=dt,
+            window=window,
+            order=order,
+            optimizer=optimizer,
+            steps=_oe_steps(steps),
+            segment=segment,
+            torque_hold=torque_hold,
+            physical=physical,
+            residual_model=residual_model,
+            qd_log=qd_log,
+        )
+    )(dataset.replace(qd=None, qdd=None), start, dataset.qd)
+    a = out["a"]
+    return IdentificationResult(
+        a=a,
+        std=out["std"],
+        cov=out["cov"],
+        residual_rms=out["residual_rms"],
+        condition_number=ls.condition_number,
+        singular_values=ls.singular_values,
+        identifiable=ls.identifiable,
+        consistent=is_physically_consistent(a),
+        method="output_error",
+        info=dict(
+            std_gauss_newton=out["std_gauss_newton"],
+            residual_rms_history=np.asarray(out["rms_history"]),
+            accepted=np.asarray(out["accepted"]),
+            noise_score=out["noise_bias"],
+            segment=min(segment, dataset.n),
+            segments=dataset.n // min(segment, dataset.n),
+        ),
+    )
+
+
+def _oe_steps(steps):
+    return 10 if steps is None else int(steps)
+
+
+def _sample_step(ds) -> float:
+    dt_all = np.diff(np.asarray(ds.t))
+    dt = float(np.median(dt_all))
+    if not np.allclose(dt_all, dt, rtol=1e-6, atol=0):
+        raise ValueError("identify(method='output_error') needs uniformly sampled data")
+    return dt
+
+
+def fit_least_squares(
+    dataset,
+    *,
+    window: int = 51,
+    order: int = 3,
+    weights: Literal["per_joint"] | Float[ArrayLike, "*w"] | None = None,
+    torque_hold: TorqueHold = "zoh",
+    return_std: bool = False,
+) -> Float[Array, "7"] | tuple[Float[Array, "7"], Float[Array, "7"]]:
+    """The least-squares estimate alone, as a pure function (jit / `jax.vmap` over logs);
+    derivatives by Savitzky-Golay filtering unless the log has them. `weights` and
+    `torque_hold` as in [`identify`][]; `return_std=True` also returns the standard errors
+    (per-joint residual variance). No rank checks: use [`identify`][] for diagnostics."""
+    _check_option(torque_hold, _TORQUE_HOLDS, "torque_hold", "fit_least_squares")
+    q, qd, qdd, tau, rho = _equation_error_data(dataset, window, order, torque_hold)
+    A = stack_regressor(q, qd, qdd)
+    y = tau.reshape(-1)
+    w = _weights_for(weights, A, y, q.shape[0], 1e-7)
+    sol = _svd_solve(A, y, w, 1e-7)
+    if not return_std:
+        return sol.a
+    cov, _ = _covariance(sol, jnp.sqrt(w) * (A @ sol.a - y), "per_joint", rho)
+    return sol.a, jnp.sqrt(jnp.diag(cov))
+
+
+def fit_output_error(
+    dataset,
+    a_start: Float[ArrayLike, "7"],
+    *,
+    dt: float,
+    window: int = 51,
+    order: int = 3,
+    segment: int = 200,
+    optimizer: optax.GradientTransformation | None = None,
+    steps: int | None = None,
+    torque_hold: TorqueHold = "zoh",
+    physical: bool = False,
+    residual_model: Literal["input_noise", "white"] = "input_noise",
+    return_std: bool = False,
+) -> Float[Array, "7"] | tuple[Float[Array, "7"], Float[Array, "7"]]:
+    """The output-error estimate alone, as a pure function: jit it, or `jax.vmap` it over
+    logs (e.g. noise seeds). `dt` is the (uniform) sample step; initial segment states come
+    from Savitzky-Golay filtering of `q`. `return_std=True` also returns the (segment-clustered)
+    standard errors. See [`identify`][] for the arguments and the full result."""
+    _check_option(torque_hold, _TORQUE_HOLDS, "torque_hold", "fit_output_error")
+    _check_option(residual_model, _RESIDUAL_MODELS, "residual_model", "fit_output_error")
+    out = _output_error(
+        dataset,
+        jnp.asarray(a_start),
+        dt=dt,
+        window=window,
+        order=order,
+        optimizer=optimizer,
+        steps=_oe_steps(steps),
+        segment=segment,
+        torque_hold=torque_hold,
+        physical=physical,
+        residual_model=residual_model,
+    )
+    return (out["a"], out["std"]) if return_std else out["a"]
 
 
 # ----------------------------------------------------------------------------------------------
@@ -201,9 +575,6 @@ def theta_from_consistent(a: Float[Array, "7"]) -> Float[Array, "7"]:
     return jnp.concatenate([jnp.stack([M12, _softplus_inv(margin), _softplus_inv(m22)]), _softplus_inv(a[3:5]), a[5:7]])
 
 
-# ----------------------------------------------------------------------------------------------
-
-
 def _minimize(loss, x0, optimizer, steps: int):
     """Run an optax optimizer for `steps` iterations in one `lax.scan`; returns (x, losses).
 
@@ -228,274 +599,316 @@ def _minimize(loss, x0, optimizer, steps: int):
     return x, losses
 
 
-def _needs_derivatives(ds, window: int, order: int):
-    if ds.qd is not None and ds.qdd is not None:
-        return ds.q, ds.qd, ds.qdd
-    ds2 = ds.with_derivatives(window=window, order=order)
-    return ds2.q, ds2.qd, ds2.qdd
+# ----------------------------------------------------------------------------------------------
+# Output error
 
 
-def _equation_error_result(a, A, y, method, info, ls: IdentificationResult) -> IdentificationResult:
-    r"""Uncertainty of an equation-error estimate: $\sigma^2 (A^TWA)^{-1}$ at the estimate."""
-    r = A @ a - y
-    sigma2 = (r @ r) / max(A.shape[0] - ls.info["rank"], 1)
-    cov = sigma2 * ls.info["cov_unit"]
-    return IdentificationResult(
-        a=a,
-        std=jnp.where(ls.identifiable, jnp.sqrt(jnp.diag(cov)), jnp.inf),
-        cov=cov,
-        residual_rms=jnp.sqrt(jnp.mean(r.reshape(-1, 2) ** 2, axis=0)),
-        condition_number=ls.condition_number,
-        singular_values=ls.singular_values,
-        identifiable=ls.identifiable,
-        consistent=is_physically_consistent(a),
-        method=method,
-        info=info,
-    )
+def _savgol_smoothing_weights(window: int, order: int) -> np.ndarray:
+    """Centre-row Savitzky-Golay smoothing weights (NumPy, for shapes fixed at trace time)."""
+    h = window // 2
+    u = (np.arange(window) - h) / max(h, 1)
+    A = u[:, None] ** np.arange(order + 1)
+    return (A @ np.linalg.pinv(A))[h]
 
 
-def identify(
-    dataset,
-    method: Literal["least_squares", "gradient", "output_error"] = "least_squares",
-    *,
-    weights: Float[ArrayLike, "*w"] | None = None,
-    window: int = 51,
-    order: int = 3,
-    physical: bool = False,
-    a0: Float[ArrayLike, "7"] | None = None,
-    optimizer: optax.GradientTransformation | None = None,
-    steps: int | None = None,
-    segment: int = 200,
-    interpolation: Literal["zoh", "linear"] = "zoh",
-    on_unidentifiable: Literal["raise", "warn"] = "raise",
-) -> IdentificationResult:
-    r"""Estimate the base parameters from a log.
-
-    **Arguments:**
-    - `dataset`: a `scarajax.Dataset` (`t, q, tau`, optionally measured `qd, qdd`).
-    - `method`: `"least_squares"`, `"gradient"` (equation error) or `"output_error"`.
-    - `weights`: per-joint `(2,)` or per-sample `(n, 2)` weights of the torque residual.
-    - `window, order`: Savitzky-Golay differentiation of `q` when `qd, qdd` are not measured
-      (equation-error methods; output error uses them only for the initial states).
-    - `physical`: keep the estimate physically consistent (gradient methods).
-    - `a0`: initial estimate for the gradient methods (default: the least-squares estimate,
-      itself from the filtered derivatives, projected to the consistent set if `physical`).
-    - `optimizer`: an optax optimizer; default `optax.lbfgs()` for equation error and
-      Levenberg-Marquardt (optimistix) on the residuals for output error. `steps`: its
-      iterations (default 300 for equation error, 200 for output error, at most).
-    - `segment`: samples per shooting segment for output error.
-    - `interpolation`: how the torque is held between samples in the output-error simulation:
-      `"zoh"` (as a digital controller applies it) or `"linear"`.
-    """
-    methods = ("least_squares", "gradient", "output_error")
-    if method not in methods:
-        raise ValueError(f"identify: method must be one of {methods}; got {method!r}")
-    q, qd, qdd = _needs_derivatives(dataset, window, order)
-    n = q.shape[0]
-    A = stack_regressor(q, qd, qdd)
-    y = jnp.asarray(dataset.tau).reshape(-1)
-    w = _row_weights(weights, n, A.dtype)
-    ls = least_squares(A, y, weights=w, on_unidentifiable=on_unidentifiable)
-    if method == "least_squares":
-        return ls
-    if method == "gradient":
-        optimizer = optax.lbfgs() if optimizer is None else optimizer
-        steps = 300 if steps is None else steps
-        sw = jnp.sqrt(w)
-        Aw, yw = A * sw[:, None], y * sw
-        # optimize in column-normalized coordinates (units of N m at the data's scale)
-        col = jnp.linalg.norm(Aw, axis=0)
-        col = jnp.where(col > 0, col, 1.0)
-        yscale = jnp.sqrt(jnp.mean(yw**2))
-
-        def to_a(x):
-            return consistent_from_theta(x) if physical else x / col * yscale * jnp.sqrt(yw.shape[0])
-
-        if physical:
-            x0 = theta_from_consistent(ls.a if a0 is None else jnp.asarray(a0, A.dtype))
-        else:
-            x0 = (
-                jnp.zeros(7, A.dtype) if a0 is None else jnp.asarray(a0, A.dtype) * col / yscale / jnp.sqrt(yw.shape[0])
-            )
-        loss = lambda x: jnp.mean(((Aw @ to_a(x) - yw) / yscale) ** 2)  # noqa: E731
-        x, losses = jax.jit(lambda x0: _minimize(loss, x0, optimizer, steps))(x0)
-        return _equation_error_result(to_a(x), Aw, yw, "gradient", dict(loss=np.asarray(losses)), ls)
-    start = ls.a if a0 is None else jnp.asarray(a0, A.dtype)
-    return _output_error(
-        dataset,
-        start,
-        q,
-        qd,
-        optimizer,
-        200 if steps is None else steps,
-        segment,
-        interpolation,
-        physical,
-        ls,
-        _sample_step(dataset),
-    )
+def _rk4_step(a, q, v, u0, u1, dt, torque_hold):
+    """One classical RK4 step over a sample interval, the torque held (`"zoh"`) or
+    interpolated linearly from `u0` to `u1` (`"sample"`)."""
+    um, ue = (u0, u0) if torque_hold == "zoh" else (0.5 * (u0 + u1), u1)
+    a1 = forward_dynamics(a, q, v, u0)
+    v2 = v + 0.5 * dt * a1
+    a2 = forward_dynamics(a, q + 0.5 * dt * v, v2, um)
+    v3 = v + 0.5 * dt * a2
+    a3 = forward_dynamics(a, q + 0.5 * dt * v2, v3, um)
+    v4 = v + dt * a3
+    a4 = forward_dynamics(a, q + dt * v3, v4, ue)
+    return q + dt / 6 * (v + 2 * v2 + 2 * v3 + v4), v + dt / 6 * (a1 + 2 * a2 + 2 * a3 + a4)
 
 
-def _sample_step(ds) -> float:
-    dt_all = np.diff(np.asarray(ds.t))
-    dt = float(np.median(dt_all))
-    if not np.allclose(dt_all, dt, rtol=1e-6, atol=0):
-        raise ValueError("identify(method='output_error') needs uniformly sampled data")
-    return dt
-
-
-def fit_output_error(
-    dataset,
-    a_start: Float[ArrayLike, "7"],
-    *,
-    dt: float,
-    window: int = 51,
-    order: int = 3,
-    segment: int = 200,
-    optimizer: optax.GradientTransformation | None = None,
-    steps: int = 200,
-    interpolation: Literal["zoh", "linear"] = "zoh",
-    physical: bool = False,
-) -> Float[Array, "7"]:
-    """The output-error estimate alone, as a pure function: jit it, or `jax.vmap` it over
-    logs (e.g. noise seeds). `dt` is the (uniform) sample step; initial segment states come
-    from Savitzky-Golay filtering of `q`. See [`identify`][] for the full result."""
+def _output_error(
+    ds, a_start, *, dt, window, order, optimizer, steps, segment, torque_hold, physical, residual_model, qd_log=None
+) -> dict:
+    """Multiple-shooting output error; pure (jit / vmap). Returns a dict of arrays."""
     from .filtering import differentiate
 
-    q_f, qd_f, _ = differentiate(dataset.t, dataset.q, window=window, order=order)
-    return _output_error(
-        dataset, jnp.asarray(a_start), q_f, qd_f, optimizer, steps, segment, interpolation, physical, None, dt
-    )[0]
-
-
-def fit_least_squares(dataset, *, window: int = 51, order: int = 3, weights=None) -> Float[Array, "7"]:
-    """The least-squares estimate alone, as a pure function (jit / `jax.vmap` over logs);
-    derivatives by Savitzky-Golay filtering unless the log has them. No rank checks: use
-    [`identify`][] for diagnostics."""
-    q, qd, qdd = _needs_derivatives(dataset, window, order)
-    A = stack_regressor(q, qd, qdd)
-    y = jnp.asarray(dataset.tau).reshape(-1)
-    w = _row_weights(weights, q.shape[0], A.dtype) if weights is not None else jnp.ones_like(y)
-    return _svd_solve(A, y, w, 1e-7)[0]
-
-
-def _svd_solve(A, y, w, tol):
-    """Column-scaled SVD least squares (jittable): returns a, s, Vt, scale, keep, residual."""
-    sw = jnp.sqrt(w)
-    Aw, yw = A * sw[:, None], y * sw
-    scale = jnp.linalg.norm(Aw, axis=0)
-    scale = jnp.where(scale > 0, scale, 1.0)
-    U, s, Vt = jnp.linalg.svd(Aw / scale, full_matrices=False)
-    keep = s > tol * s[0]
-    s_inv = jnp.where(keep, 1.0 / jnp.where(keep, s, 1.0), 0.0)
-    a = (Vt.T @ (s_inv * (U.T @ yw))) / scale
-    return a, s, Vt, scale, keep, s_inv, Aw @ a - yw
-
-
-def _output_error(ds, a_start, q_f, qd_f, optimizer, steps, segment, interpolation, physical, ls, dt):
     q_meas = jnp.asarray(ds.q)
     tau = jnp.asarray(ds.tau)
+    dtype = q_meas.dtype
     n = q_meas.shape[0]
     L = int(min(segment, n))
     if L < 3:
         raise ValueError(f"identify: segment must be at least 3 samples; got {segment}")
     S = n // L
     used = S * L
+    q_s, qd_f, qdd_f = differentiate(ds.t, q_meas, window=window, order=order)
+    qd_init = qd_f if qd_log is None else jnp.asarray(qd_log)
     qs = q_meas[:used].reshape(S, L, 2)
     taus = tau[:used].reshape(S, L, 2)
     tau_next = jnp.concatenate([tau[1 : used + 1], tau[used - 1 : used]])[:used].reshape(S, L, 2)
-    x0_q = q_f[:used].reshape(S, L, 2)[:, 0]
-    x0_qd = qd_f[:used].reshape(S, L, 2)[:, 0]
-    solver = _rk4()
-
-    def field(tt, state, args):
-        a, tk, t0, t1 = args
-        s = (tt - t0) / (t1 - t0)
-        u = tk[0] if interpolation == "zoh" else tk[0] + s * (tk[1] - tk[0])
-        qq, vv = state
-        return vv, forward_dynamics(a, qq, vv, u)
-
-    term = diffrax.ODETerm(field)
-
-    def rollout(a, q0, v0, tau_seg, tau_seg_next):
-        # One step of the diffrax RK4 solver per sample interval, the torque held (or
-        # interpolated) over it; `solver.step` directly, since each interval is exactly one step.
-        def step(state, inp):
-            k, tk0, tk1 = inp
-            t0 = k * dt
-            args = (a, (tk0, tk1), t0, t0 + dt)
-            new, _, _, _, _ = solver.step(term, t0, t0 + dt, state, args, None, made_jump=False)
-            return new, state[0]
-
-        _, qsim = jax.lax.scan(step, (q0, v0), (jnp.arange(L, dtype=q0.dtype), tau_seg, tau_seg_next))
-        return qsim  # angle at each sample (before its interval)
-
-    q_scale = jnp.maximum(jnp.std(q_meas, axis=0), 1e-6)
     a_scale = jnp.where(jnp.abs(a_start) > 0, jnp.abs(a_start), 1.0)
-    v_scale = jnp.maximum(jnp.std(qd_f, axis=0), 1e-3)
+    v_scale = jnp.maximum(jnp.std(qd_init, axis=0), 1e-3)
+    z0 = jnp.concatenate([q_s[:used:L], qd_init[:used:L] / v_scale], axis=1)  # (S, 4) segment initial states
+    x0a = theta_from_consistent(a_start) if physical else a_start / a_scale
 
-    def unpack(x):
-        a = consistent_from_theta(x["a"]) if physical else x["a"] * a_scale
-        return a, x["q0"], x["v0"] * v_scale
+    def to_a(xa):
+        return consistent_from_theta(xa) if physical else xa * a_scale
 
-    def residuals(x):
-        a, q0, v0 = unpack(x)
-        qsim = jax.vmap(rollout, in_axes=(None, 0, 0, 0, 0))(a, q0, v0, taus, tau_next)
-        return (qsim - qs) / q_scale
+    def segment_residual(xa, z, tau_s, tau_next_s, q_s):
+        a = to_a(xa)
 
-    def loss(x):
-        return jnp.mean(residuals(x) ** 2)
+        def step(state, u):
+            qq, vv = state
+            return _rk4_step(a, qq, vv, u[0], u[1], dt, torque_hold), qq
 
-    x0 = dict(
-        a=theta_from_consistent(a_start) if physical else a_start / a_scale,
-        q0=x0_q,
-        v0=x0_qd / v_scale,
-    )
-    if optimizer is None:
-        # Output error is a nonlinear least-squares problem: Levenberg-Marquardt (optimistix)
-        # on the residual vector converges in tens of iterations where first-order methods
-        # crawl along the valley between parameters and segment initial states.
-        def solve(x0):
-            sol = optx.least_squares(
-                lambda x, _: residuals(x),
-                optx.LevenbergMarquardt(rtol=1e-10, atol=1e-12),
-                x0,
-                max_steps=steps,
-                throw=False,
-            )
-            return sol.value, jnp.stack([loss(x0), loss(sol.value)])
+        _, qsim = jax.lax.scan(step, (z[:2], z[2:] * v_scale), (tau_s, tau_next_s))
+        return qsim - q_s  # (L, 2): the angle at each sample, before its interval
 
-        x, losses = jax.jit(solve)(x0)
+    def residuals(xa, z):
+        return jax.vmap(segment_residual, in_axes=(None, 0, 0, 0, 0))(xa, z, taus, tau_next, qs)
+
+    def linearize(xa, z):
+        def one(zs, tau_s, tau_next_s, q_s):
+            f = lambda xa, zs: (segment_residual(xa, zs, tau_s, tau_next_s, q_s),) * 2  # noqa: E731
+            (Ja, Jz), r = jax.jacfwd(f, argnums=(0, 1), has_aux=True)(xa, zs)
+            return r, Ja, Jz
+
+        return jax.vmap(one)(z, taus, tau_next, qs)  # (S, L, 2), (S, L, 2, 7), (S, L, 2, 4)
+
+    if residual_model == "input_noise":
+        h = window // 2
+        # the white part of the logged torque, its sensor noise, from the second differences
+        # (E (e_{k+1} - 2 e_k + e_{k-1})^2 = 6 s_e^2; a smooth torque adds next to nothing)
+        s_e2 = _noise_floor(jnp.mean((tau[2:] - 2 * tau[1:-1] + tau[:-2]) ** 2, axis=0) / 6)
+        # the angle noise: what the smoothing filter removes, E (q - smooth q)^2 = (1 - c0) s_q^2
+        c0 = _savgol_smoothing_weights(window, order)[h]
+        s_q2 = _noise_floor(jnp.mean((q_meas - q_s)[h : n - h] ** 2, axis=0) / (1 - c0))
+        kalman = _kalman_whitener(_segment_linearization_fn(to_a, dt, torque_hold, v_scale), s_e2, s_q2, dtype)
+
+    def white_of(xa, z, r):
+        """Per-joint weights from the residual (white angle noise)."""
+        w = 1.0 / jnp.sqrt(_noise_floor(jnp.mean(r**2, axis=(0, 1))))
+
+        def apply(X):
+            return X * w.reshape((1, 1, 2) + (1,) * (X.ndim - 3))
+
+        return apply
+
+    def kalman_of(xa, z):
+        return kalman(jax.lax.stop_gradient(xa), jax.lax.stop_gradient(z), taus, tau_next)
+
+    def normal_equations(r, Ja, Jz, white):
+        X = white(jnp.concatenate([r[..., None], Ja, Jz], axis=-1))  # one pass for all 12 columns
+        rw, Jaw, Jzw = X[..., 0], X[..., 1:8], X[..., 8:]
+        Haa = jnp.einsum("slji,sljk->ik", Jaw, Jaw)
+        Haz = jnp.einsum("slji,sljk->sik", Jaw, Jzw)
+        Hzz = jnp.einsum("slji,sljk->sik", Jzw, Jzw)
+        ga = jnp.einsum("slji,slj->si", Jaw, rw)  # per segment
+        gz = jnp.einsum("slji,slj->si", Jzw, rw)
+        return (Haa, Haz, Hzz, ga, gz), jnp.sum(rw**2)
+
+    def eliminate(Haa, Haz, Hzz, ga, gz):
+        """Schur complement on the parameters after eliminating every segment's state."""
+        X = jnp.linalg.solve(Hzz, jnp.concatenate([jnp.swapaxes(Haz, 1, 2), gz[..., None]], axis=2))
+        Sc = Haa - jnp.einsum("sik,skj->ij", Haz, X[..., :7])
+        g_seg = ga - jnp.einsum("sik,sk->si", Haz, X[..., 7])
+        return Sc, g_seg, X
+
+    def lm_step(H, lam, b):
+        Haa, Haz, Hzz, ga, gz = H
+        eye4, eye7 = jnp.eye(4, dtype=dtype), jnp.eye(7, dtype=dtype)
+        dz_ = jnp.diagonal(Hzz, axis1=1, axis2=2)
+        Hzz_d = Hzz + lam * (dz_ + 1e-12 * jnp.max(dz_, axis=1, keepdims=True))[:, :, None] * eye4
+        Haa_d = Haa + lam * (jnp.diag(Haa) + 1e-12 * jnp.max(jnp.diag(Haa))) * eye7
+        Sc, g_seg, X = eliminate(Haa_d, Haz, Hzz_d, ga, gz)
+        da = -jnp.linalg.solve(Sc, g_seg.sum(axis=0) - b)
+        dz = -(X[..., 7] + jnp.einsum("skj,j->sk", X[..., :7], da))
+        return da, dz
+
+    def lm(xa, z, white_fixed, b, n_steps):
+        """Levenberg-Marquardt (Marquardt's diagonal scaling) on the score equation
+        J^T W^T W r = b; `white_fixed=None`: per-joint weights re-estimated at each iteration."""
+
+        def iteration(carry, _):
+            xa, z, lam = carry
+            r, Ja, Jz = linearize(xa, z)
+            white = white_of(xa, z, r) if white_fixed is None else white_fixed
+            H, loss = normal_equations(r, Ja, Jz, white)
+            da, dz = lm_step(H, lam, b)
+            # accept when the objective whose stationary point solves the score equation decreases
+            loss_new = jnp.sum(white(residuals(xa + da, z + dz)) ** 2) - 2 * b @ da
+            ok = jnp.isfinite(loss_new) & (loss_new < loss)
+            xa, z = jnp.where(ok, xa + da, xa), jnp.where(ok, z + dz, z)
+            lam = jnp.clip(jnp.where(ok, lam / 3, lam * 4), 1e-12, 1e12)
+            return (xa, z, lam), (jnp.sqrt(jnp.mean(r**2, axis=(0, 1))), ok)
+
+        (xa, z, _), (rms, ok) = jax.lax.scan(iteration, (xa, z, jnp.asarray(1e-3, dtype)), None, length=n_steps)
+        return xa, z, rms, ok
+
+    def first_order(xa, z, white, b, n_steps):
+        """An optax optimizer on the same objective, whitening fixed."""
+
+        def loss(x):
+            return (jnp.sum(white(residuals(x["a"], x["z"])) ** 2) - 2 * b @ (x["a"] - xa)) / r0.size
+
+        x, losses = _minimize(loss, dict(a=xa, z=z), optimizer, n_steps)
+        rms = jnp.broadcast_to(jnp.sqrt(jnp.abs(losses))[:, None], (n_steps, 2))
+        return x["a"], x["z"], rms, jnp.ones(n_steps, bool)
+
+    r0 = residuals(x0a, z0)
+    zero = jnp.zeros(7, dtype)
+    if residual_model == "white":
+        if optimizer is None:
+            xa, z, rms_history, accepted = lm(x0a, z0, None, zero, steps)
+        else:
+            xa, z, rms_history, accepted = first_order(x0a, z0, white_of(x0a, z0, r0), zero, steps)
+        b = zero
     else:
-        x, losses = jax.jit(lambda x0: _minimize(loss, x0, optimizer, steps))(x0)
-    a, _, _ = unpack(x)
-    if ls is None:  # the pure fit: no diagnostics
-        return a, x, losses
-    r = residuals(x)
-    # Gauss-Newton covariance over all unknowns (parameters and segment initial states),
-    # then the block of a: sigma^2 (J^T J)^-1 with J = d residual / d a_all.
-    flat, unravel = jax.flatten_util.ravel_pytree(x)
-    J = jax.jit(jax.jacfwd(lambda f: residuals(unravel(f)).reshape(-1)))(flat)
-    sigma2 = jnp.sum(r**2) / max(r.size - flat.size, 1)
-    cov_x = sigma2 * jnp.linalg.pinv(J.T @ J)
-    Ja = jax.jacfwd(lambda xa: unpack(dict(x, a=xa))[0])(x["a"])  # d a / d x_a
-    cov = Ja @ cov_x[:7, :7] @ Ja.T  # "a" sorts first among the keys a, q0, v0
-    res = (r * q_scale).reshape(-1, 2)
-    return IdentificationResult(
-        a=a,
-        std=jnp.sqrt(jnp.diag(cov)),
+        # two phases: the white model (robust from a poor start), then, from its estimate, the
+        # input-noise whitening along that simulation with the errors-in-variables correction
+        n1 = steps - steps // 2
+        if optimizer is None:
+            xa, z, rms1, ok1 = lm(x0a, z0, None, zero, n1)
+        else:
+            xa, z, rms1, ok1 = first_order(x0a, z0, white_of(x0a, z0, r0), zero, n1)
+        _, _, Jz1 = linearize(xa, z)
+        white1 = kalman_of(xa, z)
+        b = _noise_score(
+            segment_residual, white1, jax.lax.stop_gradient(xa), jax.lax.stop_gradient(z), Jz1, taus, tau_next, qs, s_e2
+        )
+        solve = lm if optimizer is None else first_order
+        xa, z, rms2, ok2 = solve(xa, z, white1, b, steps - n1)
+        rms_history, accepted = jnp.concatenate([rms1, rms2]), jnp.concatenate([ok1, ok2])
+
+    # uncertainty at the estimate: Schur complement of the undamped normal equations
+    r, Ja, Jz = linearize(xa, z)
+    white = white_of(xa, z, r) if residual_model == "white" else white1  # the whitening of the fit
+    (Haa, Haz, Hzz, ga, gz), wss = normal_equations(r, Ja, Jz, white)
+    Sc, g_seg, _ = eliminate(Haa, Haz, Hzz, ga, gz)
+    Sc_inv = jnp.linalg.inv(Sc)
+    cov_gn = wss / max(r.size - 7 - 4 * S, 1) * Sc_inv
+    # segments as independent clusters (sandwich); too few segments for a 7x7 estimate: Gauss-Newton
+    g_c = g_seg - b / S
+    meat = g_c.T @ g_c * (S / max(S - 1, 1))
+    cov_x = Sc_inv @ meat @ Sc_inv if S >= 15 else cov_gn
+    Jt = jax.jacfwd(to_a)(xa)
+    cov = Jt @ cov_x @ Jt.T
+    return dict(
+        a=to_a(xa),
         cov=cov,
-        residual_rms=jnp.sqrt(jnp.mean(res**2, axis=0)),
-        condition_number=ls.condition_number,
-        singular_values=ls.singular_values,
-        identifiable=ls.identifiable,
-        consistent=is_physically_consistent(a),
-        method="output_error",
-        info=dict(loss=np.asarray(losses), segments=S, segment=L),
+        std=jnp.sqrt(jnp.diag(cov)),
+        std_gauss_newton=jnp.sqrt(jnp.diag(Jt @ cov_gn @ Jt.T)),
+        residual_rms=jnp.sqrt(jnp.mean(r**2, axis=(0, 1))),
+        rms_history=rms_history,
+        accepted=accepted,
+        noise_bias=b,
     )
 
 
-def _rk4():
-    from .simulation import RK4
+def _segment_linearization_fn(to_a, dt, torque_hold, v_scale):
+    """`(xa, z, tau_s, tau_next_s) -> (F (L, 4, 4), B (L, 4, 2))`: the state transition and
+    torque-input Jacobians of each sample interval along one segment's simulation."""
 
-    return RK4(scan_kind="bounded")  # stage loop that supports both forward and reverse mode
+    def linearization(xa, zs, tau_s, tau_next_s):
+        a = to_a(xa)
+
+        def step(state, u):
+            def f(x, du):
+                return jnp.concatenate(_rk4_step(a, x[:2], x[2:], u[0] + du, u[1] + du, dt, torque_hold))
+
+            F, B = jax.jacfwd(f, argnums=(0, 1))(jnp.concatenate(state), jnp.zeros(2, zs.dtype))
+            return _rk4_step(a, state[0], state[1], u[0], u[1], dt, torque_hold), (F, B)
+
+        _, (F, B) = jax.lax.scan(step, (zs[:2], zs[2:] * v_scale), (tau_s, tau_next_s))
+        return F, B
+
+    return linearization
+
+
+def _kalman_whitener(linearization, s_e2, s_q2, dtype):
+    r"""The whitening of a segment's angle residual when the logged torque carries white noise
+    $e$ (per joint variance `s_e2`) and the angles white noise (`s_q2`).
+
+    The noise in the torque drives the simulation: its deviation follows
+    $\delta x_{l+1} = F_l\,\delta x_l + B_l e_l$ ($\delta x_0 = 0$: the segment's initial state
+    is a parameter), and the residual is $r_l = [I\ 0]\,\delta x_l + n_l$. A Kalman filter on
+    this error system turns the residual into its innovations; scaled by the inverse Cholesky
+    factor of their covariance they are white with unit variance, which is $W r$ with
+    $W^TW = \Sigma^{-1}$, the exact (first-order) residual covariance. The same linear filter
+    applies to each Jacobian column.
+    """
+    R = jnp.diag(s_q2)
+
+    def gains(F, B):
+        Qn = jnp.einsum("lij,j,lkj->lik", B, s_e2, B)
+
+        def step(P, inp):
+            F_l, Q_l = inp
+            S_l = P[:2, :2] + R
+            K = jnp.linalg.solve(S_l, P[:2, :]).T  # P H^T S^-1, (4, 2)
+            W_l = jnp.linalg.inv(jnp.linalg.cholesky(S_l))
+            P = F_l @ (P - K @ P[:2, :]) @ F_l.T + Q_l
+            return 0.5 * (P + P.T), (K, W_l)
+
+        return jax.lax.scan(step, jnp.zeros((4, 4), dtype), (F, Qn))[1]
+
+    def whitener(xa, z, taus, tau_next):
+        F, B = jax.vmap(linearization, in_axes=(None, 0, 0, 0))(xa, z, taus, tau_next)
+        K, W = jax.vmap(gains)(F, B)
+
+        def filt(K_s, W_s, F_s, X):  # X (L, 2, c)
+            def step(xh, inp):
+                K_l, W_l, F_l, X_l = inp
+                nu = X_l - xh[:2]
+                return F_l @ (xh + K_l @ nu), W_l @ nu
+
+            return jax.lax.scan(step, jnp.zeros((4, X.shape[-1]), dtype), (K_s, W_s, F_s, X))[1]
+
+        def apply(X):  # (S, L, 2, ...) -> whitened, same shape
+            Xc = X.reshape(X.shape[:3] + (-1,))
+            return jax.vmap(filt)(K, W, F, Xc).reshape(X.shape)
+
+        return apply
+
+    return whitener
+
+
+_NOISE_PROBES = 4
+
+
+def _noise_score(segment_residual, white, xa, z, Jz, taus, tau_next, qs, s_e2):
+    r"""$E[\tilde g]$ at the true parameters: the mean of the profiled score that the torque
+    noise alone produces (the errors-in-variables bias of output error), by Monte Carlo.
+
+    With the noise $e$ in the logged torque, the residual holds $G e$ ($G$ the response of the
+    simulated angles to the torque) and the Jacobian $\partial (G e) / \partial a$, which are
+    correlated, so $E[J^T W^T W r] \neq 0$ at the truth: output error is biased (towards
+    larger inertia, which damps the response to the noise). Here $G e$ and its parameter
+    Jacobian are computed exactly by forward-mode differentiation for a few draws of $e$ (fixed
+    draws: deterministic, the same for every log); the estimate then solves
+    $\tilde g(a) = E[\tilde g]$ instead of $\tilde g(a) = 0$.
+    """
+    Jzw = white(Jz)
+    Hzz = jnp.einsum("slji,sljk->sik", Jzw, Jzw)
+    keys = jax.random.split(jax.random.key(0), _NOISE_PROBES)
+
+    def probe(key):
+        e = jax.random.normal(key, taus.shape, taus.dtype) * jnp.sqrt(s_e2)
+        e_next = jnp.concatenate([e.reshape(-1, 2)[1:], e.reshape(-1, 2)[-1:]]).reshape(e.shape)
+
+        def one(zs, tau_s, tau_next_s, q_s, e_s, en_s):
+            def noise_response(xa):
+                Ge = jax.jvp(lambda ts, tn: segment_residual(xa, zs, ts, tn, q_s), (tau_s, tau_next_s), (e_s, en_s))[1]
+                return Ge, Ge
+
+            Je, Ge = jax.jacfwd(noise_response, has_aux=True)(xa)
+            return Ge, Je
+
+        Ge, Je = jax.vmap(one)(z, taus, tau_next, qs, e, e_next)
+        X = white(jnp.concatenate([Ge[..., None], Je], axis=-1))
+        rw, Jew = X[..., 0], X[..., 1:]
+        a_part = jnp.einsum("slji,slj->si", Jew, rw)
+        cross = jnp.einsum("slji,sljk->sik", Jew, Jzw)
+        gz = jnp.einsum("slji,slj->si", Jzw, rw)
+        return jnp.sum(a_part - jnp.einsum("sik,sk->si", cross, jnp.linalg.solve(Hzz, gz[..., None])[..., 0]), axis=0)
+
+    return jnp.mean(jax.lax.map(probe, keys), axis=0)

@@ -21,6 +21,8 @@ logs pass through the same measurement model as any other (encoder quantization,
 
 from __future__ import annotations
 
+from typing import Literal
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -127,8 +129,15 @@ def sequential_tests(
         # The brake: stiff enough to hold the joint to ~1e-3 rad against the coupling torques,
         # soft enough for RK4 at dt = 1 ms on the coupled inertia (largest rate ~1400 1/s).
         ctrl = LockedJointTest(
-            g_hat=g_hat, q_lock=f(q_lock), v_ref=f(v_ref), Kv=f(Kv), amplitude=f(amplitude), omega=f(omega),
-            brake_stiffness=f(1e4), brake_damping=f(40.0), locked=locked,
+            g_hat=g_hat,
+            q_lock=f(q_lock),
+            v_ref=f(v_ref),
+            Kv=f(Kv),
+            amplitude=f(amplitude),
+            omega=f(omega),
+            brake_stiffness=f(1e4),
+            brake_damping=f(40.0),
+            locked=locked,
         )
         q0 = jnp.zeros(2).at[locked].set(q_lock).at[1 - locked].set(q_free0)
         tr = _run_test(plant, ctrl, q0, t1, dt)
@@ -171,19 +180,28 @@ def static_gravity(q: Float[ArrayLike, "P 2"], tau: Float[ArrayLike, "P 2"]) -> 
     return jnp.linalg.lstsq(A, y)[0]
 
 
-def _single_axis(ds_list, joint, g_hat, window, order):
-    """Samples (qd, qdd, tau_bar) of one driven joint, with the compensation subtracted."""
+def _single_axis(ds_list, joint, g_hat, window, order, torque_hold):
+    """Samples (qd, qdd, tau_bar) of one driven joint, with the compensation subtracted; a held
+    torque is centred on the samples as in [`identify`][] (its module docstring)."""
     outs = []
     a_g = jnp.zeros(7).at[5:].set(g_hat)
     g_of = jax.vmap(lambda qq: gravity_torque(a_g, qq))
     for ds in ds_list:
         d = ds.with_derivatives(window=window, order=order)
         g = g_of(d.q)
-        outs.append((d.qd[:, joint], d.qdd[:, joint], d.tau[:, joint] - g[:, joint]))
+        tau = d.tau if torque_hold == "sample" else jnp.concatenate([d.tau[:1], 0.5 * (d.tau[1:] + d.tau[:-1])])
+        outs.append((d.qd[:, joint], d.qdd[:, joint], tau[:, joint] - g[:, joint]))
     return outs
 
 
-def identify_sequential(tests: dict, *, window: int = 51, order: int = 3, steady_fraction: float = 0.3):
+def identify_sequential(
+    tests: dict,
+    *,
+    window: int = 51,
+    order: int = 3,
+    steady_fraction: float = 0.3,
+    torque_hold: Literal["zoh", "sample"] = "zoh",
+):
     r"""The notes' sequential identification from the logs of [`sequential_tests`][] (or your
     own logs in the same structure).
 
@@ -192,21 +210,27 @@ def identify_sequential(tests: dict, *, window: int = 51, order: int = 3, steady
     the inertia: on the accelerating run, $\bar\tau - \hat D\dot\theta = m\ddot\theta$ by least
     squares, with $m = m_{22}$ (a), $2M_{12} + m_{11}$ (b), $m_{11}$ (c).
 
+    `torque_hold`: how the logged torque relates to the samples, as in [`identify`][]: `"zoh"`
+    (the tests' controller holds each torque over its sample interval, as
+    [`sequential_tests`][] simulates) or `"sample"`.
+
     **Returns:** `(a, details)` with `a = [M12, m11, m22, D1, D2, g1, g2]` and a dict of the
     per-test estimates.
     """
+    if torque_hold not in ("zoh", "sample"):
+        raise ValueError(f"identify_sequential: torque_hold must be 'zoh' or 'sample'; got {torque_hold!r}")
     g_hat = jnp.asarray(tests["g_hat"]) if "g_hat" in tests else static_gravity(tests["static_q"], tests["static_tau"])
     joints = {"a": 1, "b": 0, "c": 0}
     friction, inertia = {}, {}
     for name, joint in joints.items():
-        const = _single_axis(tests[name]["constant"], joint, g_hat, window, order)
+        const = _single_axis(tests[name]["constant"], joint, g_hat, window, order, torque_hold)
         v, f = [], []
         for qd, _, tb in const:
             k = int(len(qd) * (1 - steady_fraction))
             v.append(qd[k:]), f.append(tb[k:])
         v, f = jnp.concatenate(v), jnp.concatenate(f)
         D = (v @ f) / (v @ v)
-        ((qd, qdd, tb),) = _single_axis([tests[name]["accelerating"]], joint, g_hat, window, order)
+        ((qd, qdd, tb),) = _single_axis([tests[name]["accelerating"]], joint, g_hat, window, order, torque_hold)
         m = (qdd @ (tb - D * qd)) / (qdd @ qdd)
         friction[name], inertia[name] = D, m
     m22 = inertia["a"]

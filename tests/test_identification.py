@@ -81,6 +81,76 @@ def test_vmapped_fit_over_noise_seeds(clean):
     assert float(jnp.abs(est[0] - est[1]).max()) > 0  # different noise, different estimates
 
 
+# Half a sample of lag between the held torque and the filtered motion biases the friction
+# by about -m w^2 dt / 2: for this heavy arm (m11 = 5, m22 = 0.54, D = 0.2) and the 1.5-3 rad/s
+# harmonics of REF, about 6 % of D1 and 4.5 % of D2. A quintic Savitzky-Golay fit keeps the
+# filter's own error far below that (measured: 4e-5), so what the centring leaves is small.
+LAG_BIAS_SEEN = (0.05, 0.03)
+ALIGNED_TOL = 2e-4
+
+
+def test_centred_torque_removes_the_half_sample_friction_bias():
+    p = P.replace(m1=P.m1 * 6, m2=P.m2 * 6, I1=P.I1 * 6, I2=P.I2 * 6, D1=0.2, D2=0.2)
+    a_true = np.asarray(sj.base_parameters(p))
+    tr, exact_log = _log(plant=p)
+    ds = sj.measure(tr, jax.random.key(0), counts_per_rev=None, torque_noise=0.0)  # exact samples
+    raw = identify(ds, window=31, order=5, torque_hold="sample")
+    centred = identify(ds, window=31, order=5)  # torque_hold="zoh", the default
+    err_raw = np.asarray(raw.a) / a_true - 1
+    err_centred = np.abs(np.asarray(centred.a) / a_true - 1)
+    # without the centring the friction is too low, by the predicted order
+    assert err_raw[3] < -LAG_BIAS_SEEN[0] and err_raw[4] < -LAG_BIAS_SEEN[1], err_raw
+    assert err_centred.max() < ALIGNED_TOL, err_centred
+    np.testing.assert_allclose(fit_least_squares(ds, window=31, order=5), centred.a, rtol=1e-10)
+    # a log's own qd, qdd are instantaneous values: paired with tau_k, not centred
+    assert float(np.max(np.abs(np.asarray(identify(exact_log).a) / a_true - 1))) < 1e-9
+
+
+# Standard errors against the spread over noise seeds: 128 seeds give the empirical std to
+# about 6 %, so a correct prediction lands within 0.8-1.25 of it.
+N_SEEDS = 128
+STD_RATIO = (0.8, 1.25)
+
+
+def test_standard_errors_match_the_spread_over_noise_seeds(clean):
+    """1 % torque noise is 1 % of each joint's RMS torque, so joint 1's noise is about 5 times
+    joint 2's: one pooled variance misstates the errors; per-joint variances do not. Exact
+    angles, so the torque noise is the only randomness (quantization would be the same in every
+    seed: a repeatable error, not spread)."""
+    tr, _ = clean
+    keys = jax.random.split(jax.random.key(5), N_SEEDS)
+
+    def fits(k):
+        ds = sj.measure(tr, k, counts_per_rev=None, torque_noise=0.01)
+        ols = fit_least_squares(ds, window=41, return_std=True)
+        fwls = fit_least_squares(ds, window=41, weights="per_joint", return_std=True)
+        return ols, fwls
+
+    (a_ols, s_ols), (a_fw, s_fw) = jax.tree.map(np.asarray, jax.jit(jax.vmap(fits))(keys))
+    emp_ols, emp_fw = a_ols.std(axis=0, ddof=1), a_fw.std(axis=0, ddof=1)
+    for pred, emp in ((s_ols, emp_ols), (s_fw, emp_fw)):
+        ratio = np.median(pred, axis=0) / emp
+        assert np.all((ratio > STD_RATIO[0]) & (ratio < STD_RATIO[1])), ratio
+    one = sj.measure(tr, keys[0], counts_per_rev=None, torque_noise=0.01)
+    np.testing.assert_allclose(identify(one, window=41).std, s_ols[0], rtol=1e-8)
+    pooled = np.asarray(identify(one, window=41, variance="pooled").std) / emp_ols
+    assert np.any((pooled < STD_RATIO[0]) | (pooled > STD_RATIO[1])), pooled  # the pooled variance is off
+    # weighting by the per-joint noise is efficient: joint 2's parameters scatter less
+    assert emp_fw[2] < 0.8 * emp_ols[2] and emp_fw[6] < 0.8 * emp_ols[6]
+
+
+def test_option_errors():
+    ds = sj.Dataset(t=jnp.arange(60) * 1e-3, q=jnp.zeros((60, 2)), tau=jnp.zeros((60, 2)))
+    with pytest.raises(ValueError, match="torque_hold"):
+        identify(ds, torque_hold="foh")
+    with pytest.raises(ValueError, match="variance"):
+        identify(ds, variance="robust")
+    with pytest.raises(ValueError, match="weights"):
+        identify(ds, weights="per_sample")
+    with pytest.raises(ValueError, match="noise_correlation"):
+        sj.least_squares(jnp.ones((4, 7)), jnp.ones(4), noise_correlation=0.7)
+
+
 def test_under_exciting_data_is_reported_not_estimated():
     """At rest (the static test) only g1, g2 are excited: identify refuses, naming the rest."""
     n = 50
@@ -104,6 +174,35 @@ def test_consistency_reparameterization_round_trip():
     np.testing.assert_allclose(consistent_from_theta(theta), A_TRUE, rtol=1e-12)
     for k in jax.random.split(jax.random.key(3), 20):
         assert bool(sj.is_physically_consistent(consistent_from_theta(3 * jax.random.normal(k, (7,)))))
+
+
+@pytest.mark.slow
+def test_output_error_with_noisy_torque_is_unbiased_and_its_std_holds():
+    """1 % torque noise, 2^16-count encoders, 4 s logs, 16 seeds: the input-noise output error
+    is free of the errors-in-variables bias that the same whitening without the correction
+    shows, and its (segment-clustered) std matches the spread; the white model's Gauss-Newton
+    std does not (its residual is the integrated torque noise, not white)."""
+    from scarajax.identification import _output_error
+
+    tr, _ = _log(t1=4.0)
+    keys = jax.random.split(jax.random.key(8), 16)
+
+    def one(k):
+        ds = sj.measure(tr, k, torque_noise=0.01)
+        a_ls = fit_least_squares(ds, window=41)
+        kw = dict(dt=1e-3, window=41, order=3, optimizer=None, steps=8, segment=200, torque_hold="zoh", physical=False)
+        oe = _output_error(ds, a_ls, residual_model="input_noise", **kw)
+        white = _output_error(ds, a_ls, residual_model="white", **kw)
+        return oe["a"], oe["std"], white["a"], white["std_gauss_newton"]
+
+    a_oe, s_oe, a_w, s_w = (np.asarray(x) for x in jax.jit(jax.vmap(one))(keys))
+    rel = a_oe / np.asarray(A_TRUE) - 1
+    emp = rel.std(axis=0, ddof=1)
+    assert np.all(np.abs(rel.mean(axis=0)) < 3 * emp / np.sqrt(len(keys)) + 2e-4), rel.mean(axis=0)
+    ratio = np.median(s_oe, axis=0) / np.asarray(A_TRUE) / emp
+    assert np.all((ratio > 0.6) & (ratio < 1.6)), ratio  # 16 seeds: the spread itself is known to ~20 %
+    emp_w = (a_w / np.asarray(A_TRUE) - 1).std(axis=0, ddof=1)
+    assert np.all(np.median(s_w, axis=0) / np.asarray(A_TRUE) < 0.5 * emp_w)
 
 
 @pytest.mark.slow
