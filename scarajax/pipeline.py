@@ -360,7 +360,9 @@ def report(results: dict) -> str:
         "## 4. Monte Carlo robustness on the true arm",
         "",
         f"{mc['n']} draws: {mc['uncertainty']}; success = not diverged and final error < {mc['tolerance_rad']:g} rad "
-        f"after {mc['horizon_s']:g} s.",
+        f"after {mc['horizon_s']:g} s. Computed torque has no integral action: an error in the model's gravity "
+        "terms leaves a steady-state error of about (g error) / (M Kp), so under this uncertainty few runs reach "
+        "the tolerance; higher tuned gains shrink that error.",
         "",
         "| controller | success rate | diverged | RMS error median | RMS error 95 % | max error 95 % | "
         "final error 95 % | peak torque 95 % |",
