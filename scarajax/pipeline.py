@@ -51,7 +51,7 @@ from .tuning import batch_loss, tune
 SETTINGS: dict[str, dict[str, Any]] = {
     "quick": dict(
         log_seconds=4.0,
-        oe_steps=40,
+        oe_steps=None,  # the library default (a few Levenberg-Marquardt iterations from LS)
         tune_steps=25,
         tune_models=8,
         tune_dt=2e-3,
@@ -62,7 +62,7 @@ SETTINGS: dict[str, dict[str, Any]] = {
     ),
     "full": dict(
         log_seconds=10.0,
-        oe_steps=200,
+        oe_steps=None,
         tune_steps=80,
         tune_models=32,
         tune_dt=1e-3,
