@@ -30,6 +30,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -202,10 +203,8 @@ def run_demo(out: str | Path, *, quick: bool = False, seed: int = 0, quiet: bool
     )
     ct1 = tr.controller
     # the same loss on the true arm (which tuning never saw)
-    true_loss = {
-        name: float(batch_loss(c, p, loss, q_start, jnp.zeros(2), **sim_kw))
-        for name, c in (("untuned", ct0), ("tuned", ct1))
-    }
+    on_true_arm = eqx.filter_jit(lambda c: batch_loss(c, p, loss, q_start, jnp.zeros(2), **sim_kw))  # one compile
+    true_loss = {name: float(on_true_arm(c)) for name, c in (("untuned", ct0), ("tuned", ct1))}
     tuning = dict(
         loss="ISE + 1e-6 effort + 10 overshoot^2",
         models=f"{cfg['tune_models']} models, every base parameter within +-{MODEL_SPREAD:.0%} of the estimate",
@@ -452,8 +451,9 @@ def _figures(out, traj, ds, ident, tr, ct0, ct1, p, sim_kw, q_start, mc) -> list
     ax[0].set_title("gain tuning")
     # the tracking error on one perturbed arm (heavier links, a payload), where the gains matter
     bad = with_payload(p.replace(m1=p.m1 * 1.2, m2=p.m2 * 1.2, I1=p.I1 * 1.2, I2=p.I2 * 1.2), PAYLOAD_MAX)
+    move_on_bad = eqx.filter_jit(lambda c: simulate(bad, c, q_start, jnp.zeros(2), **sim_kw))  # one compile
     for c, style, label in ((ct0, "--", "untuned"), (ct1, "-", "tuned")):
-        run = simulate(bad, c, q_start, jnp.zeros(2), **sim_kw)
+        run = move_on_bad(c)
         e = np.asarray(run.q - run.info["q_d"])
         ax[1].plot(np.asarray(run.t), e, style, label=[f"e1 {label}", f"e2 {label}"])
     ax[1].set_xlabel("t (s)")
