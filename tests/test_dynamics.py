@@ -193,3 +193,16 @@ def test_bad_input_errors():
         sj.mass_matrix(sj.stack_params([p, p]), z)
     with pytest.raises(ValueError, match=r"shape \(7,\)"):
         sj.mass_matrix(np.zeros(5), z)
+
+
+def test_regressor_products_without_the_matrix(states):
+    from scarajax.regressor import regressor_times, regressor_transpose_times
+
+    q, qd, qdd = states
+    rng = np.random.default_rng(3)
+    a, s = rng.normal(size=(len(q), 7)), rng.normal(size=(len(q), 2))
+    Y = jax.vmap(sj.regressor)(q, qd, qd[::-1], qdd)
+    ya = jax.vmap(regressor_times)(q, qd, qd[::-1], qdd, a)
+    yts = jax.vmap(regressor_transpose_times)(q, qd, qd[::-1], qdd, s)
+    np.testing.assert_allclose(ya, jnp.einsum("nij,nj->ni", Y, a), rtol=0, atol=1e-12)
+    np.testing.assert_allclose(yts, jnp.einsum("nij,ni->nj", Y, s), rtol=0, atol=1e-12)

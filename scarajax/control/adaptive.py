@@ -32,7 +32,7 @@ from jaxtyping import Array, Float
 
 from .._checks import concrete_or_none
 from ..dynamics import inverse_dynamics
-from ..regressor import regressor
+from ..regressor import regressor, regressor_times, regressor_transpose_times
 from ..trajectories import JointReference, as_joint_reference
 from .base import Controller, apply, check_gain, gain, model
 from .sliding import reference_velocity
@@ -62,9 +62,8 @@ class Adaptive(Controller):
 
     def __call__(self, t, q, qd, a_hat):
         _, _, _, qd_r, qdd_r, s = reference_velocity(self.reference, self.Lambda, t, q, qd)
-        Y = regressor(q, qd, qd_r, qdd_r)
-        tau = Y @ a_hat - apply(self.K_D, s)
-        a_hat_dot = -apply(self.Gamma, Y.T @ s)
+        tau = regressor_times(q, qd, qd_r, qdd_r, a_hat) - apply(self.K_D, s)
+        a_hat_dot = -apply(self.Gamma, regressor_transpose_times(q, qd, qd_r, qdd_r, s))
         return tau, a_hat_dot
 
     def diagnostics(self, t, q, qd, a_hat):

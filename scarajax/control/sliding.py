@@ -31,7 +31,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, Float
 
 from .._checks import concrete_or_none
-from ..regressor import regressor
+from ..regressor import regressor_times
 from ..trajectories import JointReference, as_joint_reference
 from .base import Controller, apply, check_gain, gain, model
 
@@ -77,7 +77,7 @@ class SlidingMode(Controller):
 
     def __call__(self, t, q, qd, z):
         _, _, _, qd_r, qdd_r, s = reference_velocity(self.reference, self.Lambda, t, q, qd)
-        tau_hat = regressor(q, qd, qd_r, qdd_r) @ self.a_hat
+        tau_hat = regressor_times(q, qd, qd_r, qdd_r, self.a_hat)
         return tau_hat - self.K * switching(s, self.boundary_layer), z
 
     def diagnostics(self, t, q, qd, z):
