@@ -8,7 +8,9 @@ import pytest
 
 EXPERIMENTS = Path(__file__).resolve().parents[1] / "experiments"
 SCRIPTS = sorted(p.stem for p in EXPERIMENTS.glob("*.py") if not p.stem.startswith("_"))
-SLOW = {"bench_throughput", "bench_montecarlo", "gain_tuning"}  # long: run in their own slow cases
+# long cases, run with -m slow (the quick identification run takes about a minute; its methods
+# are covered by tests/test_identification.py)
+SLOW = {"bench_throughput", "bench_montecarlo", "gain_tuning", "identification"}
 
 
 def _load(name):
