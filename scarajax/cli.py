@@ -274,26 +274,13 @@ def _with_gains_file(controller, path):
 
 
 def _excitation_log(seconds: float, seed: int):
-    """A measured excitation log of the default arm (as stage 1 of the demo)."""
+    """A measured excitation log of the default arm (stage 1 of the demo)."""
     import jax
 
-    from .control import ComputedTorque
-    from .excitation import random_excitation
-    from .measurement import measure
-    from .params import base_parameters, default_arm
-    from .pipeline import COUNTS, EXCITATION_OMEGA, LOG_DT, MODEL_ERROR, TORQUE_NOISE
-    from .simulation import Sensor, simulate
+    from .pipeline import excitation_experiment
 
     k_exc, k_meas = jax.random.split(jax.random.key(seed))
-    p = default_arm()
-    import numpy as np
-
-    exc = random_excitation(k_exc, harmonics=5, omega=2 * np.pi / seconds, q_center=(0.3, 0.6), scale=0.35)
-    Kp, Kd = ComputedTorque.critically_damped(EXCITATION_OMEGA)
-    ctrl = ComputedTorque(exc, base_parameters(p) * (1 + MODEL_ERROR), Kp=Kp, Kd=Kd)
-    r0 = exc(0.0)
-    traj = simulate(p, ctrl, r0.q, r0.qd, t1=seconds, dt=LOG_DT, sensor=Sensor(velocity="exact"))
-    return measure(traj, k_meas, counts_per_rev=COUNTS, torque_noise=TORQUE_NOISE)
+    return excitation_experiment(seconds, k_exc, k_meas)[2]
 
 
 def _quick_horizon(args, t1: float = 0.5, dt: float = 2e-3) -> None:

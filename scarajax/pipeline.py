@@ -43,7 +43,7 @@ from .identification import identify
 from .losses import Effort, Overshoot, TrackingError
 from .measurement import measure
 from .params import BASE_PARAMETER_NAMES, base_parameters, default_arm, is_physically_consistent
-from .robustness import Uncertainty, monte_carlo, with_payload
+from .robustness import Uncertainty, _jsonable, monte_carlo, with_payload
 from .simulation import Sensor, simulate
 from .trajectories import Quintic
 from .tuning import batch_loss, tune
@@ -98,9 +98,23 @@ def _log(msg: str, quiet: bool) -> None:
 
 def _timed(fn: Callable, *args, **kwargs):
     t0 = time.perf_counter()
-    out = fn(*args, **kwargs)
-    jax.block_until_ready(out) if not isinstance(out, (dict, str)) else None
+    out = jax.block_until_ready(fn(*args, **kwargs))
     return out, time.perf_counter() - t0
+
+
+def excitation_experiment(seconds: float, k_exc: Array, k_meas: Array):
+    """Stage 1: the default arm tracking a random Fourier excitation (period `seconds`) under
+    computed torque with a model `MODEL_ERROR` off, digital control at 1 kHz with the torque
+    held, measured with `COUNTS`-count encoders and `TORQUE_NOISE` torque noise.
+
+    **Returns:** `(excitation, trajectory, measured Dataset)`."""
+    p = default_arm()
+    exc = random_excitation(k_exc, harmonics=5, omega=2 * np.pi / seconds, q_center=(0.3, 0.6), scale=0.35)
+    Kp, Kd = ComputedTorque.critically_damped(EXCITATION_OMEGA)
+    ctrl = ComputedTorque(exc, base_parameters(p) * (1 + MODEL_ERROR), Kp=Kp, Kd=Kd)
+    r0 = exc(0.0)
+    traj = simulate(p, ctrl, r0.q, r0.qd, t1=seconds, dt=LOG_DT, sensor=Sensor(velocity="exact"))
+    return exc, traj, measure(traj, k_meas, counts_per_rev=COUNTS, torque_noise=TORQUE_NOISE)
 
 
 def _rel(est, truth) -> np.ndarray:
@@ -134,14 +148,7 @@ def run_demo(out: str | Path, *, quick: bool = False, seed: int = 0, quiet: bool
     # 1. excitation experiment ------------------------------------------------------------------
     _log(f"[1/4] excitation experiment: {cfg['log_seconds']:g} s at 1 kHz on the default arm", quiet)
     T = cfg["log_seconds"]
-    exc = random_excitation(k_exc, harmonics=5, omega=2 * np.pi / T, q_center=(0.3, 0.6), scale=0.35)
-    Kp, Kd = ComputedTorque.critically_damped(EXCITATION_OMEGA)
-    ctrl_exc = ComputedTorque(exc, a_true * (1 + MODEL_ERROR), Kp=Kp, Kd=Kd)
-    r0 = exc(0.0)
-    traj, timing["excitation_s"] = _timed(
-        simulate, p, ctrl_exc, r0.q, r0.qd, t1=T, dt=LOG_DT, sensor=Sensor(velocity="exact")
-    )
-    ds = measure(traj, k_meas, counts_per_rev=COUNTS, torque_noise=TORQUE_NOISE)
+    (exc, traj, ds), timing["excitation_s"] = _timed(excitation_experiment, T, k_exc, k_meas)
     cond = float(regressor_condition(exc, traj.t))
     excitation = dict(
         seconds=T,
@@ -266,10 +273,9 @@ def run_demo(out: str | Path, *, quick: bool = False, seed: int = 0, quiet: bool
         timing=timing,
         jax=dict(version=jax.__version__, backend=jax.default_backend(), devices=len(jax.devices())),
     )
-    (out / "results.json").write_text(json.dumps(_finite(results), indent=2))
     figures = _figures(out, traj, ds, ident, tr, ct0, ct1, p, sim_kw, q_start, mc)
     results["figures"] = figures
-    (out / "results.json").write_text(json.dumps(_finite(results), indent=2))
+    (out / "results.json").write_text(json.dumps(_jsonable(results), indent=2))
     (out / "report.md").write_text(report(results))
     _log(
         f"done in {timing['total_s']:.1f} s: {out / 'report.md'}, {out / 'results.json'}, {len(figures)} figures", quiet
@@ -290,16 +296,6 @@ def models_around(a: Array, spread: float, n: int, key: Array) -> Float[Array, "
         if k > 100:
             raise ValueError(f"models_around: no consistent draws within +-{spread} of {np.asarray(a).tolist()}")
     return jnp.asarray(np.stack(out[:n]))
-
-
-def _finite(x):
-    if isinstance(x, dict):
-        return {k: _finite(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_finite(v) for v in x]
-    if isinstance(x, float) and not np.isfinite(x):
-        return None
-    return x
 
 
 # --- the report ------------------------------------------------------------------------------------
