@@ -1,35 +1,52 @@
 r"""Logged data for identification: sample times, joint angles, torques, and optionally
-velocities and accelerations.
+velocities and accelerations, with the torque convention of the log.
 
 A [`Dataset`][] holds one log as arrays, `t (n,)`, `q (n, 2)`, `tau (n, 2)` and optionally
-`qd (n, 2)`, `qdd (n, 2)`. It is an `eqx.Module`, so it passes through `jit` and `vmap`
-(a batch of logs of equal length is a `Dataset` with a leading batch axis on every field,
-built e.g. by `jax.vmap` of [`measure`][]). The constructor, `replace` and the file methods
-take one log; `n`, `dt`, `slice` and `with_derivatives` also accept a batch.
+`qd (n, 2)`, `qdd (n, 2)`, and the static `torque_hold`: `"zoh"` when each `tau[k]` was held
+over `[t_k, t_{k+1})` (a digital controller's command), `"sample"` when it is the
+instantaneous torque at `t_k`, `None` when unknown. It is an `eqx.Module`, so it passes
+through `jit` and `vmap` (a batch of logs of equal length is a `Dataset` with a leading batch
+axis on every array field, built e.g. by `jax.vmap` of [`measure`][]). The constructor,
+`replace` and the file methods take one log; `n`, `dt`, `slice` and `with_derivatives` also
+accept a batch.
+
+**Values.** Besides being finite, `q`, `qd`, `qdd` and `tau` must stay within the limits
+`MAX_ABS_Q`, `MAX_ABS_QD`, `MAX_ABS_QDD`, `MAX_ABS_TAU` below: generous for any real arm,
+they refuse corrupt values (a torque of `1e300`) that would otherwise pass through the
+regression as absurd estimates. Times are only required to be finite and strictly increasing
+(Unix-epoch stamps are fine).
 
 **Files.** Two formats, both validated on reading (nothing is silently dropped or repaired):
 
-- **CSV** ([`Dataset.from_csv`][], [`Dataset.to_csv`][]): a header line naming the columns,
-  then one line per sample. Required columns `t, q1, q2, tau1, tau2`; optional pairs
-  `qd1, qd2` and `qdd1, qdd2` (both of a pair or neither). Columns may come in any order;
-  other columns are ignored (their cells are not read), but every line must have as many
-  cells as the header. Cell whitespace is stripped; each used cell must be a finite number;
-  `t` must strictly increase; at least 2 data lines. There are no comment or blank lines
-  (a blank line is an error like any short line). Errors name the file, the 1-based line
-  number in the file and the column.
+- **CSV** ([`Dataset.from_csv`][], [`Dataset.to_csv`][]): optional comment lines starting
+  with `#`, then a header line naming the columns, then one line per sample. A comment
+  `# torque_hold: zoh` or `# torque_hold: sample` (spaces optional, key case-insensitive)
+  gives the torque convention; other comments are ignored; comments may only come before
+  the header. Required columns `t, q1, q2, tau1, tau2`; optional pairs `qd1, qd2` and
+  `qdd1, qdd2` (both of a pair or neither). Columns may come in any order; other columns are
+  ignored (their cells are not read), but every line must have as many cells as the header.
+  Cell whitespace is stripped; each used cell must be a finite number within the limits; `t`
+  must strictly increase; at least 2 data lines. There are no blank lines (a blank line is
+  an error like any short line). Errors name the file, the 1-based line number in the file
+  (comment lines counted) and the column. The writer puts `# torque_hold: <value>` on the
+  first line when the convention is known.
 - **NPZ** ([`Dataset.from_npz`][], [`Dataset.to_npz`][]): a NumPy archive with arrays `t`,
-  `q`, `tau` and optionally `qd`, `qdd`; other keys are ignored. Errors name the file, the
-  key and the 0-based row (and column) index.
+  `q`, `tau` and optionally `qd`, `qdd`, and optionally `torque_hold`, a 0-d string array
+  (`np.array("zoh")` or `np.array("sample")`, readable without pickle); other keys are
+  ignored. Errors name the file, the key and the 0-based row (and column) index.
 
 Writing uses the shortest representation that reads back to the same float (`repr`), so
-`Dataset.from_csv(p)` after `d.to_csv(p)` gives back exactly `d` (and likewise for NPZ).
+`Dataset.from_csv(p)` after `d.to_csv(p)` gives back exactly `d`, `torque_hold` included
+(and likewise for NPZ).
 """
 
 from __future__ import annotations
 
 import csv
+import itertools
 import math
 import os
+import re
 import zipfile
 
 import equinox as eqx
@@ -39,13 +56,44 @@ import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
 from ._checks import concrete_or_none
-from .filtering import differentiate
-from .simulation import Trajectory
+from .filtering import differentiate, uniform_spacing
+from .simulation import TORQUE_HOLDS, TorqueHold, Trajectory, check_torque_hold
 
 _FIELDS = ("t", "q", "tau", "qd", "qdd")
 _REQUIRED_COLUMNS = ("t", "q1", "q2", "tau1", "tau2")
 _PAIRS = (("qd", ("qd1", "qd2")), ("qdd", ("qdd1", "qdd2")))
 _COLUMNS = {"t": ("t",), "q": ("q1", "q2"), "tau": ("tau1", "tau2"), "qd": ("qd1", "qd2"), "qdd": ("qdd1", "qdd2")}
+_FIELD_OF_COLUMN = {c: field for field, columns in _COLUMNS.items() for c in columns}
+
+# Limits on the magnitude of logged values (the times have none: Unix-epoch stamps near 1.7e9 s
+# are fine). A real arm stays far inside them: joint angles of some turns, velocities of tens
+# of rad/s, accelerations of thousands of rad/s^2, torques of at most thousands of N m. They
+# are there to refuse corrupt values (a torque cell of 1e300 otherwise gives estimates like
+# g2 = -5e296 without an error). With them the regressor's entries are at most
+# qd^2 <= 1e10 and |qdd| <= 1e8 and the torques |tau| <= 1e8, so the squares and products a
+# least-squares fit forms stay below 1e20 per sample (times n samples), far from the float64
+# (1.8e308) and float32 (3.4e38) overflow, and a value at a limit is at most ~1e5 to 1e6
+# times a real arm's, so mixed with real samples it costs at most ~6 of float64's ~16 digits.
+MAX_ABS_Q = 1e5  # rad: ~16 000 turns, an unwrapped multi-turn joint over a long log
+MAX_ABS_QD = 1e5  # rad/s: ~1e6 rpm, beyond any motor or encoder
+MAX_ABS_QDD = 1e8  # rad/s^2: ~1e4 times a fast direct-drive arm's peak acceleration
+MAX_ABS_TAU = 1e8  # N m: ~1e5 times a large industrial arm's joint torque
+_LIMITS = {
+    "q": (MAX_ABS_Q, "rad", "MAX_ABS_Q"),
+    "qd": (MAX_ABS_QD, "rad/s", "MAX_ABS_QD"),
+    "qdd": (MAX_ABS_QDD, "rad/s^2", "MAX_ABS_QDD"),
+    "tau": (MAX_ABS_TAU, "N m", "MAX_ABS_TAU"),
+}
+
+
+def _limit_text(field: str) -> str:
+    limit, unit, const = _LIMITS[field]
+    mantissa, exponent = f"{limit:e}".split("e")
+    text = f"{float(mantissa):g}e{int(exponent)}"  # 1e8, not 1e+08
+    return (
+        f"beyond the limit |{field}| <= {text} {unit} (scarajax.dataset.{const}); "
+        "no real arm logs such a value (a corrupt cell?)"
+    )
 
 
 def _as_float_array(x: ArrayLike) -> Array:
@@ -74,7 +122,8 @@ def _check_shapes(shapes: dict[str, tuple[int, ...] | None], owner: str, noun: s
 
 
 def _check_values(values: dict[str, np.ndarray | None], owner: str, noun: str) -> None:
-    """Finite values and strictly increasing `t`; `ValueError` naming the field and first bad row."""
+    """Finite values within the limits and strictly increasing `t`; `ValueError` naming the
+    field and the first bad row (and column)."""
     for name in _FIELDS:
         v = values.get(name)
         if v is None:
@@ -89,6 +138,14 @@ def _check_values(values: dict[str, np.ndarray | None], owner: str, noun: str) -
                 f"{owner}: {noun} '{name}' has a non-finite value {float(v[i, j])!r} at row {i}, column {j} "
                 f"({_COLUMNS[name][j]})"
             )
+        if name in _LIMITS:
+            big = np.abs(v) > _LIMITS[name][0]
+            if np.any(big):
+                i, j = (int(k) for k in np.argwhere(big)[0])
+                raise ValueError(
+                    f"{owner}: {noun} '{name}' has the value {float(v[i, j])!r} at row {i}, column {j} "
+                    f"({_COLUMNS[name][j]}), {_limit_text(name)}"
+                )
     t = values.get("t")
     if t is not None:
         bad = ~(np.diff(t) > 0)
@@ -106,12 +163,16 @@ class Dataset(eqx.Module):
 
     **Fields:** `t (n,)` sample times (s), `q (n, 2)` joint angles (rad), `tau (n, 2)` joint
     torques (N m), and optionally `qd (n, 2)` (rad/s) and `qdd (n, 2)` (rad/s^2), `None` when
-    not measured (compute them with [`Dataset.with_derivatives`][]).
+    not measured (compute them with [`Dataset.with_derivatives`][]); `torque_hold` (static),
+    what each `tau[k]` is: `"zoh"`, held over `[t_k, t_{k+1})` (a digital controller's
+    command), `"sample"`, the instantaneous torque at `t_k`, or `None` (default), unknown.
+    [`identify`][] needs to know which (its `torque_hold` argument).
 
-    The constructor checks the shapes (`ValueError` naming the field and the shapes; `n >= 2`)
-    and, when the values are concrete, that every value is finite and `t` strictly increases
-    (naming the field and the first bad 0-based row). Under `jit`/`vmap` only the shapes are
-    checked.
+    The constructor checks `torque_hold` and the shapes (`ValueError` naming the field and the
+    value or shapes; `n >= 2`) and, when the values are concrete, that every value is finite,
+    `|q|, |qd|, |qdd|, |tau|` stay within `MAX_ABS_Q`, `MAX_ABS_QD`, `MAX_ABS_QDD`,
+    `MAX_ABS_TAU` (module `scarajax.dataset`), and `t` strictly increases (naming the field,
+    the first bad 0-based row and the column). Under `jit`/`vmap` only the shapes are checked.
     """
 
     t: Float[Array, " n"] = eqx.field(converter=_as_float_array)
@@ -119,8 +180,10 @@ class Dataset(eqx.Module):
     tau: Float[Array, "n 2"] = eqx.field(converter=_as_float_array)
     qd: Float[Array, "n 2"] | None = eqx.field(converter=_optional_float_array, default=None)
     qdd: Float[Array, "n 2"] | None = eqx.field(converter=_optional_float_array, default=None)
+    torque_hold: TorqueHold | None = eqx.field(static=True, default=None)
 
     def __check_init__(self):
+        check_torque_hold(self.torque_hold, "Dataset")
         shapes = {name: None if getattr(self, name) is None else jnp.shape(getattr(self, name)) for name in _FIELDS}
         _check_shapes(shapes, "Dataset", "field")
         values = {}
@@ -136,9 +199,19 @@ class Dataset(eqx.Module):
         return self.t.shape[-1]
 
     @property
-    def dt(self) -> Float[Array, ""]:
-        """Median sample spacing (s)."""
-        return jnp.median(jnp.diff(self.t, axis=-1), axis=-1)
+    def dt(self) -> Float[Array, "*batch"]:
+        r"""The sample step (s) of a uniformly sampled log: the mean step
+        $(t_{n-1} - t_0)/(n-1)$, by the rule of [`uniform_spacing`][] (with its default
+        tolerance). With concrete times a log that is not uniform raises `ValueError` naming
+        the first bad row; under `jit`/`vmap` it is the mean step, unchecked. For a batch of
+        logs, one step per log (each checked when concrete)."""
+        if jnp.ndim(self.t) == 1:
+            return uniform_spacing(self.t, func="Dataset.dt")
+        tc = concrete_or_none(self.t)
+        if tc is not None:
+            for idx in np.ndindex(tc.shape[:-1]):
+                uniform_spacing(tc[idx], func=f"Dataset.dt (log {idx if len(idx) > 1 else idx[0]})")
+        return (self.t[..., -1] - self.t[..., 0]) / (self.n - 1)
 
     @property
     def has_velocities(self) -> bool:
@@ -149,8 +222,9 @@ class Dataset(eqx.Module):
         return self.qdd is not None
 
     def slice(self, start: int | None = None, stop: int | None = None) -> Dataset:
-        """Samples `start:stop` (Python slice semantics on the sample axis), validated. For a
-        batch of logs, the same samples of every log."""
+        """Samples `start:stop` (Python slice semantics on the sample axis), validated; keeps
+        `torque_hold` (a contiguous slice keeps every sample). For a batch of logs, the same
+        samples of every log."""
         if jnp.ndim(self.t) > 1:
             return jax.vmap(lambda d: d.slice(start, stop))(self)
         return Dataset(
@@ -159,15 +233,18 @@ class Dataset(eqx.Module):
                 name: None if getattr(self, name) is None else getattr(self, name)[..., start:stop, :]
                 for name in _FIELDS[1:]
             },
+            torque_hold=self.torque_hold,
         )
 
-    def replace(self, **changes: ArrayLike | None) -> Dataset:
+    def replace(self, **changes: ArrayLike | str | None) -> Dataset:
         """A copy with some fields changed (validated like the constructor); e.g.
-        `d.replace(qd=None, qdd=None)` drops the derivatives."""
-        unknown = set(changes) - set(_FIELDS)
+        `d.replace(qd=None, qdd=None)` drops the derivatives, `d.replace(torque_hold="zoh")`
+        sets the torque convention."""
+        fields = (*_FIELDS, "torque_hold")
+        unknown = set(changes) - set(fields)
         if unknown:
-            raise ValueError(f"Dataset.replace: unknown field(s) {sorted(unknown)}; fields are {list(_FIELDS)}")
-        values = {name: getattr(self, name) for name in _FIELDS}
+            raise ValueError(f"Dataset.replace: unknown field(s) {sorted(unknown)}; fields are {list(fields)}")
+        values = {name: getattr(self, name) for name in fields}
         values.update(changes)
         return Dataset(**values)
 
@@ -179,7 +256,7 @@ class Dataset(eqx.Module):
 
         Returns a `Dataset` whose `qd`, `qdd` are replaced by the filtered derivatives (any
         previous values are discarded); `q` is replaced by the smoothed angles when `smooth`
-        is true and kept as logged otherwise; `t` and `tau` are unchanged. The filter is zero
+        is true and kept as logged otherwise; `t`, `tau` and `torque_hold` are unchanged. The filter is zero
         phase, so it adds no lag of its own; but a torque that a digital controller held over
         each sample interval leads the smooth derivatives at $t_k$ by half a sample (they answer
         to the mean of the torques held on either side). [`identify`][] pairs them with
@@ -197,9 +274,9 @@ class Dataset(eqx.Module):
     # ---------------------------------------------------------------------------------------
     @classmethod
     def from_trajectory(cls, traj, *, qdd: Float[ArrayLike, "n 2"] | None = None) -> Dataset:
-        """The exact `t`, `q`, `qd`, `tau` of one simulated run ([`Trajectory`][]), with
-        optional accelerations `qdd (n, 2)` (e.g. from the forward dynamics at the saved
-        states). For noisy, quantized logs use [`measure`][] instead."""
+        """The exact `t`, `q`, `qd`, `tau` and the `torque_hold` of one simulated run
+        ([`Trajectory`][]), with optional accelerations `qdd (n, 2)` (e.g. from the forward
+        dynamics at the saved states). For noisy, quantized logs use [`measure`][] instead."""
         if not isinstance(traj, Trajectory):
             raise ValueError(f"Dataset.from_trajectory: traj must be a Trajectory; got {type(traj).__name__}")
         if jnp.ndim(traj.q) != 2:
@@ -207,35 +284,48 @@ class Dataset(eqx.Module):
                 f"Dataset.from_trajectory: traj holds a batch of runs (q has shape {jnp.shape(traj.q)}); "
                 "pass one run, e.g. Dataset(traj.t, traj.q[i], traj.tau[i], traj.qd[i])"
             )
-        return cls(t=traj.t, q=traj.q, tau=traj.tau, qd=traj.qd, qdd=qdd)
+        return cls(t=traj.t, q=traj.q, tau=traj.tau, qd=traj.qd, qdd=qdd, torque_hold=traj.torque_hold)
 
     # ---------------------------------------------------------------------------------------
     @classmethod
     def from_csv(cls, path: str | os.PathLike) -> Dataset:
         """Read a CSV log (format in the module docstring).
 
-        Raises `ValueError` naming the file, the 1-based line and the column for: a missing
-        header or required column, half of an optional pair, a duplicated column name, a line
-        with the wrong number of cells, an empty, non-numeric or non-finite cell, a time not
-        greater than the previous line's, or fewer than 2 data lines.
+        Raises `ValueError` naming the file, the 1-based line (comment lines counted) and the
+        column for: a `# torque_hold:` comment with a value other than `zoh` or `sample`, or
+        given twice; a missing header or required column, half of an optional pair, a
+        duplicated column name, a line with the wrong number of cells, an empty, non-numeric,
+        non-finite or out-of-limits cell (`MAX_ABS_Q` etc.), a time not greater than the
+        previous line's, or fewer than 2 data lines.
         """
         name = os.fspath(path)
         with open(path, newline="", encoding="utf-8-sig") as f:
-            reader = csv.reader(f)
-            try:
-                header = next(reader, None)
-                if header is None:
+            hold, first, n_comments = _read_comments(f, name)
+            if first is None:
+                if n_comments == 0:
                     raise ValueError(
                         f"{name}: the file is empty; expected a header line naming the columns "
                         f"{','.join(_REQUIRED_COLUMNS)}"
                     )
-                cols = _parse_header(header, name)
+                raise ValueError(
+                    f"{name}: no header line after the {n_comments} comment line(s); expected a header "
+                    f"naming the columns {','.join(_REQUIRED_COLUMNS)}"
+                )
+            header_line = n_comments + 1
+            reader = csv.reader(itertools.chain([first], f))
+
+            def line_no() -> int:  # the line in the file of the reader's last line
+                return n_comments + reader.line_num
+
+            try:
+                header = next(reader)
+                cols = _parse_header(header, name, header_line)
                 fields = {k: [] for k in cols}
                 ncell = len(header)
                 index = {c: j for j, c in enumerate(h.strip() for h in header)}
                 prev_t, prev_line = -math.inf, None
                 for row in reader:
-                    line = reader.line_num
+                    line = line_no()
                     if len(row) != ncell:
                         _wrong_cell_count(row, header, name, line)
                     for col in cols:
@@ -250,27 +340,32 @@ class Dataset(eqx.Module):
                         )
                     prev_t, prev_line = t, line
             except csv.Error as err:
-                raise ValueError(f"{name}: line {reader.line_num}: malformed CSV ({err})") from err
+                raise ValueError(f"{name}: line {line_no()}: malformed CSV ({err})") from err
         n = len(fields["t"])
         if n < 2:
-            raise ValueError(f"{name}: a log needs at least 2 data lines after the header on line 1; got {n}")
+            raise ValueError(
+                f"{name}: a log needs at least 2 data lines after the header on line {header_line}; got {n}"
+            )
         arrays = {
             field: np.array([fields[c] for c in columns], dtype=np.float64).T.reshape(n, len(columns))
             for field, columns in _COLUMNS.items()
             if columns[0] in fields
         }
         arrays["t"] = arrays["t"][:, 0]
-        return cls(**arrays)
+        return cls(**arrays, torque_hold=hold)
 
     def to_csv(self, path: str | os.PathLike) -> None:
-        """Write the log as CSV: header `t,q1,q2,tau1,tau2[,qd1,qd2][,qdd1,qdd2]`, one line
-        per sample, every value as `repr(float(x))` (reads back exactly)."""
+        """Write the log as CSV: the line `# torque_hold: <zoh|sample>` when the convention is
+        known (nothing when it is `None`), the header `t,q1,q2,tau1,tau2[,qd1,qd2][,qdd1,qdd2]`,
+        then one line per sample, every value as `repr(float(x))` (reads back exactly)."""
         self._require_single("to_csv")
         fields = ["t", "q", "tau"] + [f for f in ("qd", "qdd") if getattr(self, f) is not None]
         header = [c for f in fields for c in _COLUMNS[f]]
         columns = [np.asarray(self.t)[:, None]] + [np.asarray(getattr(self, f)) for f in fields[1:]]
         table = np.concatenate(columns, axis=1).tolist()
         with open(path, "w", newline="", encoding="utf-8") as f:
+            if self.torque_hold is not None:
+                f.write(f"# torque_hold: {self.torque_hold}\n")
             writer = csv.writer(f, lineterminator="\n")
             writer.writerow(header)
             writer.writerows([repr(float(v)) for v in row] for row in table)
@@ -278,11 +373,13 @@ class Dataset(eqx.Module):
     # ---------------------------------------------------------------------------------------
     @classmethod
     def from_npz(cls, path: str | os.PathLike) -> Dataset:
-        """Read an NPZ log with keys `t, q, tau` and optional `qd, qdd` (other keys ignored).
+        """Read an NPZ log with keys `t, q, tau`, optional `qd, qdd` and optional
+        `torque_hold` (a 0-d string array, `"zoh"` or `"sample"`); other keys are ignored.
 
         Raises `ValueError` naming the file and key for: an unreadable or non-`.npz` file, a
-        missing key, a non-numeric array, wrong shapes, a non-finite value (with its 0-based
-        row and column), or a non-increasing `t` (with the row).
+        missing key, a non-numeric array, wrong shapes, a non-finite or out-of-limits value
+        (`MAX_ABS_Q` etc., with its 0-based row and column), a non-increasing `t` (with the
+        row), or a `torque_hold` that is not a 0-d string `"zoh"` or `"sample"`.
         """
         name = os.fspath(path)
         try:
@@ -309,16 +406,20 @@ class Dataset(eqx.Module):
                 if v.dtype.kind not in "iuf":
                     raise ValueError(f"{name}: key '{k}' must hold real numbers; got dtype {v.dtype}")
                 values[k] = v.astype(np.float64) if v.dtype.kind != "f" else v
+            hold = _npz_torque_hold(archive, name) if "torque_hold" in keys else None
         owner = f"Dataset.from_npz: {name}"
         _check_shapes({k: v.shape for k, v in values.items()}, owner, "key")
         _check_values(values, owner, "key")
-        return cls(**values)
+        return cls(**values, torque_hold=hold)
 
     def to_npz(self, path: str | os.PathLike) -> None:
         """Write the log as an uncompressed `.npz` archive at exactly `path` (no suffix is
-        added), with keys `t, q, tau` and `qd, qdd` when present."""
+        added), with keys `t, q, tau`, `qd, qdd` when present and `torque_hold` (a 0-d string
+        array) when known."""
         self._require_single("to_npz")
         arrays = {f: np.asarray(getattr(self, f)) for f in _FIELDS if getattr(self, f) is not None}
+        if self.torque_hold is not None:
+            arrays["torque_hold"] = np.array(self.torque_hold)
         with open(path, "wb") as f:
             np.savez(f, **arrays)
 
@@ -330,8 +431,55 @@ class Dataset(eqx.Module):
             )
 
 
-def _parse_header(header: list[str], name: str) -> list[str]:
-    """The used column names, after checking the header line."""
+_TORQUE_HOLD_COMMENT = re.compile(r"torque_hold\b\s*(:?)(.*)", re.IGNORECASE)
+
+
+def _read_comments(f, name: str) -> tuple[str | None, str | None, int]:
+    """Consume the comment lines (`#...`) before the header: `(torque_hold, the first
+    non-comment line or None at the end of the file, the number of comment lines)`."""
+    hold, hold_line, n = None, None, 0
+    for raw in f:
+        text = raw.strip()
+        if not text.startswith("#"):
+            return hold, raw, n
+        n += 1
+        m = _TORQUE_HOLD_COMMENT.match(text[1:].strip())
+        if m is None:
+            continue  # any other comment
+        value = m.group(2).strip()
+        if not m.group(1):
+            raise ValueError(
+                f"{name}: line {n}: malformed torque_hold comment {text!r}; write '# torque_hold: zoh' "
+                "or '# torque_hold: sample'"
+            )
+        if value not in TORQUE_HOLDS:
+            raise ValueError(f"{name}: line {n}: torque_hold must be 'zoh' or 'sample'; got {value!r}")
+        if hold_line is not None:
+            raise ValueError(f"{name}: line {n}: torque_hold is given twice (lines {hold_line} and {n})")
+        hold, hold_line = value, n
+    return hold, None, n
+
+
+def _npz_torque_hold(archive, name: str) -> str:
+    try:
+        v = archive["torque_hold"]
+    except ValueError as err:
+        raise ValueError(
+            f"{name}: key 'torque_hold' cannot be read ({err}); it must be a 0-d string array such as np.array('zoh')"
+        ) from err
+    if v.ndim != 0 or v.dtype.kind != "U":
+        raise ValueError(
+            f"{name}: key 'torque_hold' must be a 0-d string array such as np.array('zoh'); got dtype {v.dtype}, "
+            f"shape {v.shape}"
+        )
+    value = str(v[()])
+    if value not in TORQUE_HOLDS:
+        raise ValueError(f"{name}: key 'torque_hold' must be 'zoh' or 'sample'; got {value!r}")
+    return value
+
+
+def _parse_header(header: list[str], name: str, line: int) -> list[str]:
+    """The used column names, after checking the header line (line `line` of the file)."""
     names = [h.strip() for h in header]
 
     def numeric(s):
@@ -343,25 +491,28 @@ def _parse_header(header: list[str], name: str) -> list[str]:
 
     if names and all(numeric(s) for s in names):
         raise ValueError(
-            f"{name}: line 1 must be a header naming the columns ({','.join(_REQUIRED_COLUMNS)}, optional "
+            f"{name}: line {line} must be a header naming the columns ({','.join(_REQUIRED_COLUMNS)}, optional "
             f"qd1,qd2,qdd1,qdd2); got a line of numbers: {','.join(header)}"
         )
     seen: dict[str, int] = {}
     for j, c in enumerate(names):
         if c in seen and c:
-            raise ValueError(f"{name}: line 1: column name '{c}' appears twice (columns {seen[c] + 1} and {j + 1})")
+            raise ValueError(
+                f"{name}: line {line}: column name '{c}' appears twice (columns {seen[c] + 1} and {j + 1})"
+            )
         seen[c] = j
     for c in _REQUIRED_COLUMNS:
         if c not in seen:
             raise ValueError(
-                f"{name}: line 1: missing required column '{c}' (the header has columns {', '.join(map(repr, names))})"
+                f"{name}: line {line}: missing required column '{c}' "
+                f"(the header has columns {', '.join(map(repr, names))})"
             )
     used = list(_REQUIRED_COLUMNS)
     for _, (c1, c2) in _PAIRS:
         if (c1 in seen) != (c2 in seen):
             have, lack = (c1, c2) if c1 in seen else (c2, c1)
             raise ValueError(
-                f"{name}: line 1, column '{have}' (column {seen[have] + 1}): its pair '{lack}' is missing "
+                f"{name}: line {line}, column '{have}' (column {seen[have] + 1}): its pair '{lack}' is missing "
                 "(give both columns of a pair or neither)"
             )
         if c1 in seen:
@@ -395,4 +546,7 @@ def _parse_cell(cell: str, name: str, line: int, col: str, j: int) -> float:
         raise ValueError(f"{where}: not a number: {cell!r}") from None
     if not math.isfinite(v):
         raise ValueError(f"{where}: non-finite value {cell!r}")
+    field = _FIELD_OF_COLUMN[col]
+    if field in _LIMITS and abs(v) > _LIMITS[field][0]:
+        raise ValueError(f"{where}: the value {s} is {_limit_text(field)}")
     return v

@@ -149,32 +149,66 @@ def savgol_filter(
     return _savgol(x, jnp.asarray(dt, x.dtype), window, order, (deriv,))[0]
 
 
-def uniform_spacing(t: Float[ArrayLike, " n"], *, rtol: float = 1e-6, func: str = "differentiate") -> Array:
-    r"""The mean spacing $(t_{n-1} - t_0)/(n-1)$ of a time grid, checked to be uniform.
+# Default relative tolerance of `uniform_spacing` on each step: 1e-3 of the step (1 us at
+# 1 kHz) passes real loggers' clock granularity and stamps stored with a few digits, and still
+# refuses any real gap (a missing sample is an error of 100 %, a jittery clock some per cent).
+UNIFORM_RTOL = 1e-3
+# Rounding allowance, in units in the last place of max|t|: a stored stamp is within half an
+# ulp of its true time when rounded once, within an ulp when computed as t0 + k h in the
+# stored precision (two roundings); a step, the difference of two stamps, then errs by up to
+# 2 ulps. Four leave a margin without hiding a gap.
+_UNIFORM_ULPS = 4
 
-    With concrete `t`, raises `ValueError` (naming the first bad row) unless every step obeys
-    $|t_{i+1} - t_i - \Delta t| \le \mathrm{rtol}\,\Delta t + 16\,\varepsilon \max|t|$ (the
-    second term allows for the rounding of the stored times). Under `jit` nothing is checked.
+
+def uniform_spacing(
+    t: Float[ArrayLike, " n"], *, rtol: float = UNIFORM_RTOL, func: str = "uniform_spacing"
+) -> Float[Array, ""]:
+    r"""The sample step of a uniformly sampled log: the mean spacing $(t_{n-1} - t_0)/(n-1)$,
+    checked to be uniform. This is the package's one rule for "is this log uniform, and what
+    is its step".
+
+    **Arguments:** sample times `t (n,)`, `n >= 2` (s); `rtol`, the allowed deviation of
+    each step relative to the step (default `UNIFORM_RTOL = 1e-3`); `func`, the name that
+    error messages start with.
+
+    With concrete `t`, the check runs in NumPy in the precision the times are stored in (so
+    float64 Unix-epoch stamps are checked exactly even when JAX runs in float32) and raises
+    `ValueError`, naming the first bad row, unless every value is finite and every step obeys
+
+    $$|t_{i+1} - t_i - \Delta t| \le \mathrm{rtol}\,\Delta t + 4\,\mathrm{ulp}(\max_i |t_i|),$$
+
+    the second term allowing for the rounding of the stored times (float32 stamps of a 10 s
+    log at 1 kHz, float64 epoch stamps near 1.7e9 s). Under `jit` nothing is checked.
+
+    **Returns:** $\Delta t$, a scalar in JAX's float dtype for `t`.
     """
+    tc = concrete_or_none(t)  # the stored values, before any conversion to JAX's precision
     t = _float(t)
     if t.ndim != 1 or t.shape[0] < 2:
         raise ValueError(f"{func}: t must have shape (n,) with n >= 2; got shape {t.shape}")
-    h = (t[-1] - t[0]) / (t.shape[0] - 1)
-    tc = concrete_or_none(t)
-    if tc is not None:
-        hc = (tc[-1] - tc[0]) / (tc.shape[0] - 1)
-        if not (np.isfinite(hc) and hc > 0):
-            raise ValueError(f"{func}: t must increase; got t[0]={tc[0]!r}, t[-1]={tc[-1]!r}")
-        steps = np.diff(tc)
-        tol = rtol * hc + 16 * np.finfo(tc.dtype).eps * np.max(np.abs(tc))
-        bad = np.abs(steps - hc) > tol
-        if np.any(bad):
-            i = int(np.argmax(bad))
-            raise ValueError(
-                f"{func}: t is not uniformly sampled: t[{i + 1}] - t[{i}] = {float(steps[i])!r} at row {i} "
-                f"differs from the mean spacing {float(hc)!r} by more than {float(tol):.3g} (resample first)"
-            )
-    return h
+    if tc is None:
+        return (t[-1] - t[0]) / (t.shape[0] - 1)
+    if not (np.ndim(rtol) == 0 and np.isfinite(rtol) and 0 <= rtol < 1):
+        raise ValueError(f"{func}: rtol must be a number in [0, 1); got rtol={rtol!r}")
+    if not np.issubdtype(tc.dtype, np.floating):
+        tc = tc.astype(np.float64)
+    bad = ~np.isfinite(tc)
+    if np.any(bad):
+        i = int(np.argmax(bad))
+        raise ValueError(f"{func}: t has a non-finite value {float(tc[i])!r} at row {i}")
+    hc = (tc[-1] - tc[0]) / tc.dtype.type(tc.shape[0] - 1)
+    if not hc > 0:
+        raise ValueError(f"{func}: t must increase; got t[0]={float(tc[0])!r}, t[-1]={float(tc[-1])!r}")
+    steps = np.diff(tc)
+    tol = rtol * hc + _UNIFORM_ULPS * np.spacing(np.max(np.abs(tc)))
+    bad = ~(np.abs(steps - hc) <= tol)
+    if np.any(bad):
+        i = int(np.argmax(bad))
+        raise ValueError(
+            f"{func}: t is not uniformly sampled: t[{i + 1}] - t[{i}] = {float(steps[i])!r} at row {i} "
+            f"differs from the mean spacing {float(hc)!r} by more than {float(tol):.3g} (resample first)"
+        )
+    return jnp.asarray(hc, t.dtype)
 
 
 def differentiate(

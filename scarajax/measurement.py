@@ -101,7 +101,9 @@ def measure(
     samples of the noise-free torque (so `torque_noise=0.01` is 1 % of each joint's RMS
     torque: a signal-to-noise ratio of 40 dB). Time stamps are exact.
 
-    **Returns:** a [`Dataset`][] with `t, q, tau` and `qd = qdd = None`.
+    **Returns:** a [`Dataset`][] with `t, q, tau`, `qd = qdd = None` and the trajectory's
+    `torque_hold`, except that a `"zoh"` torque kept every $k > 1$ samples becomes `"sample"`
+    (it was held for one simulation step from $t_k$, not over the logged interval).
 
     Raises `ValueError` for a batch trajectory, a diverged run (when concrete), a `rate`
     that does not divide the save rate, or negative noise levels.
@@ -117,12 +119,15 @@ def measure(
     if diverged is not None and bool(np.any(diverged)):
         raise ValueError("measure: the trajectory diverged (traj.diverged is True); its frozen tail is not a log")
     t, q, tau = traj.t, traj.q, traj.tau
+    hold = traj.torque_hold
     if rate is not None:
         tc = concrete_or_none(t)
         if tc is None:
             raise ValueError("measure: rate needs the trajectory's times to be concrete (call measure outside jit)")
         stride = _stride(tc, rate)
         t, q, tau = t[::stride], q[::stride], tau[::stride]
+        if stride > 1 and hold == "zoh":
+            hold = "sample"  # held for one step from t_k, not over the kept interval: a sample at t_k
         if t.shape[0] < 2:
             raise ValueError(f"measure: rate={rate!r} Hz leaves {t.shape[0]} sample(s); a log needs at least 2")
     dtype = q.dtype
@@ -136,7 +141,7 @@ def measure(
     sq_c = concrete_or_none(sq)
     angle_noise_on = sq_c is None or bool(np.any(sq_c > 0))  # skip the draw when known to be zero
     q_m, tau_m = _noisy(q, tau, key, r, s, sq, c, angle_noise_on)
-    return Dataset(t=t, q=q_m, tau=tau_m)
+    return Dataset(t=t, q=q_m, tau=tau_m, torque_hold=hold)
 
 
 __all__ = ["measure"]

@@ -174,6 +174,20 @@ class Sensor(eqx.Module):
         return jnp.where(quantized, jnp.round(y / res) * res, y)
 
 
+TorqueHold = Literal["zoh", "sample"]
+TORQUE_HOLDS: tuple[str, ...] = ("zoh", "sample")
+"""How a logged torque `tau[k]` relates to time: `"zoh"`, held over `[t_k, t_{k+1})` (a digital
+controller's command, zero-order hold); `"sample"`, the instantaneous value at `t_k` of a
+continuously varying torque. `None` where a field allows it means unknown."""
+
+
+def check_torque_hold(value: Any, owner: str) -> None:
+    """`ValueError` naming `owner`'s field `torque_hold` unless `value` is `None`, `"zoh"` or
+    `"sample"`."""
+    if not (value is None or (isinstance(value, str) and value in TORQUE_HOLDS)):
+        raise ValueError(f"{owner}: field 'torque_hold' must be None, 'zoh' or 'sample'; got {value!r}")
+
+
 class Trajectory(eqx.Module):
     """A simulated run, saved every `save_every` steps.
 
@@ -182,6 +196,13 @@ class Trajectory(eqx.Module):
     saved times, each with leading axis `n`), `diverged` (the run left the state bound or
     became non-finite), `solver_ok` (diffrax reported success). From [`simulate_batch`][]
     every field but `t` has a leading batch axis.
+
+    `torque_hold` (static) says what `tau[k]` is: `"sample"` (the default), the torque at the
+    saved time `t_k` itself, as a continuous-time controller (no `sensor`) applies it;
+    `"zoh"`, the torque a digital controller held over `[t_k, t_{k+1})`, as sampled-data
+    [`simulate`][] saving every step records it; `None` if unknown. A sampled-data run saved
+    every `save_every > 1` steps is `"sample"`: its torque at `t_k` was held for one step
+    only, not over the saved interval.
     """
 
     t: Float[Array, " n"]
@@ -192,6 +213,10 @@ class Trajectory(eqx.Module):
     info: dict[str, Array]
     diverged: Bool[Array, "*batch"]
     solver_ok: Bool[Array, "*batch"]
+    torque_hold: TorqueHold | None = eqx.field(static=True, default="sample")
+
+    def __check_init__(self):
+        check_torque_hold(self.torque_hold, "Trajectory")
 
     @property
     def ok(self) -> Bool[Array, "*batch"]:
@@ -440,7 +465,9 @@ def simulate(
     - `max_steps`, `adjoint`: passed to diffrax (defaults: enough steps for the fixed-step
       grid; recursive checkpointing).
 
-    **Returns:** a [`Trajectory`][]. Never raises for a diverging run: check `traj.diverged`.
+    **Returns:** a [`Trajectory`][], with `torque_hold="sample"` in continuous mode and with
+    `save_every > 1`, `"zoh"` for a sampled-data run saved every step. Never raises for a
+    diverging run: check `traj.diverged`.
     """
     _check_plant(plant)
     return _simulate(
@@ -619,7 +646,12 @@ def _simulate(
 
     diverged = diverged_of(ys) if batch is None else jax.vmap(diverged_of)(ys)
     q, qd, z = ys
-    return Trajectory(t=ts, q=q, qd=qd, tau=tau, z=z, info=info, diverged=diverged, solver_ok=solver_ok)
+    # what tau[k] is: the continuous controller's torque at t_k, or the torque held over the
+    # step from t_k (a held interval only when every step is saved)
+    hold = "sample" if sensor is None or save_every > 1 else "zoh"
+    return Trajectory(
+        t=ts, q=q, qd=qd, tau=tau, z=z, info=info, diverged=diverged, solver_ok=solver_ok, torque_hold=hold
+    )
 
 
 def _solve_sampled(

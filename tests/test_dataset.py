@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 import scarajax as sj
+from scarajax import filtering as sj_filtering
 from scarajax.filtering import butter_coefficients, savgol_coefficients
 
 scipy_signal = pytest.importorskip("scipy.signal")
@@ -22,19 +23,21 @@ RES16 = 2 * np.pi / 2**16
 # Fixtures
 
 
-def _random_dataset(seed=0, n=7, derivatives=True) -> sj.Dataset:
+def _random_dataset(seed=0, n=7, derivatives=True, torque_hold=None) -> sj.Dataset:
     rng = np.random.default_rng(seed)
     t = np.cumsum(rng.uniform(1e-4, 1e-2, n))
     arrays = dict(q=rng.normal(size=(n, 2)), tau=rng.normal(size=(n, 2)) * 10)
     if derivatives:
         arrays.update(qd=rng.normal(size=(n, 2)), qdd=rng.normal(size=(n, 2)))
-    # awkward values: a third, tiny, huge and negative zero must survive the round trip
+    # awkward values: a third, tiny, large (near the limit) and negative zero must survive the
+    # round trip
     arrays["q"][0] = [1 / 3, -0.0]
-    arrays["tau"][1] = [1e-300, -1.2345678901234567e300]
-    return sj.Dataset(t=t, **arrays)
+    arrays["tau"][1] = [1e-300, -9.876543210987654e7]
+    return sj.Dataset(t=t, **arrays, torque_hold=torque_hold)
 
 
 def _assert_same(a: sj.Dataset, b: sj.Dataset):
+    assert a.torque_hold == b.torque_hold
     for f in ("t", "q", "tau", "qd", "qdd"):
         x, y = getattr(a, f), getattr(b, f)
         assert (x is None) == (y is None), f
@@ -127,6 +130,69 @@ def test_dataset_under_jit_checks_shapes_only():
     assert np.isnan(f(jnp.full((3, 2), jnp.nan)))  # values unknown under jit: no check
 
 
+def test_dataset_torque_hold_field_travels():
+    t, z = np.arange(8) * 1e-3, np.zeros((8, 2))
+    assert sj.Dataset(t, z, z).torque_hold is None  # unknown unless said
+    d = sj.Dataset(t, z, z, torque_hold="zoh")
+    assert d.replace(tau=np.ones((8, 2))).torque_hold == "zoh"
+    assert d.replace(torque_hold="sample").torque_hold == "sample"
+    assert d.replace(torque_hold=None).torque_hold is None
+    assert d.slice(2, 6).torque_hold == "zoh"
+    assert d.with_derivatives(window=5, order=3).torque_hold == "zoh"
+    assert eqx.filter_jit(lambda d: d)(d).torque_hold == "zoh"
+    # a batch of logs (vmap over the logs) keeps it through the batch methods too
+    taus = jnp.stack([jnp.full((8, 2), k, dtype=float) for k in range(3)])
+    batch = jax.vmap(lambda tau: sj.Dataset(t, z, tau, torque_hold="sample"))(taus)
+    assert batch.tau.shape == (3, 8, 2) and batch.torque_hold == "sample"
+    assert batch.slice(1, 7).torque_hold == "sample"
+    assert batch.with_derivatives(window=5, order=3).torque_hold == "sample"
+    assert jax.tree.map(lambda x: x[:2], batch).torque_hold == "sample"
+
+
+@pytest.mark.parametrize("bad", ["ZOH", "hold", "", 0, True])
+def test_dataset_bad_torque_hold(bad):
+    t, z = np.arange(4.0), np.zeros((4, 2))
+    with pytest.raises(ValueError, match=r"Dataset: field 'torque_hold' must be None, 'zoh' or 'sample'; got "):
+        sj.Dataset(t, z, z, torque_hold=bad)
+    with pytest.raises(ValueError, match=re.escape(f"got {bad!r}")):
+        sj.Dataset(t, z, z).replace(torque_hold=bad)
+
+
+@pytest.mark.parametrize(
+    "field, row, col, value, limit",
+    [
+        ("tau", 2, 1, 1e300, "|tau| <= 1e8 N m (scarajax.dataset.MAX_ABS_TAU)"),
+        ("tau", 0, 0, -2e8, "|tau| <= 1e8 N m"),
+        ("q", 3, 0, 1e6, "|q| <= 1e5 rad (scarajax.dataset.MAX_ABS_Q)"),
+        ("qd", 1, 1, -3e5, "|qd| <= 1e5 rad/s (scarajax.dataset.MAX_ABS_QD)"),
+        ("qdd", 4, 0, 1e9, "|qdd| <= 1e8 rad/s^2 (scarajax.dataset.MAX_ABS_QDD)"),
+    ],
+)
+def test_dataset_refuses_absurd_values(field, row, col, value, limit):
+    """Finite but physically absurd values are refused, naming field, row and column."""
+    t = np.arange(5.0)
+    arrays = {f: np.zeros((5, 2)) for f in ("q", "tau", "qd", "qdd")}
+    arrays[field][row, col] = value
+    with pytest.raises(ValueError) as err:
+        sj.Dataset(t, **arrays)
+    msg = str(err.value)
+    assert f"field '{field}' has the value {value!r} at row {row}, column {col} ({field}{col + 1})" in msg, msg
+    assert limit in msg, msg
+
+
+def test_dataset_limits_are_generous():
+    """At the limits and with Unix-epoch times: accepted (t has no magnitude limit)."""
+    from scarajax import dataset
+
+    t = 1.7e9 + np.arange(5) * 1e-3
+    lim = np.ones((5, 2))
+    d = sj.Dataset(
+        t, dataset.MAX_ABS_Q * lim, -dataset.MAX_ABS_TAU * lim, dataset.MAX_ABS_QD * lim, dataset.MAX_ABS_QDD * lim
+    )
+    assert float(d.t[0]) == 1.7e9
+    assert (dataset.MAX_ABS_Q, dataset.MAX_ABS_QD, dataset.MAX_ABS_QDD, dataset.MAX_ABS_TAU) == (1e5, 1e5, 1e8, 1e8)
+
+
 def test_from_trajectory_exact(run):
     traj, qdd = run
     d = sj.Dataset.from_trajectory(traj)
@@ -142,13 +208,18 @@ def test_from_trajectory_exact(run):
 # CSV
 
 
+@pytest.mark.parametrize("torque_hold", [None, "zoh", "sample"])
 @pytest.mark.parametrize("derivatives", [True, False])
-def test_csv_round_trip_exact(tmp_path, derivatives):
-    d = _random_dataset(derivatives=derivatives)
+def test_csv_round_trip_exact(tmp_path, derivatives, torque_hold):
+    d = _random_dataset(derivatives=derivatives, torque_hold=torque_hold)
     p = tmp_path / "log.csv"
     d.to_csv(p)
-    header = p.read_text().splitlines()[0]
-    assert header == ("t,q1,q2,tau1,tau2,qd1,qd2,qdd1,qdd2" if derivatives else "t,q1,q2,tau1,tau2")
+    lines = p.read_text().splitlines()
+    if torque_hold is None:  # nothing is written for an unknown convention
+        assert not any(line.startswith("#") for line in lines)
+    else:
+        assert lines.pop(0) == f"# torque_hold: {torque_hold}"
+    assert lines[0] == ("t,q1,q2,tau1,tau2,qd1,qd2,qdd1,qdd2" if derivatives else "t,q1,q2,tau1,tau2")
     _assert_same(sj.Dataset.from_csv(p), d)
     _assert_same(sj.Dataset.from_csv(str(p)), d)
 
@@ -213,6 +284,99 @@ def test_csv_line_numbers_count_header(tmp_path):
         sj.Dataset.from_csv(p)
 
 
+def test_csv_comment_lines_and_line_numbers(tmp_path):
+    """Comment lines before the header are read past; other errors keep the file's true lines."""
+    comments = '# logged on rig 3, 2024-05-01\n#   TORQUE_HOLD :  sample  \n# a "quote, and commas\n#\n'
+    rows = "".join(f"{k * 0.001!r},{k},0,0,0\n" for k in range(5))
+    p = tmp_path / "commented.csv"
+    p.write_text(comments + GOOD_HEADER + rows)
+    d = sj.Dataset.from_csv(p)
+    assert d.torque_hold == "sample" and d.n == 5
+    np.testing.assert_array_equal(d.q[:, 0], np.arange(5.0))
+    # an unrelated comment only: no convention
+    p.write_text("# just a note\n" + GOOD_HEADER + rows)
+    assert sj.Dataset.from_csv(p).torque_hold is None
+    # 4 comment lines, header on line 5, first data line 6: a bad cell on the 4th data line is line 9
+    bad_rows = rows.splitlines(keepends=True)
+    bad_rows[3] = "0.003,3,0,oops,0\n"
+    p.write_text(comments + GOOD_HEADER + "".join(bad_rows))
+    with pytest.raises(ValueError, match=r"commented\.csv: line 9, column 'tau1' \(column 4\): not a number"):
+        sj.Dataset.from_csv(p)
+    p.write_text(comments + "t,q1,q2,tau1\n0,0,0,0\n")
+    with pytest.raises(ValueError, match=r"commented\.csv: line 5: missing required column 'tau2'"):
+        sj.Dataset.from_csv(p)
+    p.write_text(comments + "0,1,2,3,4\n")
+    with pytest.raises(ValueError, match=r"commented\.csv: line 5 must be a header"):
+        sj.Dataset.from_csv(p)
+    p.write_text(comments + GOOD_HEADER + "0,1,2,3,4\n")
+    with pytest.raises(ValueError, match=r"at least 2 data lines after the header on line 5; got 1"):
+        sj.Dataset.from_csv(p)
+    p.write_text(comments + GOOD_HEADER + "0,1,2,3,4\n0,1,2,3,4\n")
+    with pytest.raises(ValueError, match=r"line 7, column 't' \(column 1\).*\(line 6\)"):
+        sj.Dataset.from_csv(p)
+    p.write_text(comments + GOOD_HEADER + "0,1,2,3,4\n1,1,2,3\n")
+    with pytest.raises(ValueError, match=r"line 7, column 'tau2' \(column 5\): missing"):
+        sj.Dataset.from_csv(p)
+    # comments are allowed only before the header: later, a '#' line is a short data line
+    p.write_text(GOOD_HEADER + "0,1,2,3,4\n# late\n1,1,2,3,4\n")
+    with pytest.raises(ValueError, match=r"line 3, column 'q1' \(column 2\): missing"):
+        sj.Dataset.from_csv(p)
+    # CRLF line endings count the same
+    p.write_bytes((comments + GOOD_HEADER + "".join(bad_rows)).replace("\n", "\r\n").encode())
+    with pytest.raises(ValueError, match=r"line 9, column 'tau1'"):
+        sj.Dataset.from_csv(p)
+
+
+BAD_TORQUE_HOLD_CSV = [
+    ("bad_value", "# torque_hold: held\n", r"line 1: torque_hold must be 'zoh' or 'sample'; got 'held'"),
+    ("upper_value", "# note\n# Torque_Hold: ZOH\n", r"line 2: torque_hold must be 'zoh' or 'sample'; got 'ZOH'"),
+    ("empty_value", "#torque_hold:\n", r"line 1: torque_hold must be 'zoh' or 'sample'; got ''"),
+    ("no_colon", "# torque_hold = zoh\n", r"line 1: malformed torque_hold comment"),
+    ("twice", "# torque_hold: zoh\n# x\n# torque_hold: zoh\n", r"line 3: torque_hold is given twice \(lines 1 and 3\)"),
+    ("only_comments", "# torque_hold: zoh\n# x\n", r"no header line after the 2 comment line\(s\)"),
+]
+
+
+@pytest.mark.parametrize("stem, comments, match", BAD_TORQUE_HOLD_CSV, ids=[b[0] for b in BAD_TORQUE_HOLD_CSV])
+def test_csv_bad_torque_hold_comment(tmp_path, stem, comments, match):
+    p = tmp_path / f"{stem}.csv"
+    body = "" if stem == "only_comments" else GOOD_HEADER + "0,1,2,3,4\n1,1,2,3,4\n"
+    p.write_text(comments + body)
+    with pytest.raises(ValueError, match=re.escape(str(p)) + ": " + match):
+        sj.Dataset.from_csv(p)
+
+
+def test_csv_refuses_absurd_cells(tmp_path):
+    """A finite but absurd cell (a 1e300 torque) is refused, naming file, line and column."""
+    rows = [f"{k * 0.001!r},0.1,0.2,1.5,-2.0" for k in range(6)]
+    rows[2] = "0.002,0.1,0.2,1.5,1e300"
+    p = tmp_path / "absurd.csv"
+    p.write_text("# torque_hold: zoh\n" + GOOD_HEADER + "\n".join(rows) + "\n")
+    with pytest.raises(ValueError) as err:
+        sj.Dataset.from_csv(p)
+    msg = str(err.value)
+    # comment on line 1, header on line 2, the third data line is line 5
+    assert msg.startswith(f"{p}: line 5, column 'tau2' (column 5): the value 1e300 is beyond the limit"), msg
+    assert "|tau| <= 1e8 N m (scarajax.dataset.MAX_ABS_TAU)" in msg
+    p.write_text("t,q1,q2,tau1,tau2,qdd1,qdd2\n0,0,0,0,0,0,0\n1,0,-2e5,0,0,0,0\n")
+    with pytest.raises(ValueError, match=r"line 3, column 'q2' \(column 3\): the value -2e5 is beyond .*\|q\| <= 1e5"):
+        sj.Dataset.from_csv(p)
+    p.write_text("t,q1,q2,tau1,tau2,qdd1,qdd2\n0,0,0,0,0,0,0\n1,0,0,0,0,5e8,0\n")
+    with pytest.raises(ValueError, match=r"line 3, column 'qdd1' \(column 6\).*\|qdd\| <= 1e8 rad/s\^2"):
+        sj.Dataset.from_csv(p)
+
+
+def test_csv_unix_epoch_times(tmp_path):
+    """Times are not limited: epoch stamps at 1 kHz read back exactly and give the 1 ms step."""
+    t = 1.7e9 + np.arange(2001) * 1e-3
+    d = sj.Dataset(t, np.zeros((2001, 2)), np.ones((2001, 2)), torque_hold="zoh")
+    p = tmp_path / "epoch.csv"
+    d.to_csv(p)
+    back = sj.Dataset.from_csv(p)
+    _assert_same(back, d)
+    np.testing.assert_allclose(back.dt, 1e-3, rtol=1e-6)
+
+
 def test_csv_missing_file(tmp_path):
     with pytest.raises(FileNotFoundError):
         sj.Dataset.from_csv(tmp_path / "nope.csv")
@@ -222,12 +386,19 @@ def test_csv_missing_file(tmp_path):
 # NPZ
 
 
+@pytest.mark.parametrize("torque_hold", [None, "zoh", "sample"])
 @pytest.mark.parametrize("derivatives", [True, False])
-def test_npz_round_trip_exact(tmp_path, derivatives):
-    d = _random_dataset(seed=1, derivatives=derivatives)
+def test_npz_round_trip_exact(tmp_path, derivatives, torque_hold):
+    d = _random_dataset(seed=1, derivatives=derivatives, torque_hold=torque_hold)
     p = tmp_path / "log.data"  # no suffix is added
     d.to_npz(p)
     assert p.exists() and not (tmp_path / "log.data.npz").exists()
+    with np.load(p, allow_pickle=False) as archive:  # a plain 0-d string, no pickle needed
+        if torque_hold is None:
+            assert "torque_hold" not in archive.files
+        else:
+            v = archive["torque_hold"]
+            assert v.shape == () and v.dtype.kind == "U" and str(v) == torque_hold
     _assert_same(sj.Dataset.from_npz(p), d)
 
 
@@ -270,6 +441,41 @@ def test_npz_bad_files(tmp_path):
     # extra keys are ignored, integer arrays become floats
     d = sj.Dataset.from_npz(_write_npz(tmp_path / "extra.npz", t=np.arange(4), q=z, tau=z, comment=np.arange(3)))
     assert jnp.issubdtype(d.t.dtype, jnp.floating)
+
+
+def test_npz_bad_torque_hold(tmp_path):
+    t, z = np.arange(4.0), np.zeros((4, 2))
+    p = _write_npz(tmp_path / "value.npz", t=t, q=z, tau=z, torque_hold=np.array("held"))
+    with pytest.raises(ValueError, match=r"value\.npz: key 'torque_hold' must be 'zoh' or 'sample'; got 'held'"):
+        sj.Dataset.from_npz(p)
+    p = _write_npz(tmp_path / "vector.npz", t=t, q=z, tau=z, torque_hold=np.array(["zoh"]))
+    with pytest.raises(ValueError, match=r"vector\.npz: key 'torque_hold' must be a 0-d string array.*shape \(1,\)"):
+        sj.Dataset.from_npz(p)
+    p = _write_npz(tmp_path / "number.npz", t=t, q=z, tau=z, torque_hold=np.array(1.0))
+    with pytest.raises(ValueError, match=r"number\.npz: key 'torque_hold' must be a 0-d string array.*float64"):
+        sj.Dataset.from_npz(p)
+    p = _write_npz(tmp_path / "object.npz", t=t, q=z, tau=z, torque_hold=np.array("zoh", dtype=object))
+    with pytest.raises(ValueError, match=r"object\.npz: key 'torque_hold' cannot be read"):
+        sj.Dataset.from_npz(p)
+    p = _write_npz(tmp_path / "good.npz", t=t, q=z, tau=z, torque_hold=np.array("sample"))
+    assert sj.Dataset.from_npz(p).torque_hold == "sample"
+
+
+def test_npz_refuses_absurd_values(tmp_path):
+    t, z = np.arange(6) * 1e-3, np.zeros((6, 2))
+    tau = z.copy()
+    tau[3, 1] = 1e300
+    p = _write_npz(tmp_path / "absurd.npz", t=t, q=z, tau=tau)
+    with pytest.raises(ValueError) as err:
+        sj.Dataset.from_npz(p)
+    msg = str(err.value)
+    assert f"{p}: key 'tau' has the value 1e+300 at row 3, column 1 (tau2), beyond the limit" in msg, msg
+    assert "|tau| <= 1e8 N m" in msg
+    q = z.copy()
+    q[5, 0] = -1e7
+    p = _write_npz(tmp_path / "angle.npz", t=t, q=q, tau=z)
+    with pytest.raises(ValueError, match=r"angle\.npz: key 'q' has the value -10000000\.0 at row 5, column 0 \(q1\)"):
+        sj.Dataset.from_npz(p)
 
 
 # --------------------------------------------------------------------------------------------
@@ -382,6 +588,87 @@ def test_differentiate_checks_uniform_sampling():
     with pytest.raises(ValueError, match="order must be an int >= 2"):
         sj.differentiate(np.arange(100.0), np.zeros((100, 2)), window=11, order=1)
     sj.differentiate(t, np.zeros((100, 2)), window=11, order=3, uniform_rtol=0.1)  # tolerance is adjustable
+
+
+STEP = 1e-3  # 1 kHz
+
+
+def _uniform_cases():
+    k = np.arange(10001)
+    return {
+        "float32_10s": (k * STEP).astype(np.float32),
+        "float32_product": np.float32(STEP) * k.astype(np.float32),
+        "epoch_float64": 1.7e9 + k * STEP,
+        "float64": k * STEP,
+    }
+
+
+@pytest.mark.parametrize("case", list(_uniform_cases()))
+def test_uniform_spacing_accepts_rounded_stamps_and_refuses_gaps(case):
+    """float32 stamps of 10 s and float64 Unix-epoch stamps at 1 kHz are uniform up to their
+    rounding; a missing sample or a 10 % jitter is not."""
+    t = _uniform_cases()[case]
+    h = sj_filtering.uniform_spacing(t)
+    assert h.dtype == (jnp.float32 if t.dtype == np.float32 else jnp.float64)
+    np.testing.assert_allclose(float(h), STEP, rtol=1e-6)
+    gap = np.delete(t, 5000)
+    with pytest.raises(
+        ValueError, match=r"uniform_spacing: t is not uniformly sampled: t\[5000\] - t\[4999\].*row 4999"
+    ):
+        sj_filtering.uniform_spacing(gap)
+    jitter = t.copy()
+    jitter[7000] += t.dtype.type(0.1 * STEP)
+    with pytest.raises(ValueError, match=r"not uniformly sampled: t\[7000\] - t\[6999\].*at row 6999"):
+        sj_filtering.uniform_spacing(jitter, func="check")
+
+
+def test_uniform_spacing_default_tolerance_and_precision():
+    """The default tolerance is 1e-3 of the step; the check runs in the stored precision."""
+    # 3 kHz stamped to 0.1 us (7 decimals): steps vary by up to 3e-4 of the step
+    t = np.round(np.arange(3000) / 3000.0, 7)
+    assert np.max(np.abs(np.diff(t) * 3000 - 1)) > 1e-4
+    np.testing.assert_allclose(float(sj_filtering.uniform_spacing(t)), 1 / 3000, rtol=1e-6)
+    with pytest.raises(ValueError, match="not uniformly sampled"):
+        sj_filtering.uniform_spacing(t, rtol=1e-5)
+    assert sj_filtering.UNIFORM_RTOL == 1e-3
+    # a non-finite stamp inside the log is refused, naming its row
+    bad = np.arange(10) * STEP
+    bad[4] = np.nan
+    with pytest.raises(ValueError, match=r"f: t has a non-finite value nan at row 4"):
+        sj_filtering.uniform_spacing(bad, func="f")
+    with pytest.raises(ValueError, match=r"rtol must be a number in \[0, 1\)"):
+        sj_filtering.uniform_spacing(bad, rtol=-1.0)
+    # JAX in float32: float64 epoch stamps are checked as stored, the step comes back in float32
+    epoch = 1.7e9 + np.arange(10001) * STEP
+    with jax.enable_x64(False):
+        h = sj_filtering.uniform_spacing(epoch)
+        assert h.dtype == jnp.float32
+        np.testing.assert_allclose(float(h), STEP, rtol=1e-6)
+        with pytest.raises(ValueError, match="row 4999"):
+            sj_filtering.uniform_spacing(np.delete(epoch, 5000))
+    # traced: the mean step, unchecked
+    np.testing.assert_allclose(jax.jit(sj_filtering.uniform_spacing)(np.delete(epoch, 5000)), 10 / 9999, rtol=1e-9)
+
+
+def test_dataset_dt_is_the_uniform_step():
+    """`Dataset.dt` is `uniform_spacing`'s step: the mean step of a uniform log, refusing gaps."""
+    n = 1001
+    t = 1.7e9 + np.arange(n) * STEP
+    z = np.zeros((n, 2))
+    d = sj.Dataset(t, z, z)
+    assert float(d.dt) == float(sj_filtering.uniform_spacing(t))
+    gap = np.delete(t, 500)
+    d_gap = sj.Dataset(gap, z[1:], z[1:])
+    with pytest.raises(ValueError, match=r"Dataset\.dt: t is not uniformly sampled: t\[500\] - t\[499\].*row 499"):
+        _ = d_gap.dt
+    # traced: the mean step (no check), as for a batch under jit
+    np.testing.assert_allclose(jax.jit(lambda d: d.dt)(d_gap), (gap[-1] - gap[0]) / (n - 2), rtol=1e-12)
+    batch = jax.vmap(lambda tau: sj.Dataset(gap, z[1:], tau))(jnp.zeros((2, n - 1, 2)))
+    with pytest.raises(ValueError, match=r"Dataset\.dt \(log 0\): t is not uniformly sampled"):
+        _ = batch.dt
+    z32 = np.zeros((10001, 2), np.float32)
+    f32 = sj.Dataset(np.arange(10001, dtype=np.float32) * np.float32(STEP), z32, z32)  # 10 s at 1 kHz
+    assert f32.dt.dtype == jnp.float32 and abs(float(f32.dt) - STEP) < 1e-9
 
 
 def test_with_derivatives(run):

@@ -247,3 +247,65 @@ def test_saving_does_not_change_the_step_grid():
         tr = sj.simulate(p, c, jnp.zeros(2), jnp.zeros(2), t1=0.3, dt=2e-3, save_every=save)
         np.testing.assert_allclose(tr.q, every.q[::save], rtol=0, atol=1e-14)
         np.testing.assert_allclose(tr.z, every.z[::save], rtol=0, atol=1e-13)
+
+
+# --------------------------------------------------------------------------------------------
+# The torque convention of a run (Trajectory.torque_hold)
+
+
+def _pd():
+    p = sj.default_arm()
+    return p, sj.GravityPD(
+        np.array([0.4, 0.3]), sj.base_parameters(p), Kp=np.array([30.0, 10.0]), Kd=np.array([5.0, 2.0])
+    )
+
+
+def test_torque_hold_of_continuous_and_sampled_runs():
+    """Continuous control logs the torque at the saved times ("sample"); sampled-data control
+    holds it over each step ("zoh"), which is a held interval of the log only when every
+    step is saved."""
+    p, c = _pd()
+    z = np.zeros(2)
+    run = dict(t1=0.05, dt=1e-3)
+    assert sj.simulate(p, c, z, z, **run).torque_hold == "sample"
+    assert sj.simulate(p, c, z, z, save_every=5, **run).torque_hold == "sample"
+    assert sj.simulate(p, None, z, z, **run).torque_hold == "sample"
+    sampled = sj.simulate(p, c, z, z, sensor=sj.Sensor(), **run)
+    assert sampled.torque_hold == "zoh"
+    coarse = sj.simulate(p, c, z, z, sensor=sj.Sensor(), save_every=5, **run)
+    assert coarse.torque_hold == "sample"
+    # why: saved every 5 steps, tau[j] is the torque held over the first of the 5 steps only
+    # (the held torque changes within the saved interval), so at the coarse rate it is a sample
+    np.testing.assert_array_equal(coarse.tau[:-1], sampled.tau[:-1:5])
+    within = np.asarray(sampled.tau[:-1]).reshape(-1, 5, 2)
+    assert np.all(np.any(within != within[:, :1], axis=(1, 2)))
+    # jit, batches and vmap keep it (a static field)
+    jitted = eqx.filter_jit(lambda s: sj.simulate(p, c, z, z, sensor=s, **run))(sj.Sensor())
+    assert jitted.torque_hold == "zoh"
+    P = sj.stack_params([p, p])
+    batch = sj.simulate_batch(P, c, z, z, in_axes=(0, None, None, None), sensor=sj.Sensor(), **run)
+    assert batch.torque_hold == "zoh" and batch.q.shape[0] == 2
+    assert sj.simulate_batch(P, c, z, z, in_axes=(0, None, None, None), **run).torque_hold == "sample"
+    vm = jax.vmap(lambda p: sj.simulate(p, c, z, z, sensor=sj.Sensor(), **run))(P)
+    assert vm.torque_hold == "zoh"
+
+
+def test_torque_hold_survives_tree_operations_and_default_construction():
+    p, c = _pd()
+    z = np.zeros(2)
+    tr = sj.simulate(p, c, z, z, t1=0.05, dt=1e-3, sensor=sj.Sensor())
+    assert eqx.tree_at(lambda t: t.diverged, tr, jnp.asarray(True)).torque_hold == "zoh"
+    assert jax.tree.map(lambda a: jnp.stack([a, a]), tr).torque_hold == "zoh"
+    # positional construction as before (8 fields): the default is the continuous "sample"
+    hand = sj.Trajectory(tr.t, tr.q, tr.qd, tr.tau, tr.z, {}, tr.diverged, tr.solver_ok)
+    assert hand.torque_hold == "sample"
+    assert sj.Trajectory(tr.t, tr.q, tr.qd, tr.tau, tr.z, {}, tr.diverged, tr.solver_ok, None).torque_hold is None
+    with pytest.raises(ValueError, match=r"Trajectory: field 'torque_hold' must be None, 'zoh' or 'sample'; got 'ZOH'"):
+        sj.Trajectory(tr.t, tr.q, tr.qd, tr.tau, tr.z, {}, tr.diverged, tr.solver_ok, torque_hold="ZOH")
+    # the truncated-backpropagation rollout stitches continuous segments: still "sample"
+    from scarajax.tuning import rollout
+
+    assert rollout(p, c, z, z, t1=0.04, dt=1e-3, truncate=10).torque_hold == "sample"
+    # and a Dataset built from a run carries the run's convention
+    assert sj.Dataset.from_trajectory(tr).torque_hold == "zoh"
+    assert sj.Dataset.from_trajectory(hand).torque_hold == "sample"
