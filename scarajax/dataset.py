@@ -56,7 +56,7 @@ import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
 from ._checks import concrete_or_none
-from .filtering import differentiate, uniform_spacing
+from .filtering import UNIFORM_RTOL, differentiate, uniform_spacing
 from .simulation import TORQUE_HOLDS, TorqueHold, Trajectory, check_torque_hold
 
 _FIELDS = ("t", "q", "tau", "qd", "qdd")
@@ -249,20 +249,22 @@ class Dataset(eqx.Module):
         return Dataset(**values)
 
     def with_derivatives(
-        self, *, window: int, order: int = 3, smooth: bool = False, uniform_rtol: float = 1e-6
+        self, *, window: int, order: int = 3, smooth: bool = False, uniform_rtol: float = UNIFORM_RTOL
     ) -> Dataset:
         r"""Velocities and accelerations by Savitzky–Golay differentiation of `q`
-        ([`differentiate`][]; the sampling must be uniform).
+        ([`differentiate`][]; the sampling must be uniform by the rule of
+        [`uniform_spacing`][], `uniform_rtol` being its `rtol`, by default the same as
+        [`Dataset.dt`][]'s).
 
         Returns a `Dataset` whose `qd`, `qdd` are replaced by the filtered derivatives (any
         previous values are discarded); `q` is replaced by the smoothed angles when `smooth`
-        is true and kept as logged otherwise; `t`, `tau` and `torque_hold` are unchanged. The filter is zero
-        phase, so it adds no lag of its own; but a torque that a digital controller held over
-        each sample interval leads the smooth derivatives at $t_k$ by half a sample (they answer
-        to the mean of the torques held on either side). [`identify`][] pairs them with
-        $(\tau_{k-1} + \tau_k)/2$ for that reason (`torque_hold="zoh"`, its default); when
-        fitting these derivatives yourself, do the same. A batch of logs is filtered log by
-        log (`vmap`; the uniform-sampling check is then skipped).
+        is true and kept as logged otherwise; `t`, `tau` and `torque_hold` are unchanged. The
+        filter is zero phase, so it adds no lag of its own; but a torque that a digital
+        controller held over each sample interval (`torque_hold="zoh"`) leads the smooth
+        derivatives at $t_k$ by half a sample (they answer to the mean of the torques held on
+        either side). [`identify`][] pairs them with $(\tau_{k-1} + \tau_k)/2$ for that
+        reason; when fitting these derivatives yourself, do the same. A batch of logs is
+        filtered log by log (`vmap`; the uniform-sampling check is then skipped).
         """
         if jnp.ndim(self.t) > 1:  # a batch of logs: filter each
             return jax.vmap(

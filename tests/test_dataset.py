@@ -631,6 +631,12 @@ def test_uniform_spacing_default_tolerance_and_precision():
     with pytest.raises(ValueError, match="not uniformly sampled"):
         sj_filtering.uniform_spacing(t, rtol=1e-5)
     assert sj_filtering.UNIFORM_RTOL == 1e-3
+    # the same rule and default for Dataset.dt and Dataset.with_derivatives
+    d = sj.Dataset(t, np.zeros((3000, 2)), np.zeros((3000, 2)))
+    assert float(d.dt) == float(sj_filtering.uniform_spacing(t))
+    assert d.with_derivatives(window=11).qd.shape == (3000, 2)
+    with pytest.raises(ValueError, match="not uniformly sampled"):
+        d.with_derivatives(window=11, uniform_rtol=1e-5)
     # a non-finite stamp inside the log is refused, naming its row
     bad = np.arange(10) * STEP
     bad[4] = np.nan
