@@ -110,15 +110,23 @@ def _cmd_identify(args: argparse.Namespace) -> int:
         v = getattr(args, name)
         if v is not None and v < 1:
             raise ValueError(f"--{name} must be a positive integer; got {v}")
-    if args.window % 2 == 0:
+    if args.window is not None and args.window % 2 == 0:
         raise ValueError(f"--window must be odd; got {args.window}")
-    kw = dict(window=args.window, order=args.order, physical=args.physical)
+    kw = dict(window=args.window, order=args.order, physical=args.physical, torque_hold=args.torque_hold)
+    if args.cutoff is not None:
+        kw["cutoff"] = args.cutoff
     if args.method == "output_error":
         kw["segment"] = args.segment
     if args.steps is not None:
         kw["steps"] = args.steps
     print(f"identifying from {path} ({ds.n} samples, dt = {float(ds.dt):.6g} s) by {args.method} ...", file=sys.stderr)
-    r = identify(ds, args.method, **kw)
+    import warnings
+
+    from .identification import IdentificationWarning
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", IdentificationWarning)
+        r = identify(ds, args.method, **kw)
     a, std = np.asarray(r.a), np.asarray(r.std)
     print(f"base parameters ({args.method}), estimate +- standard error")
     for k, v, s in zip(BASE_PARAMETER_NAMES, a, std, strict=True):
@@ -126,6 +134,17 @@ def _cmd_identify(args: argparse.Namespace) -> int:
     print(f"condition number of the (column-scaled) regressor: {float(r.condition_number):.4g}")
     print(f"residual RMS per joint: {', '.join(f'{x:.3g}' for x in np.asarray(r.residual_rms))}")
     print(f"physically consistent: {'yes' if bool(r.consistent) else 'NO'}")
+    band = r.info.get("band", {})
+    print(
+        f"torque convention: {r.info.get('torque_hold')}{' (assumed)' if r.info.get('torque_hold_assumed') else ''};"
+        f" differentiation window {band.get('window')}, parallel filter {band.get('cutoff_hz') or 0:.3g} Hz"
+    )
+    if r.trusted:
+        print("verdict: no check found a problem; every parameter identified")
+    else:
+        print(f"verdict: DO NOT TRUST as is ({len(r.warnings)} warning(s)):")
+        for msg in r.warnings:
+            print(f"  - {msg}")
     if args.out:
         out = r.as_dict()
         out.update(data=str(path), samples=ds.n)
@@ -135,6 +154,7 @@ def _cmd_identify(args: argparse.Namespace) -> int:
 
 # --- shared pieces --------------------------------------------------------------------------------
 
+EXCITATION_SECONDS = 10.0
 CONTROLLERS = ("none", "gravity_pd", "ff", "ffpd", "fbpd", "computed_torque", "sliding_mode", "adaptive")
 TUNABLE = ("gravity_pd", "computed_torque", "sliding_mode", "adaptive")
 
@@ -338,12 +358,28 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
 
         sensor = Sensor(counts_per_rev=float(args.counts), noise_std=args.angle_noise, key=jax.random.key(args.seed))
     q0 = jnp.asarray(_vector(args.start, "start"))
-    print(
-        f"simulating {args.controller} on the default arm for {args.t1:g} s (dt = {args.dt:g} s) ...", file=sys.stderr
-    )
-    tr = simulate(
-        p, c, q0, jnp.zeros(2), t1=args.t1, dt=args.dt, save_every=args.save_every, tau_max=tau_max, sensor=sensor
-    )
+    if args.excitation:
+        import jax
+
+        from .pipeline import excitation_experiment
+
+        seconds = 2.0 if args.quick else EXCITATION_SECONDS
+        print(
+            f"simulating an optimized-excitation run of the default arm for {seconds:g} s (computed torque, "
+            "digital control at 1 kHz, torque held) ...",
+            file=sys.stderr,
+        )
+        k_exc, k_meas = jax.random.split(jax.random.key(args.seed))
+        _, tr, _ = excitation_experiment(seconds, k_exc, k_meas)
+        args.controller, args.t1, args.dt = "computed_torque", seconds, float(tr.t[1] - tr.t[0])
+    else:
+        print(
+            f"simulating {args.controller} on the default arm for {args.t1:g} s (dt = {args.dt:g} s) ...",
+            file=sys.stderr,
+        )
+        tr = simulate(
+            p, c, q0, jnp.zeros(2), t1=args.t1, dt=args.dt, save_every=args.save_every, tau_max=tau_max, sensor=sensor
+        )
     result = dict(
         controller=args.controller,
         t1=args.t1,
@@ -650,6 +686,12 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--log-counts", type=int, default=0, help="quantize the logged angles to this many counts")
     sim.add_argument("--torque-noise", type=float, default=0.0, help="relative noise on the logged torque")
     sim.add_argument("--plot", metavar="FILE.png", help="write a figure of q and tau")
+    sim.add_argument(
+        "--excitation",
+        action="store_true",
+        help=f"instead of the move: computed torque tracking an optimized Fourier excitation for "
+        f"{EXCITATION_SECONDS:g} s (2 s with --quick), the log to identify from",
+    )
     sim.set_defaults(func=_cmd_simulate)
 
     ident = sub.add_parser(
@@ -663,8 +705,12 @@ def build_parser() -> argparse.ArgumentParser:
     ident.add_argument("--data", metavar="FILE", help="the log (.csv or .npz); default: a simulated log")
     ident.add_argument("--seconds", type=float, default=10.0, help="length of the simulated log without --data")
     ident.add_argument("--method", choices=["least_squares", "gradient", "output_error"], default="least_squares")
-    ident.add_argument("--window", type=int, default=51, help="Savitzky-Golay window (odd, samples)")
-    ident.add_argument("--order", type=int, default=3, help="Savitzky-Golay polynomial order")
+    ident.add_argument("--window", type=int, default=None, help="Savitzky-Golay window (odd; default: from the log)")
+    ident.add_argument("--order", type=int, default=None, help="Savitzky-Golay polynomial order (default 4)")
+    ident.add_argument("--cutoff", type=float, default=None, help="parallel filter cutoff, Hz (default: from the log)")
+    ident.add_argument(
+        "--torque-hold", choices=["zoh", "sample"], default=None, help="torque convention (default: the log's own)"
+    )
     ident.add_argument("--segment", type=int, default=200, help="output error: samples per shooting segment")
     ident.add_argument("--steps", type=int, default=None, help="optimizer iterations (gradient methods)")
     ident.add_argument("--physical", action="store_true", help="keep the estimate physically consistent")

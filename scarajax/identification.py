@@ -90,26 +90,30 @@ import optax
 from jaxtyping import Array, ArrayLike, Float
 
 from ._checks import concrete_or_none
+from .diagnostics import EXCITED_SNR, excitation, hac_covariance, noise_floor, noise_response, residual_checks
 from .dynamics import forward_dynamics
+from .equation_error import Band, choose_band, regression_rows
+from .filtering import uniform_spacing
 from .params import BASE_PARAMETER_NAMES, is_physically_consistent
 from .regressor import regressor
 
 TorqueHold = Literal["zoh", "sample"]
 _TORQUE_HOLDS = ("zoh", "sample")
-_VARIANCES = ("per_joint", "pooled")
+_VARIANCES = ("hac", "per_joint", "pooled")
 _RESIDUAL_MODELS = ("input_noise", "white")
 
 
 class IdentificationResult(eqx.Module):
-    """An estimate of the base parameters with its uncertainty.
+    """An estimate of the base parameters with its uncertainty and its verdict.
 
-    **Fields:** `a (7,)` the estimate; `std (7,)` standard errors; `cov (7, 7)` covariance
-    (from per-joint residual variances, see the module docstring; evaluated at the estimate
-    for every method); `residual_rms (2,)` per joint (N m for equation error, rad for output
-    error); `condition_number` of the column-scaled regressor; `singular_values`;
-    `identifiable (7,)` whether each parameter is determined by the data; `consistent` the
-    physical-consistency check; `method`; `info` extra diagnostics (per-joint noise estimate,
-    loss history, iterations, ...).
+    **Fields:** `a (7,)` the estimate; `std (7,)` standard errors (`inf` for a parameter the
+    data do not determine); `cov (7, 7)` covariance (module docstring); `residual_rms (2,)`
+    per joint (N m for equation error, rad for output error); `condition_number` of the
+    column-scaled regressor; `singular_values`; `identifiable (7,)` whether each parameter is
+    determined by the data, judged against the log's noise floor; `consistent` the
+    physical-consistency check; `method`; `warnings` what the checks found wrong (empty when
+    the estimate can be trusted: see `trusted`); `info` extra diagnostics (the band, noise
+    floors, residual checks, loss history, iterations, ...).
     """
 
     a: Float[Array, "7"]
@@ -122,10 +126,16 @@ class IdentificationResult(eqx.Module):
     consistent: Array
     method: str = eqx.field(static=True)
     info: dict = eqx.field(default_factory=dict)
+    warnings: tuple[str, ...] = eqx.field(static=True, default=())
+
+    @property
+    def trusted(self) -> bool:
+        """No check raised a warning and every parameter is identified."""
+        return not self.warnings and bool(np.all(np.asarray(self.identifiable)))
 
     def as_dict(self) -> dict:
         """Plain-Python summary (for JSON and printing)."""
-        return dict(
+        out = dict(
             method=self.method,
             a={k: float(v) for k, v in zip(BASE_PARAMETER_NAMES, np.asarray(self.a), strict=True)},
             std={k: float(v) for k, v in zip(BASE_PARAMETER_NAMES, np.asarray(self.std), strict=True)},
@@ -133,7 +143,14 @@ class IdentificationResult(eqx.Module):
             condition_number=float(self.condition_number),
             identifiable={k: bool(v) for k, v in zip(BASE_PARAMETER_NAMES, np.asarray(self.identifiable), strict=True)},
             consistent=bool(self.consistent),
+            trusted=self.trusted,
+            warnings=list(self.warnings),
         )
+        for key in ("band", "torque_hold", "noise_floor_rms", "residual_ratio", "whiteness_p"):
+            if key in self.info:
+                v = self.info[key]
+                out[key] = v if isinstance(v, (dict, str)) else np.asarray(v).tolist()
+        return out
 
 
 def stack_regressor(
@@ -169,16 +186,15 @@ def _check_option(value, allowed, name: str, func: str) -> None:
         raise ValueError(f"{func}: {name} must be one of {allowed}; got {value!r}")
 
 
+def _describe(v: np.ndarray) -> str:
+    v = v / np.max(np.abs(v))
+    return " ".join(f"{c:+.3g}*{n}" for c, n in zip(v, BASE_PARAMETER_NAMES, strict=True) if abs(c) > 1e-3)
+
+
 def unidentifiable_combinations(vt: np.ndarray, s: np.ndarray, scale: np.ndarray, tol: float) -> list[str]:
     """Human-readable parameter combinations along the right singular vectors whose singular
     values fall below `tol * s_max` (in the original, unscaled parameters)."""
-    out = []
-    for k in np.nonzero(s < tol * s[0])[0]:
-        v = vt[k] / scale  # back to unscaled parameter directions
-        v = v / np.max(np.abs(v))
-        terms = [f"{c:+.3g}*{n}" for c, n in zip(v, BASE_PARAMETER_NAMES, strict=True) if abs(c) > 1e-6]
-        out.append(" ".join(terms))
-    return out
+    return [_describe(vt[k] / scale) for k in np.nonzero(s < tol * s[0])[0]]
 
 
 class _Solve(NamedTuple):
@@ -214,24 +230,24 @@ def _per_joint_variance(sol: _Solve, r: Array) -> Array:
     return jnp.sum(r2, axis=0) / jnp.maximum(r2.shape[0] - jnp.sum(leverage, axis=0), 1.0)
 
 
-def _covariance(sol: _Solve, r_w: Array, variance: str, rho: float = 0.0) -> tuple[Array, Array]:
-    """Covariance of the estimate from the weighted residual `r_w`, and the residual variance
-    (per joint, or pooled and repeated), both in the weighted units. `rho`: the correlation of
-    the noise of neighbouring samples of one joint (rows two apart), 0.5 for the centred torque."""
-    U2 = sol.U.reshape(-1, 2, 7) if sol.U.shape[0] % 2 == 0 else sol.U[:, None, :]
+def _pinv_information(sol: _Solve) -> Array:
+    """$(A^TWA)^{+}$ in the original parameters, from the column-scaled SVD."""
+    B = sol.Vt.T * sol.s_inv
+    return (B @ B.T) / jnp.outer(sol.scale, sol.scale)
+
+
+def _covariance(sol: _Solve, A, r_w: Array, w, variance: str, hac_lag: int) -> Array:
+    """Covariance of the estimate from the weighted residual `r_w` (module docstring)."""
+    m = r_w.shape[0]
+    P = _pinv_information(sol)
+    rank = jnp.sum(sol.keep)
     if variance == "pooled":
-        rank = jnp.sum(sol.keep)
-        s2 = (r_w @ r_w) / jnp.maximum(r_w.shape[0] - rank, 1)
-        sigma2 = jnp.full(U2.shape[1], s2)
-    else:
-        sigma2 = _per_joint_variance(sol, r_w)
-    meat = jnp.einsum("nji,j,njk->ik", U2, sigma2, U2)  # U^T diag(s^2) U
-    if rho:
-        lag = jnp.einsum("nji,j,njk->ik", U2[1:], sigma2, U2[:-1])
-        meat = meat + rho * (lag + lag.T)
-    B = sol.Vt.T * sol.s_inv  # V s^-1
-    cov = (B @ meat @ B.T) / jnp.outer(sol.scale, sol.scale)
-    return cov, sigma2
+        return P * (r_w @ r_w) / jnp.maximum(m - rank, 1)
+    X = (A * jnp.sqrt(w)[:, None]).reshape(-1, 2, 7)
+    R = r_w.reshape(-1, 2)
+    cov = hac_covariance(X, R, P, hac_lag if variance == "hac" else 0)
+    n = R.shape[0]
+    return cov * n / jnp.maximum(n - rank, 1)  # small-sample correction
 
 
 def _noise_floor(var: Array) -> Array:
@@ -239,78 +255,117 @@ def _noise_floor(var: Array) -> Array:
     return var + 1e-12 * jnp.max(var) + jnp.finfo(var.dtype).tiny
 
 
+class _Excitation(NamedTuple):
+    excited: np.ndarray  # (7,) bool, per generalized eigen-direction
+    snr: np.ndarray  # (7,) signal / noise energy per direction, ascending
+    V: np.ndarray  # (7, 7) directions (columns)
+    identifiable: np.ndarray  # (7,) bool, per parameter
+    combos: list  # descriptions of the unexcited directions
+
+
+def _judge_excitation(S: np.ndarray, N: np.ndarray) -> _Excitation:
+    lam, V = excitation(S, N)
+    excited = lam >= EXCITED_SNR
+    scale = np.sqrt(np.maximum(np.diag(S) + np.diag(N), 1e-300))
+    identifiable = np.ones(7, bool)
+    combos = []
+    for k in np.nonzero(~excited)[0]:
+        u = V[:, k] * scale
+        u = u / np.max(np.abs(u))
+        identifiable &= np.abs(u) < 1e-4
+        combos.append(f"{_describe(V[:, k])} (signal/noise {lam[k]:.2g})")
+    return _Excitation(excited, lam, V, identifiable, combos)
+
+
 def least_squares(
     A: Float[ArrayLike, "m 7"],
     y: Float[ArrayLike, " m"],
     *,
     weights: Float[ArrayLike, " m"] | None = None,
-    variance: Literal["per_joint", "pooled"] = "per_joint",
-    noise_correlation: float = 0.0,
+    variance: Literal["hac", "per_joint", "pooled"] = "hac",
+    hac_lag: int = 1,
+    noise_gram: Float[ArrayLike, "7 7"] | None = None,
     tol: float = 1e-7,
     on_unidentifiable: Literal["raise", "warn"] = "raise",
 ) -> IdentificationResult:
     r"""Weighted least squares $\min_a \|W^{1/2}(A a - y)\|^2$ by an SVD of the column-scaled $A$.
 
-    Columns are scaled to unit norm first, so the condition number and the rank decision do not
-    depend on the units of the parameters. Singular values below `tol` times the largest mark
-    combinations of $a$ the data do not excite: `on_unidentifiable="raise"` (default) raises a
-    `ValueError` naming them; `"warn"` warns and returns the minimum-norm estimate, with those
-    parameters flagged in `identifiable` and infinite standard errors.
+    Rows alternate joint 1, joint 2 (as [`stack_regressor`][] orders them).
 
-    `variance="per_joint"` (default) takes the rows to alternate joint 1, joint 2 (as
-    [`stack_regressor`][] orders them) and estimates the residual variance of each joint's
-    (weighted) rows separately; the covariance is then the sandwich of the module docstring.
-    `"pooled"`: one residual variance for all rows, $s^2 (A^TWA)^{-1}$.
-    `noise_correlation`: the correlation $\rho$ between the noise of neighbouring samples of
-    one joint (rows two apart), which adds $\rho$ times the lag-one cross products to the
-    middle of the sandwich: $0.5$ when each $y$ is the mean of two neighbouring white samples
-    (the centred torque of `torque_hold="zoh"`), $0$ for white noise.
+    **Identifiability.** With `noise_gram` $N$ (the Gram matrix of the noise the weighted
+    regressor picks up, [`scarajax.diagnostics.noise_response`][]) a direction $v$ is excited
+    when $v^TA^TWAv \ge 10\,v^TNv$ (module docstring of [`scarajax.diagnostics`][]). Without
+    it, singular values of the column-scaled $A$ below `tol` times the largest mark the
+    unexcited directions. `on_unidentifiable="raise"` (default) raises a `ValueError` naming
+    them; `"warn"` warns and returns the estimate on the excited directions only (the
+    minimum-norm one in the metric of $N$), those parameters flagged in `identifiable` with
+    infinite standard errors.
+
+    **Covariance.** `variance="hac"` (default): the sandwich $P\,\big(\sum_{|l| \le L} (1 -
+    \tfrac{|l|}{L+1})\Gamma_l\big)\,P$, $P = (A^TWA)^{-1}$, over the per-sample scores, with
+    $L$ = `hac_lag` samples (Newey-West; it holds when the residual is correlated in time and
+    between the joints); `"per_joint"`: the same without lags (white residuals, each joint
+    its own variance); `"pooled"`: the textbook $s^2 (A^TWA)^{-1}$.
     """
-    if not 0.0 <= noise_correlation <= 0.5:
-        raise ValueError(f"least_squares: noise_correlation must be in [0, 0.5]; got {noise_correlation!r}")
     A = jnp.asarray(A)
     y = jnp.asarray(y, A.dtype)
     if A.ndim != 2 or A.shape[1] != 7 or y.shape != (A.shape[0],):
         raise ValueError(f"least_squares: A must be (m, 7) and y (m,); got {A.shape}, {y.shape}")
     _check_option(variance, _VARIANCES, "variance", "least_squares")
     m = A.shape[0]
-    if variance == "per_joint" and m % 2:
-        raise ValueError(f"least_squares: variance='per_joint' needs rows alternating the two joints; got {m} rows")
+    if variance != "pooled" and m % 2:
+        raise ValueError(f"least_squares: variance={variance!r} needs rows alternating the two joints; got {m} rows")
+    if not (isinstance(hac_lag, (int, np.integer)) and hac_lag >= 0):
+        raise ValueError(f"least_squares: hac_lag must be an int >= 0; got {hac_lag!r}")
     w = jnp.ones(m, A.dtype) if weights is None else jnp.asarray(weights, A.dtype)
     sol = _svd_solve(A, y, w, tol)
-    s_np, vt_np = np.asarray(sol.s), np.asarray(sol.Vt)
-    combos = unidentifiable_combinations(vt_np, s_np, np.asarray(sol.scale), tol)
+    if noise_gram is not None:
+        Aw = np.asarray(A * jnp.sqrt(w)[:, None], np.float64)
+        ex = _judge_excitation(Aw.T @ Aw, np.asarray(noise_gram, np.float64))
+        combos = ex.combos
+        identifiable = jnp.asarray(ex.identifiable)
+    else:
+        ex = None
+        combos = unidentifiable_combinations(np.asarray(sol.Vt), np.asarray(sol.s), np.asarray(sol.scale), tol)
+        weak = sol.Vt[~sol.keep] if combos else jnp.zeros((0, 7), A.dtype)
+        identifiable = jnp.all(jnp.abs(weak) < 1e-6, axis=0) if combos else jnp.ones(7, bool)
+    warns = ()
     if combos:
-        msg = (
-            "the data do not excite these combinations of the base parameters (singular values "
-            f"below {tol:g} of the largest): " + "; ".join(combos)
+        msg = "the data do not excite these combinations of the base parameters above the log's noise: " + "; ".join(
+            combos
         )
         if on_unidentifiable == "raise":
-            raise ValueError(
-                msg + ". Use richer excitation, or on_unidentifiable='warn' for the minimum-norm estimate."
-            )
+            raise ValueError(msg + ". Use richer excitation, or on_unidentifiable='warn' for the estimate of the rest.")
         warnings.warn(msg, stacklevel=2)
-    rank = int(np.sum(np.asarray(sol.keep)))
-    # a parameter is identifiable when it has no component along an unexcited direction
-    weak = sol.Vt[~sol.keep] if combos else jnp.zeros((0, 7), A.dtype)
-    identifiable = jnp.all(jnp.abs(weak) < 1e-6, axis=0) if combos else jnp.ones(7, bool)
-    info = dict(rank=rank, unidentifiable=combos)
-    return _equation_error_result(sol.a, A, y, w, sol, identifiable, variance, noise_correlation, "least_squares", info)
+        warns = (msg,)
+    if ex is not None and combos:
+        # the estimate on the excited directions: a = sum_k v_k v_k^T A^T W y / lambda_k
+        Vx = ex.V[:, ex.excited]
+        P = jnp.asarray((Vx / ex.snr[ex.excited]) @ Vx.T, A.dtype)
+        a = P @ (A.T @ (w * y))
+        sol = sol._replace(a=a)
+        rank = int(np.sum(ex.excited))
+    else:
+        P = None
+        rank = int(np.sum(np.asarray(sol.keep)))
+    info = dict(rank=rank, unidentifiable=combos, pinv=_pinv_information(sol) if P is None else P)
+    if ex is not None:
+        info["excitation_snr"] = ex.snr
+    r = A @ sol.a - y
+    if P is None:
+        cov = _covariance(sol, A, jnp.sqrt(w) * r, w, variance, hac_lag)
+    else:
+        X = (A * jnp.sqrt(w)[:, None]).reshape(-1, 2, 7)
+        cov = hac_covariance(X, (jnp.sqrt(w) * r).reshape(-1, 2), P, hac_lag if variance == "hac" else 0)
+    return _result(sol.a, cov, r, sol, identifiable, "least_squares", info, warns)
 
 
-def _equation_error_result(a, A, y, w, sol: _Solve, identifiable, variance, rho, method, info) -> IdentificationResult:
-    """Residuals, covariance and standard errors of an equation-error estimate `a`."""
-    r = A @ a - y
-    cov, _ = _covariance(sol, jnp.sqrt(w) * r, variance, rho)
+def _result(a, cov, r, sol: _Solve, identifiable, method, info, warns=()) -> IdentificationResult:
     res = r.reshape(-1, 2) if r.shape[0] % 2 == 0 else r[:, None]
-    info = dict(info)
-    if variance == "per_joint":
-        # per-joint std of the residual rows (N m); of the sensor noise when the rows are white,
-        # the sensor noise / sqrt(2) for the centred torque (rho = 0.5)
-        info["noise_std"] = jnp.sqrt(_per_joint_variance(sol, r))
+    std = jnp.where(identifiable, jnp.sqrt(jnp.maximum(jnp.diag(cov), 0.0)), jnp.inf)
     return IdentificationResult(
         a=a,
-        std=jnp.where(identifiable, jnp.sqrt(jnp.diag(cov)), jnp.inf),
+        std=std,
         cov=cov,
         residual_rms=jnp.sqrt(jnp.mean(res**2, axis=0)),
         condition_number=sol.s[0] / sol.s[-1],
@@ -319,29 +374,12 @@ def _equation_error_result(a, A, y, w, sol: _Solve, identifiable, variance, rho,
         consistent=is_physically_consistent(a),
         method=method,
         info=info,
+        warnings=tuple(warns),
     )
 
 
 # ----------------------------------------------------------------------------------------------
 # Equation error (least squares, gradient)
-
-
-def _centred_torque(tau: Array) -> Array:
-    r"""$(\tau_{k-1} + \tau_k)/2$, the mean of the torques held on either side of $t_k$ (the
-    first sample keeps $\tau_0$)."""
-    return jnp.concatenate([tau[:1], 0.5 * (tau[1:] + tau[:-1])])
-
-
-def _equation_error_data(ds, window: int, order: int, torque_hold: str):
-    """`q, qd, qdd` (the log's own derivatives, or filtered ones), the torque paired with them,
-    and the correlation of neighbouring samples' noise in that torque (0.5 when centred)."""
-    tau = jnp.asarray(ds.tau)
-    if ds.qd is not None and ds.qdd is not None:
-        return ds.q, ds.qd, ds.qdd, tau, 0.0
-    d = ds.with_derivatives(window=window, order=order)
-    if torque_hold == "zoh":
-        return d.q, d.qd, d.qdd, _centred_torque(tau), 0.5
-    return d.q, d.qd, d.qdd, tau, 0.0
 
 
 def _weights_for(weights, A, y, n: int, tol: float) -> Array:
@@ -355,15 +393,188 @@ def _weights_for(weights, A, y, n: int, tol: float) -> Array:
     return _row_weights(weights, n, A.dtype)
 
 
+def resolve_torque_hold(torque_hold, dataset, func: str = "identify") -> tuple[str, bool]:
+    """The torque convention to use: the caller's, else the log's own, else `"zoh"`; and
+    whether it was only assumed (the log does not say)."""
+    if torque_hold is not None:
+        _check_option(torque_hold, _TORQUE_HOLDS, "torque_hold", func)
+        return torque_hold, False
+    own = getattr(dataset, "torque_hold", None)
+    if own is not None:
+        return own, False
+    return "zoh", True
+
+
+_rows = eqx.filter_jit(regression_rows)
+
+
+def _regression(dataset, band: Band, hold: str):
+    Y, yv = _rows(dataset, band, hold)
+    return Y.reshape(-1, 7), yv.reshape(-1), Y.shape[0]
+
+
+_WEAK_REL_STD = 0.02  # a parameter known to worse than 2 % ...
+_WEAK_TORQUE_SHARE = 1e-3  # ... whose uncertainty also moves the torque by more than 0.1 % of its RMS
+EXCITATION_HINT = "`scarajax simulate --excitation --log run.csv` logs an optimized excitation run"
+
+
+def _weak_excitation(a, std, A, y, identifiable) -> list[str]:
+    a, std, A, y = (np.asarray(x, np.float64) for x in (a, std, A, y))
+    col = np.sqrt(np.mean(A**2, axis=0))
+    ref = np.sqrt(np.mean(y**2))
+    rel = std / np.maximum(np.abs(a), 1e-300)
+    weak = [
+        f"{n} {rel[i]:.1%}"
+        for i, n in enumerate(BASE_PARAMETER_NAMES)
+        if identifiable[i] and rel[i] > _WEAK_REL_STD and std[i] * col[i] > _WEAK_TORQUE_SHARE * ref
+    ]
+    if not weak:
+        return []
+    return [
+        "weak excitation: the log determines " + ", ".join(weak) + " only to these relative standard errors; "
+        "excite the arm more (longer, richer motion: " + EXCITATION_HINT + ")"
+    ]
+
+
+def _equation_error(dataset, hold, assumed, band, weights, variance, on_unidentifiable):
+    """Least squares with the log's noise floor, residual checks and the verdict."""
+    A, y, m = _regression(dataset, band, hold)
+    w = _weights_for(weights, A, y, m, 1e-7)
+    floor = noise_floor(dataset)
+    dY, dy = noise_response(dataset, band, hold, floor)
+    sw = jnp.sqrt(w).reshape(-1, 2)
+    dA = (dY * sw[None, :, :, None]).reshape(dY.shape[0], -1, 7)
+    N = jnp.einsum("dki,dkj->ij", dA, dA) / dY.shape[0]
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        ls = least_squares(
+            A, y, weights=w, variance=variance, hac_lag=band.hac_lag, noise_gram=N, on_unidentifiable=on_unidentifiable
+        )
+    warns = list(ls.warnings)
+    ex_ok = np.asarray(ls.identifiable)
+    r = np.asarray((A @ ls.a - y).reshape(-1, 2))
+    dr = np.asarray(jnp.einsum("dkji,i->dkj", dY, jnp.where(ls.identifiable, ls.a, 0.0)) - dy)
+    trim = band.trim if dataset.qdd is None else 0
+    t_rows = np.asarray(dataset.t)[trim : trim + m]
+    checks = residual_checks(r, dr, t_rows, band, np.asarray(dataset.tau), np.asarray(dataset.t))
+    cov, scale = _noise_model_covariance(dataset, band, hold, ls, A, y, w, floor, dr)
+    ls = eqx.tree_at(lambda x: (x.cov, x.std), ls, (cov, jnp.where(ls.identifiable, jnp.sqrt(jnp.diag(cov)), jnp.inf)))
+    warns += checks.warnings
+    warns += _weak_excitation(ls.a, ls.std, A, y, ex_ok)
+    if assumed and dataset.qdd is None:  # logged derivatives are paired with tau_k whatever the convention
+        other = "sample" if hold == "zoh" else "zoh"
+        A2, y2, _ = _regression(dataset, band, other)
+        r2 = A2 @ _svd_solve(A2, y2, w, 1e-7).a - y2
+        rms1, rms2 = float(jnp.sqrt(jnp.mean(r**2))), float(jnp.sqrt(jnp.mean(r2**2)))
+        note = (
+            f"the log does not say whether its torque is held over each sample or sampled; assumed {hold!r}"
+            f" (residual RMS {rms1:.3g} N m, {rms2:.3g} as {other!r})"
+        )
+        if rms2 < 0.8 * rms1:
+            warns.append(
+                note + f": the log fits {other!r} better; pass torque_hold={other!r} if that is how it was made"
+            )
+        else:
+            warns.append(note + "; pass torque_hold= to say which")
+    info = dict(ls.info)
+    info.update(
+        band=band.as_dict(),
+        torque_hold=hold,
+        torque_hold_assumed=assumed,
+        noise=dict(delta=floor.delta.tolist(), sigma_q=floor.sigma_q.tolist(), sigma_e=floor.sigma_e.tolist()),
+        noise_floor_rms=checks.floor_rms,
+        residual_ratio=checks.ratio,
+        whiteness_p=checks.whiteness_p,
+        over_floor=checks.over_floor,
+        saturation=checks.saturation,
+        noise_std=jnp.asarray(floor.sigma_e),
+        noise_scale=scale,
+        std_hac=jnp.sqrt(
+            jnp.diag(_covariance(_svd_solve(A, y, w, 1e-7), A, jnp.sqrt(w) * (A @ ls.a - y), w, "hac", band.hac_lag))
+        ),
+    )
+    return ls, A, y, w, info, warns
+
+
+@eqx.filter_jit
+def _score_adjoints(base, band, hold, a, ct):
+    """`J^T ct` for each of the 7 cotangents `ct (7, m, 2)`: the sensitivity of the weighted
+    score to the raw angles and torques, `(7, n, 2)` each."""
+
+    def resid(q, tau):
+        Y, y = regression_rows(base.replace(q=q, tau=tau), band, hold)
+        return jnp.einsum("kji,i->kj", Y, a) - y
+
+    _, vjp = jax.vjp(resid, base.q, base.tau)
+    return jax.vmap(vjp)(ct)
+
+
+def _noise_model_covariance(dataset, band, hold, ls, A, y, w, floor, dr):
+    r"""The covariance of the least-squares estimate under the log's noise model, exactly
+    through the linear pipeline: white torque noise (std `sigma_e` per joint) and white angle
+    noise (`sigma_q`) enter the residual as $J_	au e + J_q \eta$, so the score's covariance
+    is $\sum_j \sigma_{e,j}^2 (J_	au^T X)_j (J_	au^T X)_j^T + \sigma_{q,j}^2 (\dots)$, with
+    each joint's noise scaled by how its fitted residual compares with what the same noise
+    leaves after the same fit (so a noise estimate that is too high or too low is corrected
+    by the residual itself, with the fit's absorbed degrees of freedom accounted for)."""
+    base = dataset.replace(qd=None, qdd=None) if dataset.qdd is None else dataset
+    a = jnp.where(ls.identifiable, ls.a, 0.0)
+    m = A.shape[0] // 2
+    ct = jnp.moveaxis((A * w[:, None]).reshape(m, 2, 7), -1, 0)  # (7, m, 2): W Y per parameter
+    Gq, Ge = _score_adjoints(base, band, hold, a, ct)
+    if dataset.qdd is not None:
+        Gq = jnp.zeros_like(Gq)
+    sq = jnp.asarray(floor.sigma_q, A.dtype)
+    se = jnp.asarray(floor.sigma_e, A.dtype)
+    # the residual of the same fit on noise alone: dr minus its projection on the regressor
+    P = _pinv_from(ls, A, w)
+    drf = []
+    for d in np.asarray(dr):
+        dd = jnp.asarray(d).reshape(-1)
+        drf.append(np.asarray(dd - A @ (P @ (A.T @ (w * dd)))).reshape(-1, 2))
+    floor_fit = np.sqrt(np.mean(np.square(drf), axis=(0, 1)))
+    r = np.asarray((A @ ls.a - y).reshape(-1, 2))
+    rms = np.sqrt(np.mean(r**2, axis=0))
+    scale = np.where(floor_fit > 0, rms / np.maximum(floor_fit, 1e-300), 1.0)
+    # the residual's own scale has about 2 f_p T degrees of freedom per joint: with fewer than
+    # _MIN_DOF it only ever raises the noise model, never lowers it
+    T = float(dataset.t[-1] - dataset.t[0])
+    dof = m if band.cutoff is None else 2 * band.cutoff * T
+    if dof < _MIN_DOF:
+        scale = np.maximum(scale, 1.0)
+    c = jnp.asarray(scale**2, A.dtype)
+    meat = jnp.einsum("inj,j,knj->ik", Ge, c * se**2, Ge) + jnp.einsum("inj,j,knj->ik", Gq, c * sq**2, Gq)
+    cov = P @ meat @ P.T
+    return 0.5 * (cov + cov.T), scale
+
+
+_MIN_DOF = 100
+
+
+def _pinv_from(ls, A, w):
+    """The (restricted, when directions are unexcited) inverse information of the fit `ls`."""
+    return ls.info["pinv"]
+
+
+def _emit(warns, stacklevel=3):
+    for msg in warns:
+        warnings.warn(msg, IdentificationWarning, stacklevel=stacklevel)
+
+
+class IdentificationWarning(UserWarning):
+    """An identification result that should not be trusted as it is (see its `warnings`)."""
+
+
 def identify(
     dataset,
     method: Literal["least_squares", "gradient", "output_error"] = "least_squares",
     *,
     weights: Literal["per_joint"] | Float[ArrayLike, "*w"] | None = None,
-    variance: Literal["per_joint", "pooled"] = "per_joint",
-    torque_hold: TorqueHold = "zoh",
-    window: int = 51,
-    order: int = 3,
+    variance: Literal["hac", "per_joint", "pooled"] = "hac",
+    torque_hold: TorqueHold | None = None,
+    window: int | None = None,
+    order: int | None = None,
+    cutoff: float | None | Literal["auto"] = "auto",
     physical: bool = False,
     a0: Float[ArrayLike, "7"] | None = None,
     optimizer: optax.GradientTransformation | None = None,
@@ -372,7 +583,7 @@ def identify(
     residual_model: Literal["input_noise", "white"] = "input_noise",
     on_unidentifiable: Literal["raise", "warn"] = "raise",
 ) -> IdentificationResult:
-    r"""Estimate the base parameters from a log.
+    r"""Estimate the base parameters from a log, with standard errors and a verdict.
 
     **Arguments:**
     - `dataset`: a `scarajax.Dataset` (`t, q, tau`, optionally measured `qd, qdd`).
@@ -380,36 +591,42 @@ def identify(
     - `weights`: of the torque residual: `None` (unweighted), `"per_joint"` (two-step feasible
       weighted least squares: an unweighted fit estimates each joint's residual variance, and
       the rows are weighted by its inverse, which is efficient when the joints' torque noise
-      differs), or per-joint `(2,)` / per-sample `(n, 2)` weights.
-    - `variance`: `"per_joint"` (default) or `"pooled"` residual variance for the standard
-      errors (module docstring).
-    - `torque_hold`: `"zoh"` (default) when each logged $\tau_k$ was held over
-      $[t_k, t_{k+1})$ (a digital controller's command), `"sample"` when it is the
-      instantaneous torque at $t_k$; see the module docstring.
-    - `window, order`: Savitzky-Golay differentiation of `q` when `qd, qdd` are not measured
-      (equation-error methods; output error uses them only for the initial states).
+      differs), or per-joint `(2,)` / per-sample `(n, 2)` weights (of the regression rows).
+    - `variance`: `"hac"` (default), `"per_joint"` or `"pooled"` (see [`least_squares`][]).
+    - `torque_hold`: `"zoh"` when each logged $\tau_k$ was held over $[t_k, t_{k+1})$ (a
+      digital controller's command), `"sample"` when it is the instantaneous torque at $t_k$;
+      default: what the log records (`dataset.torque_hold`), else `"zoh"` with a warning.
+    - `window, order, cutoff`: the Savitzky-Golay differentiation and the parallel filter's
+      cutoff (Hz, or `None` for none); default: chosen from the log
+      ([`scarajax.equation_error.choose_band`][]; `info["band"]` says what was used).
     - `physical`: keep the estimate physically consistent (gradient methods).
-    - `a0`: initial estimate for the gradient methods (default: the least-squares estimate,
-      itself from the filtered derivatives, projected to the consistent set if `physical`).
+    - `a0`: initial estimate for the gradient methods (default: the least-squares estimate).
     - `optimizer`: an optax optimizer; default `optax.lbfgs()` for equation error and the
       structured Levenberg-Marquardt (module docstring) for output error. `steps`: its
       iterations (default 300 for equation error, 10 for output error).
     - `segment`: samples per shooting segment for output error.
     - `residual_model`: output error's model of the angle residual, `"input_noise"` (default)
       or `"white"` (module docstring).
+    - `on_unidentifiable`: `"raise"` (default) or `"warn"` when the log leaves combinations of
+      the parameters unexcited.
+
+    **Returns:** an [`IdentificationResult`][]. Whatever a check finds (residual far above
+    the log's noise floor, and where in time; a residual that is not what noise leaves;
+    saturated torque; weak excitation; an assumed torque convention) is in its `warnings`
+    and is also issued as an `IdentificationWarning`.
     """
     methods = ("least_squares", "gradient", "output_error")
     _check_option(method, methods, "method", "identify")
-    _check_option(torque_hold, _TORQUE_HOLDS, "torque_hold", "identify")
     _check_option(variance, _VARIANCES, "variance", "identify")
-    q, qd, qdd, tau, rho = _equation_error_data(dataset, window, order, torque_hold)
-    n = q.shape[0]
-    A = stack_regressor(q, qd, qdd)
-    y = tau.reshape(-1)
-    w = _weights_for(weights, A, y, n, 1e-7)
-    ls = least_squares(A, y, weights=w, variance=variance, noise_correlation=rho, on_unidentifiable=on_unidentifiable)
+    _check_option(residual_model, _RESIDUAL_MODELS, "residual_model", "identify")
+    hold, assumed = resolve_torque_hold(torque_hold, dataset)
+    band = choose_band(dataset, torque_hold=hold, window=window, order=order, cutoff=cutoff)
+    ls, A, y, w, info, warns = _equation_error(dataset, hold, assumed, band, weights, variance, on_unidentifiable)
     if method == "least_squares":
-        return ls
+        res = eqx.tree_at(lambda r: r.info, ls, info)
+        res = IdentificationResult(**{**{f: getattr(res, f) for f in _RESULT_FIELDS}, "warnings": tuple(warns)})
+        _emit(warns)
+        return res
     if method == "gradient":
         optimizer = optax.lbfgs() if optimizer is None else optimizer
         steps = 300 if steps is None else steps
@@ -431,32 +648,43 @@ def identify(
             )
         loss = lambda x: jnp.mean(((Aw @ to_a(x) - yw) / yscale) ** 2)  # noqa: E731
         x, losses = jax.jit(lambda x0: _minimize(loss, x0, optimizer, steps))(x0)
+        a = to_a(x)
         sol = _svd_solve(A, y, w, 1e-7)
-        info = dict(loss=np.asarray(losses), rank=ls.info["rank"])
-        return _equation_error_result(to_a(x), A, y, w, sol, ls.identifiable, variance, rho, "gradient", info)
+        r = A @ a - y
+        cov = _covariance(sol, A, jnp.sqrt(w) * r, w, variance, band.hac_lag)
+        info = dict(info, loss=np.asarray(losses))
+        _emit(warns)
+        return _result(a, cov, r, sol, ls.identifiable, "gradient", info, warns)
     start = ls.a if a0 is None else jnp.asarray(a0, A.dtype)
-    dt = _sample_step(dataset)
-    _check_option(residual_model, _RESIDUAL_MODELS, "residual_model", "identify")
+    dt = float(uniform_spacing(np.asarray(dataset.t, np.float64), rtol=1e-3, func="identify"))
+    oe_window = window if window is not None else _widest_window_for_oe(dataset.n)  # initial states only
     out = jax.jit(
         lambda ds, a_start, qd_log: _output_error(
             ds,
             a_start,
             dt=dt,
-            window=window,
-            order=order,
+            window=oe_window,
+            order=3 if order is None else order,
             optimizer=optimizer,
             steps=_oe_steps(steps),
             segment=segment,
-            torque_hold=torque_hold,
+            torque_hold=hold,
             physical=physical,
             residual_model=residual_model,
             qd_log=qd_log,
         )
     )(dataset.replace(qd=None, qdd=None), start, dataset.qd)
     a = out["a"]
+    oe_warns = [m for m in warns if not m.startswith(("joint 1: the residual", "joint 2: the residual"))]
+    oe_warns += _output_error_checks(out, residual_model, ls)
+    oe_warns += [
+        m.replace("the log determines", "output error: the log determines")
+        for m in _weak_excitation(out["a"], out["std"], A, y, np.asarray(ls.identifiable))
+    ]
+    _emit(oe_warns)
     return IdentificationResult(
         a=a,
-        std=out["std"],
+        std=jnp.where(ls.identifiable, out["std"], jnp.inf),
         cov=out["cov"],
         residual_rms=out["residual_rms"],
         condition_number=ls.condition_number,
@@ -465,50 +693,100 @@ def identify(
         consistent=is_physically_consistent(a),
         method="output_error",
         info=dict(
+            info,
             std_gauss_newton=out["std_gauss_newton"],
             residual_rms_history=np.asarray(out["rms_history"]),
             accepted=np.asarray(out["accepted"]),
             noise_score=out["noise_bias"],
+            whitened_rms=out["whitened_rms"],
             segment=min(segment, dataset.n),
             segments=dataset.n // min(segment, dataset.n),
+            least_squares=ls.a,
         ),
+        warnings=tuple(oe_warns),
     )
+
+
+_RESULT_FIELDS = (
+    "a",
+    "std",
+    "cov",
+    "residual_rms",
+    "condition_number",
+    "singular_values",
+    "identifiable",
+    "consistent",
+    "method",
+    "info",
+)
+
+
+def _widest_window_for_oe(n: int) -> int:
+    return max(7, min(51, n // 5) - 1 + min(51, n // 5) % 2)
+
+
+_OE_WHITE_RATIO = 1.5  # whitened residual RMS above which the input-noise model does not hold
+
+
+_OE_LS_AGREEMENT = 4.0  # output error and least squares differ by more than this many combined std
+
+
+def _output_error_checks(out, residual_model, ls) -> list[str]:
+    warns = []
+    d = np.abs(np.asarray(out["a"]) - np.asarray(ls.a))
+    s = np.sqrt(np.asarray(out["std"]) ** 2 + np.asarray(ls.std) ** 2)
+    off = [
+        n
+        for i, n in enumerate(BASE_PARAMETER_NAMES)
+        if np.isfinite(s[i]) and (not np.isfinite(d[i]) or d[i] > _OE_LS_AGREEMENT * s[i])
+    ]
+    if off:
+        warns.append(
+            "output error and least squares disagree on " + ", ".join(off) + " by more than "
+            f"{_OE_LS_AGREEMENT:g} combined standard errors: at least one of them is biased on this log"
+        )
+    if residual_model == "input_noise":
+        wr = float(out["whitened_rms"])
+        if not np.isfinite(wr) or wr > _OE_WHITE_RATIO:
+            warns.append(
+                f"output error: the whitened residual RMS is {wr:.3g} where the noise model predicts 1: the "
+                "simulation does not follow the log to its noise level (model error, a transient the torque "
+                "does not explain, or noise the log's own estimate misses)"
+            )
+    return warns
 
 
 def _oe_steps(steps):
     return 10 if steps is None else int(steps)
 
 
-def _sample_step(ds) -> float:
-    dt_all = np.diff(np.asarray(ds.t))
-    dt = float(np.median(dt_all))
-    if not np.allclose(dt_all, dt, rtol=1e-6, atol=0):
-        raise ValueError("identify(method='output_error') needs uniformly sampled data")
-    return dt
-
-
 def fit_least_squares(
     dataset,
     *,
-    window: int = 51,
-    order: int = 3,
+    band: Band | None = None,
     weights: Literal["per_joint"] | Float[ArrayLike, "*w"] | None = None,
-    torque_hold: TorqueHold = "zoh",
+    torque_hold: TorqueHold | None = None,
     return_std: bool = False,
 ) -> Float[Array, "7"] | tuple[Float[Array, "7"], Float[Array, "7"]]:
-    """The least-squares estimate alone, as a pure function (jit / `jax.vmap` over logs);
-    derivatives by Savitzky-Golay filtering unless the log has them. `weights` and
-    `torque_hold` as in [`identify`][]; `return_std=True` also returns the standard errors
-    (per-joint residual variance). No rank checks: use [`identify`][] for diagnostics."""
-    _check_option(torque_hold, _TORQUE_HOLDS, "torque_hold", "fit_least_squares")
-    q, qd, qdd, tau, rho = _equation_error_data(dataset, window, order, torque_hold)
-    A = stack_regressor(q, qd, qdd)
-    y = tau.reshape(-1)
-    w = _weights_for(weights, A, y, q.shape[0], 1e-7)
+    """The least-squares estimate alone, as a pure function (jit / `jax.vmap` over logs).
+
+    `band`: how the regression is formed ([`scarajax.equation_error.choose_band`][]); needed
+    under `jit`/`vmap` (choose it from one of the logs), chosen from the log when it is
+    concrete. `weights` and `torque_hold` as in [`identify`][] (`torque_hold` defaults to the
+    log's own convention, else `"zoh"`); `return_std=True` also returns the (HAC) standard
+    errors. No rank checks and no verdict: use [`identify`][] for those."""
+    hold, _ = resolve_torque_hold(torque_hold, dataset, "fit_least_squares")
+    if band is None:
+        if concrete_or_none(dataset.t) is None:
+            raise ValueError("fit_least_squares: under jit/vmap pass band=scarajax.equation_error.choose_band(one_log)")
+        band = choose_band(dataset, torque_hold=hold)
+    Y, yv = regression_rows(dataset, band, hold)
+    A, y = Y.reshape(-1, 7), yv.reshape(-1)
+    w = _weights_for(weights, A, y, Y.shape[0], 1e-7)
     sol = _svd_solve(A, y, w, 1e-7)
     if not return_std:
         return sol.a
-    cov, _ = _covariance(sol, jnp.sqrt(w) * (A @ sol.a - y), "per_joint", rho)
+    cov = _covariance(sol, A, jnp.sqrt(w) * (A @ sol.a - y), w, "hac", band.hac_lag)
     return sol.a, jnp.sqrt(jnp.diag(cov))
 
 
@@ -522,7 +800,7 @@ def fit_output_error(
     segment: int = 200,
     optimizer: optax.GradientTransformation | None = None,
     steps: int | None = None,
-    torque_hold: TorqueHold = "zoh",
+    torque_hold: TorqueHold | None = None,
     physical: bool = False,
     residual_model: Literal["input_noise", "white"] = "input_noise",
     return_std: bool = False,
@@ -531,7 +809,7 @@ def fit_output_error(
     logs (e.g. noise seeds). `dt` is the (uniform) sample step; initial segment states come
     from Savitzky-Golay filtering of `q`. `return_std=True` also returns the (segment-clustered)
     standard errors. See [`identify`][] for the arguments and the full result."""
-    _check_option(torque_hold, _TORQUE_HOLDS, "torque_hold", "fit_output_error")
+    hold, _ = resolve_torque_hold(torque_hold, dataset, "fit_output_error")
     _check_option(residual_model, _RESIDUAL_MODELS, "residual_model", "fit_output_error")
     out = _output_error(
         dataset,
@@ -542,7 +820,7 @@ def fit_output_error(
         optimizer=optimizer,
         steps=_oe_steps(steps),
         segment=segment,
-        torque_hold=torque_hold,
+        torque_hold=hold,
         physical=physical,
         residual_model=residual_model,
     )
@@ -801,6 +1079,7 @@ def _output_error(
         rms_history=rms_history,
         accepted=accepted,
         noise_bias=b,
+        whitened_rms=jnp.sqrt(wss / max(r.size - 7 - 4 * S, 1)),
     )
 
 
