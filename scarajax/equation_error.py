@@ -226,7 +226,9 @@ def choose_band(
         sq = float(np.max(floor.sigma_q))
         if not derived and sq > 0:
             qdd = np.asarray(
-                differentiate(t, q, window=_widest_window(f_m / fs, order, n) or _MIN_WINDOW, order=order)[2]
+                differentiate(
+                    t, q, window=_widest_window(f_m / fs, order, n) or _MIN_WINDOW, order=order, uniform_rtol=1e-3
+                )[2]
             )
             rms = float(np.sqrt(np.mean(qdd**2)))
             if rms > 0:

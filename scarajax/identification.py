@@ -656,6 +656,10 @@ def identify(
         _emit(warns)
         return _result(a, cov, r, sol, ls.identifiable, "gradient", info, warns)
     start = ls.a if a0 is None else jnp.asarray(a0, A.dtype)
+    work = jnp.result_type(float)  # a float32 log runs in the working precision (float64 under x64)
+    if jnp.asarray(dataset.q).dtype != work:
+        dataset = dataset.replace(**{f: jnp.asarray(getattr(dataset, f), work) for f in ("t", "q", "tau")})
+        start = jnp.asarray(start, work)
     dt = float(uniform_spacing(np.asarray(dataset.t, np.float64), rtol=1e-3, func="identify"))
     oe_window = window if window is not None else _widest_window_for_oe(dataset.n)  # initial states only
     out = jax.jit(
@@ -918,7 +922,7 @@ def _output_error(
         raise ValueError(f"identify: segment must be at least 3 samples; got {segment}")
     S = n // L
     used = S * L
-    q_s, qd_f, qdd_f = differentiate(ds.t, q_meas, window=window, order=order)
+    q_s, qd_f, qdd_f = differentiate(ds.t, q_meas, window=window, order=order, uniform_rtol=1e-3)
     qd_init = qd_f if qd_log is None else jnp.asarray(qd_log)
     qs = q_meas[:used].reshape(S, L, 2)
     taus = tau[:used].reshape(S, L, 2)

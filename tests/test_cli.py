@@ -61,9 +61,9 @@ def _write_log(path):
 def test_identify_command(tmp_path, capsys):
     log, out = tmp_path / "log.csv", tmp_path / "est.json"
     _write_log(log)
-    assert main(["identify", "--data", str(log), "--out", str(out), "--window", "41"]) == 0
+    assert main(["identify", "--data", str(log), "--out", str(out)]) == 0
     printed = capsys.readouterr().out
-    assert "M12" in printed and "+-" in printed
+    assert "M12" in printed and "+-" in printed and "verdict:" in printed
     data = json.loads(out.read_text())
     a = sj.base_parameters(sj.default_arm())
     for k, v in zip(sj.BASE_PARAMETER_NAMES, a, strict=True):
