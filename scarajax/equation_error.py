@@ -15,30 +15,33 @@ same zero-phase low-pass $F$ (a forward-backward Butterworth filter of cutoff $f
 $$F[\tau] = F[\zeta]\,a .$$
 
 The dynamics are linear in $a$ and $F$ is linear (its edge padding too), so this holds exactly
-whatever the log holds above $f_p$, as long as the derivatives are accurate below $f_p$. The
-differentiation filter is chosen for that: a Savitzky-Golay filter of order 4 (its second
-derivative is accurate to $O(\omega^4)$, order 3 only to $O(\omega^2)$) with the widest window
-whose gain on $q, \dot q, \ddot q$ stays within $10^{-3}$ of the ideal up to $f_p$. The first
-and last `window // 2` samples, where the Savitzky-Golay fit is one-sided, are dropped before
-$F$.
+whatever the torque holds above $f_p$, as long as the regressor rows are right below $f_p$.
+They are products (a velocity squared, an acceleration times a cosine), and products of fast
+components land at low frequencies; so the differentiator must resolve the *motion's* whole
+band, not only $f_p$. It is a Savitzky-Golay filter of order 4 (its second derivative is
+accurate to $O(\omega^4)$, order 3's only to $O(\omega^2)$). The first and last
+`window // 2` samples, where its fit is one-sided, are dropped before $F$, and $F$'s own
+start-up (`settle` = $f_s/f_p$ rows at each end, where the differentiated noise passes nearly
+unfiltered) after it.
 
 **The band rule** ([`choose_band`][], documented so that a result can be reproduced):
 
-1. $f_{\text{sig}}$: the frequency below which 99.9 % of the torque's power above its noise
-   floor lies (periodogram of each joint's linearly detrended torque with a Hann window; the
-   white torque-noise floor from the second differences, below). The larger of the two joints.
-2. $f_p = 2 f_{\text{sig}}$, kept between $4/T$ ($T$ the log's length; a lower cutoff would
-   leave a handful of independent samples) and the smallest of: $0.04 f_s$ (what a 7-sample
-   order-4 differentiator still resolves to $10^{-3}$), $0.4 f_s$, and the frequency at which
-   the encoder-quantization noise differentiated twice reaches 1 % of the RMS acceleration
-   (an errors-in-variables bias of about $10^{-4}$). The noise there is
-   $\sigma_{\ddot q}^2 = \sigma_q^2 \frac{2}{f_s} (2\pi)^4 f_p^5/5$, $\sigma_q$ the angle-noise
-   floor of [`noise_floor`][scarajax.diagnostics.noise_floor].
-3. The Savitzky-Golay window: the widest odd one (at most a fifth of the log) that resolves
-   $f_p$ to $10^{-3}$ at order 4.
-4. The standard errors treat the filtered residual as correlated over
-   `hac_lag = ceil(2 fs / f_p)` samples (the filter's correlation length; see
-   [`identify`][]).
+1. $f_m$, the motion's band: the frequency below which 99.9 % of the angular acceleration's
+   power above its noise floor lies, the larger of the two joints (Welch periodogram, Hann
+   segments of about 2 s, half overlapping, of the 7-sample order-4 second derivative of the
+   angles; the floor: white angle noise $\sigma_q$ through that differentiator, bins below 10
+   times it count as noise).
+2. $f_p = 2 f_m$, kept between $4/T$ ($T$ the log's length) and the smallest of: $0.04 f_s$
+   (what a 7-sample order-4 differentiator still resolves to $10^{-3}$), $0.4 f_s$, what a
+   window given by the caller resolves, and the cutoff at which the angle noise ($\sigma_q$ of
+   [`noise_floor`][scarajax.diagnostics.noise_floor]: encoder quantization and white noise),
+   through the differentiator and the filter (their exact frequency responses), reaches 1 % of
+   the RMS acceleration (an errors-in-variables bias of about $10^{-4}$).
+3. The Savitzky-Golay window: the widest odd one (at most a fifth of the log) whose smoother,
+   first and second derivative keep their gain within $10^{-3}$ of the ideal up to
+   $\max(f_m, f_p)$.
+4. `hac_lag = ceil(2 fs / f_p)`: the filtered residual's correlation length, for the
+   Newey-West standard errors that [`identify`][] reports beside its noise-model ones.
 
 Every choice can be overridden: `window`, `order`, `cutoff` (Hz; `None` turns the parallel
 filter off and gives the classical, unfiltered regression).
@@ -66,6 +69,7 @@ _NOISE_MARGIN = 10.0  # periodogram bins below 10x the noise level count as nois
 _BAND_FACTOR = 2.0  # f_p = 2 f_m
 _EIV_RATIO = 0.01  # in-band acceleration noise / RMS acceleration
 _HAC_CYCLES = 2.0  # hac_lag = ceil(2 fs / f_p)
+_SETTLE_CYCLES = 1.0  # rows dropped at each end after filtering: fs / f_p (the filter's start-up)
 _BUTTER_ORDER = 2  # each pass; forward-backward: 4th-order magnitude
 
 
@@ -85,11 +89,16 @@ class Band(eqx.Module):
     hac_lag: int = eqx.field(static=True)
     fs: float = eqx.field(static=True)
     f_signal: float = eqx.field(static=True, default=float("nan"))
+    settle: int = eqx.field(static=True, default=0)
 
     @property
     def trim(self) -> int:
-        """Samples dropped at each end (the one-sided Savitzky-Golay fits)."""
+        """Samples dropped at each end before filtering (the one-sided Savitzky-Golay fits)."""
         return self.window // 2
+
+    def first_row(self, derived: bool) -> int:
+        """The sample index of the first regression row."""
+        return (0 if derived else self.trim) + self.settle
 
     def as_dict(self) -> dict:
         return dict(
@@ -97,6 +106,7 @@ class Band(eqx.Module):
             order=self.order,
             cutoff_hz=self.cutoff,
             hac_lag=self.hac_lag,
+            settle=self.settle,
             fs_hz=self.fs,
             f_signal_hz=self.f_signal,
         )
@@ -225,14 +235,11 @@ def choose_band(
             caps.append(resolved_fraction(window, order) * fs)
         sq = float(np.max(floor.sigma_q))
         if not derived and sq > 0:
-            qdd = np.asarray(
-                differentiate(
-                    t, q, window=_widest_window(f_m / fs, order, n) or _MIN_WINDOW, order=order, uniform_rtol=1e-3
-                )[2]
-            )
+            w_m = _widest_window(f_m / fs, order, n) or _MIN_WINDOW
+            qdd = np.asarray(differentiate(t, q, window=w_m, order=order, uniform_rtol=1e-3)[2])
             rms = float(np.sqrt(np.mean(qdd**2)))
             if rms > 0:
-                caps.append((_EIV_RATIO**2 * rms**2 * 5 * fs / (2 * (2 * np.pi) ** 4 * sq**2)) ** 0.2)
+                caps.append(_noise_cap(sq, rms, f_m, fs, order, n))
         f_p = min(max(_BAND_FACTOR * f_m, 4.0 / T), *caps)
     elif cutoff is None:
         f_p = None
@@ -250,9 +257,42 @@ def choose_band(
             window = _widest_window(need, order, n) or _MIN_WINDOW
     if not derived and (window % 2 == 0 or window <= order or window > n):
         raise ValueError(f"identify: window must be odd, > order={order} and <= the log's {n} samples; got {window}")
+    rows = n - (0 if derived else 2 * (window // 2))
+    settle = 0 if f_p is None else min(int(math.ceil(_SETTLE_CYCLES * fs / f_p)), rows // 10)
     hac = 1 if f_p is None else int(math.ceil(_HAC_CYCLES * fs / f_p))
-    hac = max(1, min(hac, max(1, (n - 2 * (window // 2)) // 5)))
-    return Band(window=int(window), order=order, cutoff=f_p, hac_lag=hac, fs=fs, f_signal=f_m)
+    hac = max(1, min(hac, max(1, (rows - 2 * settle) // 5)))
+    return Band(window=int(window), order=order, cutoff=f_p, hac_lag=hac, fs=fs, f_signal=f_m, settle=settle)
+
+
+def _acceleration_noise(sigma_q: float, f_p: float, fs: float, order: int, n: int, f_m: float) -> float:
+    """RMS of white angle noise `sigma_q` after the order-`order` Savitzky-Golay second
+    derivative the rule would pick for `f_p` and the forward-backward Butterworth at `f_p`
+    (exact frequency responses, summed over the band)."""
+    w = _widest_window(max(f_m, f_p) / fs, order, n) or _MIN_WINDOW
+    c2 = _sg_centre(w, order, 2) * fs**2
+    f = np.linspace(0, fs / 2, 4001)
+    H2 = np.abs(np.exp(1j * 2 * np.pi * np.outer(f / fs, np.arange(w) - w // 2)) @ c2)
+    F = 1.0 / (1.0 + (f / f_p) ** (2 * _BUTTER_ORDER))  # forward-backward: |H|^2 of each pass
+    power = np.sum((H2 * F) ** 2) * (f[1] - f[0]) * 2 / fs
+    return sigma_q * float(np.sqrt(power))
+
+
+def _noise_cap(sigma_q: float, rms: float, f_m: float, fs: float, order: int, n: int) -> float:
+    """The highest cutoff whose acceleration noise stays within `_EIV_RATIO` of the RMS
+    acceleration (bisection on log f: the noise grows with the cutoff)."""
+    target = _EIV_RATIO * rms
+    lo, hi = np.log(0.05), np.log(0.4 * fs)
+    if _acceleration_noise(sigma_q, float(np.exp(hi)), fs, order, n, f_m) <= target:
+        return float(np.exp(hi))
+    if _acceleration_noise(sigma_q, float(np.exp(lo)), fs, order, n, f_m) > target:
+        return float(np.exp(lo))
+    for _ in range(12):
+        mid = 0.5 * (lo + hi)
+        if _acceleration_noise(sigma_q, float(np.exp(mid)), fs, order, n, f_m) <= target:
+            lo = mid
+        else:
+            hi = mid
+    return float(np.exp(lo))
 
 
 def _default_window(n: int) -> int:
@@ -283,6 +323,9 @@ def regression_rows(dataset, band: Band, torque_hold: str) -> tuple[Float[Array,
         fs = jnp.asarray(band.fs, Y.dtype)
         Y = butter_filtfilt(Y, band.cutoff, fs, order=_BUTTER_ORDER)
         y = butter_filtfilt(y, band.cutoff, fs, order=_BUTTER_ORDER)
+        # the filter's start-up at both ends passes the differentiated noise nearly unfiltered
+        m = Y.shape[0]
+        Y, y = Y[band.settle : m - band.settle], y[band.settle : m - band.settle]
     return Y, y
 
 

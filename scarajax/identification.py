@@ -445,7 +445,7 @@ def _equation_error(dataset, hold, assumed, band, weights, variance, on_unidenti
     sw = jnp.sqrt(w).reshape(-1, 2)
     dA = (dY * sw[None, :, :, None]).reshape(dY.shape[0], -1, 7)
     N = jnp.einsum("dki,dkj->ij", dA, dA) / dY.shape[0]
-    with warnings.catch_warnings(record=True) as caught:
+    with warnings.catch_warnings(record=True):
         warnings.simplefilter("always")
         ls = least_squares(
             A, y, weights=w, variance=variance, hac_lag=band.hac_lag, noise_gram=N, on_unidentifiable=on_unidentifiable
@@ -454,8 +454,8 @@ def _equation_error(dataset, hold, assumed, band, weights, variance, on_unidenti
     ex_ok = np.asarray(ls.identifiable)
     r = np.asarray((A @ ls.a - y).reshape(-1, 2))
     dr = np.asarray(jnp.einsum("dkji,i->dkj", dY, jnp.where(ls.identifiable, ls.a, 0.0)) - dy)
-    trim = band.trim if dataset.qdd is None else 0
-    t_rows = np.asarray(dataset.t)[trim : trim + m]
+    first = band.first_row(dataset.qdd is not None)
+    t_rows = np.asarray(dataset.t)[first : first + m]
     checks = residual_checks(r, dr, t_rows, band, np.asarray(dataset.tau), np.asarray(dataset.t))
     cov, scale = _noise_model_covariance(dataset, band, hold, ls, A, y, w, floor, dr)
     ls = eqx.tree_at(lambda x: (x.cov, x.std), ls, (cov, jnp.where(ls.identifiable, jnp.sqrt(jnp.diag(cov)), jnp.inf)))
@@ -662,22 +662,20 @@ def identify(
         start = jnp.asarray(start, work)
     dt = float(uniform_spacing(np.asarray(dataset.t, np.float64), rtol=1e-3, func="identify"))
     oe_window = window if window is not None else _widest_window_for_oe(dataset.n)  # initial states only
-    out = jax.jit(
-        lambda ds, a_start, qd_log: _output_error(
-            ds,
-            a_start,
-            dt=dt,
-            window=oe_window,
-            order=3 if order is None else order,
-            optimizer=optimizer,
-            steps=_oe_steps(steps),
-            segment=segment,
-            torque_hold=hold,
-            physical=physical,
-            residual_model=residual_model,
-            qd_log=qd_log,
-        )
-    )(dataset.replace(qd=None, qdd=None), start, dataset.qd)
+    out = _output_error_jit(
+        dataset.replace(qd=None, qdd=None),
+        start,
+        dt=dt,
+        window=oe_window,
+        order=3 if order is None else order,
+        optimizer=optimizer,
+        steps=_oe_steps(steps),
+        segment=segment,
+        torque_hold=hold,
+        physical=physical,
+        residual_model=residual_model,
+        qd_log=dataset.qd,
+    )
     a = out["a"]
     oe_warns = [m for m in warns if not m.startswith(("joint 1: the residual", "joint 2: the residual"))]
     oe_warns += _output_error_checks(out, residual_model, ls)
@@ -1085,6 +1083,9 @@ def _output_error(
         noise_bias=b,
         whitened_rms=jnp.sqrt(wss / max(r.size - 7 - 4 * S, 1)),
     )
+
+
+_output_error_jit = eqx.filter_jit(_output_error)  # compiled once per log shape and settings
 
 
 def _segment_linearization_fn(to_a, dt, torque_hold, v_scale):

@@ -1,0 +1,179 @@
+"""Would the error bars have covered the truth? `identify` over many noise seeds, cell by cell.
+
+    python experiments/identification_coverage.py [--quick] [--seeds N] [--out DIR]
+
+Every log comes from MuJoCo (an engine no one here wrote, [`mujoco_log`][]): a random arm
+(`random_arm(key(0))`) in closed loop under a digital computed-torque controller written in
+NumPy (model 10 % off), simulated once per cell with exact angles and torque. Each noise seed
+then measures that run anew: an encoder with a random zero offset (so the quantization error
+differs from seed to seed, as between two mountings of the same encoder) and white torque noise
+relative to each joint's RMS torque. The base cell: an optimized Fourier excitation
+(`optimize_excitation`), 10 s at 1 kHz, torque held over each sample, 2^16 counts, 1 % torque
+noise. The other cells change one thing each:
+
+| cell | what changes |
+| --- | --- |
+| `steady` | the base cell |
+| `transient` | the arm starts at rest 0.5 rad off the reference (start-up transient) |
+| `point_to_point` | a single quintic move (0.5 s) and 1.5 s of holding, instead of the excitation |
+| `250Hz`, `100Hz` | the sample and control rate |
+| `sampled_torque` | a continuous-time controller; the log holds instantaneous torque samples |
+| `counts_2^12` | a 4096-count encoder |
+| `noise_0.5%`, `noise_2%` | the torque noise |
+
+For every method (`least_squares`, `output_error`, both with `identify`'s defaults) and
+parameter: the median |relative error| over the seeds, the fraction of seeds that raised a
+warning, and among the seeds that did not, the fraction with |error| <= 2 standard errors.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+import warnings
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+from _common import out_dir, write_json  # noqa: E402
+
+import scarajax as sj  # noqa: E402
+from scarajax.identification import IdentificationWarning  # noqa: E402
+from scarajax.references import mujoco_log  # noqa: E402
+
+NAMES = sj.BASE_PARAMETER_NAMES
+METHODS = ("least_squares", "output_error")
+ARM_KEY = 0
+BASE = dict(duration=10.0, rate=1000.0, torque="held", transient=False, counts=2**16, noise=0.01, move=False)
+CELLS = {
+    "steady": {},
+    "transient": dict(transient=True),
+    "point_to_point": dict(move=True, duration=2.0),
+    "250Hz": dict(rate=250.0),
+    "100Hz": dict(rate=100.0),
+    "sampled_torque": dict(torque="sample"),
+    "counts_2^12": dict(counts=2**12),
+    "noise_0.5%": dict(noise=0.005),
+    "noise_2%": dict(noise=0.02),
+}
+QUICK_CELLS = ("steady", "point_to_point")
+
+
+def _reference(move: bool, duration: float):
+    if move:
+        return sj.Quintic(jnp.array([0.3, 0.6]), jnp.array([1.1, 0.0]), 0.5)
+    ref, _ = sj.optimize_excitation(
+        sj.random_excitation(jax.random.key(1), q_center=(0.3, 0.6), scale=0.35), duration=duration
+    )
+    return ref
+
+
+def _run(p, cfg):
+    """One exact closed-loop run of the cell (angles and torque as the plant had them)."""
+    _, truth = mujoco_log(
+        p,
+        duration=cfg["duration"],
+        rate=cfg["rate"],
+        controller="computed_torque",
+        reference=_reference(cfg["move"], cfg["duration"]),
+        counts_per_rev=cfg["counts"],
+        torque_noise=0.0,
+        transient=cfg["transient"],
+        seed=0,
+        torque=cfg["torque"],
+    )
+    return truth
+
+
+def _measure(truth, cfg, seed: int) -> sj.Dataset:
+    rng = np.random.default_rng(seed)
+    delta = 2 * np.pi / cfg["counts"]
+    offset = rng.uniform(0, delta, 2)
+    q = delta * np.round((truth["q"] + offset) / delta) - offset
+    tau = truth["tau"]
+    tau = tau + cfg["noise"] * np.sqrt(np.mean(tau**2, axis=0)) * rng.standard_normal(tau.shape)
+    return sj.Dataset(t=truth["t"], q=q, tau=tau, torque_hold="zoh" if cfg["torque"] == "held" else "sample")
+
+
+def _fit(ds, method):
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", IdentificationWarning)
+        try:
+            r = sj.identify(ds, method)
+        except ValueError as err:  # unexcited directions: the verdict is a refusal
+            return None, [str(err)]
+    return r, list(r.warnings)
+
+
+def summarize(a_true, est, std, warned) -> dict:
+    est, std, warned = np.asarray(est), np.asarray(std), np.asarray(warned, bool)
+    err = est / a_true - 1
+    within = np.abs(est - a_true) <= 2 * std
+    clean = ~warned
+    return dict(
+        median_abs_error_pct={k: float(100 * np.median(np.abs(err[:, i]))) for i, k in enumerate(NAMES)},
+        warned_fraction=float(warned.mean()),
+        seeds_without_warning=int(clean.sum()),
+        coverage_2std_unwarned={
+            k: (float(within[clean, i].mean()) if clean.any() else None) for i, k in enumerate(NAMES)
+        },
+        coverage_2std_all={k: float(within[:, i].mean()) for i, k in enumerate(NAMES)},
+    )
+
+
+def main(quick: bool = False, out: str | None = None, seeds: int | None = None) -> dict:
+    path = out_dir("identification_coverage", out)
+    n_seeds = seeds if seeds is not None else (3 if quick else 100)
+    p = sj.random_arm(jax.random.key(ARM_KEY))
+    a_true = np.asarray(sj.base_parameters(p), float)
+    results = dict(arm=p.as_dict(), a_true=dict(zip(NAMES, a_true.tolist(), strict=True)), seeds=n_seeds, cells={})
+    for name, change in CELLS.items():
+        if quick and name not in QUICK_CELLS:
+            continue
+        cfg = {**BASE, **change}
+        if quick:
+            cfg["duration"] = min(cfg["duration"], 3.0)
+        truth = _run(p, cfg)
+        cell = dict(settings=cfg)
+        for method in METHODS:
+            t0 = time.perf_counter()
+            est, std, warned, examples = [], [], [], {}
+            for s in range(n_seeds):
+                r, w = _fit(_measure(truth, cfg, s), method)
+                if r is None:
+                    est.append(np.full(7, np.nan))
+                    std.append(np.full(7, np.inf))
+                else:
+                    est.append(np.asarray(r.a, float))
+                    std.append(np.asarray(r.std, float))
+                warned.append(bool(w))
+                for msg in w:
+                    key = msg.split(":")[0][:60]
+                    examples.setdefault(key, msg)
+            summary = summarize(a_true, est, std, warned)
+            summary["seconds"] = time.perf_counter() - t0
+            summary["warnings_seen"] = list(examples.values())[:8]
+            cell[method] = summary
+            print(
+                f"{name:>15} {method:<14} warned {summary['warned_fraction']:5.0%}  median |err| % "
+                + " ".join(f"{k}={v:.3g}" for k, v in summary["median_abs_error_pct"].items())
+                + "  coverage(unwarned) "
+                + " ".join(f"{v:.2f}" if v is not None else "-" for v in summary["coverage_2std_unwarned"].values())
+                + f"  [{summary['seconds']:.0f} s]",
+                flush=True,
+            )
+        results["cells"][name] = cell
+        write_json(path / "identification_coverage.json", results)
+    return results
+
+
+if __name__ == "__main__":
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--seeds", type=int, default=None)
+    ap.add_argument("--out", default=None)
+    a = ap.parse_args()
+    main(quick=a.quick, out=a.out, seeds=a.seeds)
