@@ -115,7 +115,7 @@ def _cmd_identify(args: argparse.Namespace) -> int:
     kw = dict(window=args.window, order=args.order, physical=args.physical, torque_hold=args.torque_hold)
     if args.cutoff is not None:
         kw["cutoff"] = args.cutoff
-    if args.method == "output_error":
+    if args.method == "output_error" and args.segment is not None:
         kw["segment"] = args.segment
     if args.steps is not None:
         kw["steps"] = args.steps
@@ -711,7 +711,9 @@ def build_parser() -> argparse.ArgumentParser:
     ident.add_argument(
         "--torque-hold", choices=["zoh", "sample"], default=None, help="torque convention (default: the log's own)"
     )
-    ident.add_argument("--segment", type=int, default=200, help="output error: samples per shooting segment")
+    ident.add_argument(
+        "--segment", type=int, default=None, help="output error: samples per shooting segment (default: 0.2 s)"
+    )
     ident.add_argument("--steps", type=int, default=None, help="optimizer iterations (gradient methods)")
     ident.add_argument("--physical", action="store_true", help="keep the estimate physically consistent")
     ident.set_defaults(func=_cmd_identify)

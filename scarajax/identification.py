@@ -579,7 +579,7 @@ def identify(
     a0: Float[ArrayLike, "7"] | None = None,
     optimizer: optax.GradientTransformation | None = None,
     steps: int | None = None,
-    segment: int = 200,
+    segment: int | None = None,
     residual_model: Literal["input_noise", "white"] = "input_noise",
     on_unidentifiable: Literal["raise", "warn"] = "raise",
 ) -> IdentificationResult:
@@ -604,7 +604,9 @@ def identify(
     - `optimizer`: an optax optimizer; default `optax.lbfgs()` for equation error and the
       structured Levenberg-Marquardt (module docstring) for output error. `steps`: its
       iterations (default 300 for equation error, 10 for output error).
-    - `segment`: samples per shooting segment for output error.
+    - `segment`: samples per shooting segment for output error; default `OE_SEGMENT_SECONDS`
+      (0.2 s) worth, at least 20: open-loop simulation of the arm over much longer segments
+      lets a slightly wrong model drift far (at 100 Hz, 200-sample segments gave D2 +33 %).
     - `residual_model`: output error's model of the angle residual, `"input_noise"` (default)
       or `"white"` (module docstring).
     - `on_unidentifiable`: `"raise"` (default) or `"warn"` when the log leaves combinations of
@@ -661,6 +663,7 @@ def identify(
         dataset = dataset.replace(**{f: jnp.asarray(getattr(dataset, f), work) for f in ("t", "q", "tau")})
         start = jnp.asarray(start, work)
     dt = float(uniform_spacing(np.asarray(dataset.t, np.float64), rtol=1e-3, func="identify"))
+    segment = default_segment(dt) if segment is None else segment
     oe_window = window if window is not None else _widest_window_for_oe(dataset.n)  # initial states only
     out = _output_error_jit(
         dataset.replace(qd=None, qdd=None),
@@ -701,6 +704,7 @@ def identify(
             accepted=np.asarray(out["accepted"]),
             noise_score=out["noise_bias"],
             whitened_rms=out["whitened_rms"],
+            input_noise_kept=bool(out["input_noise_kept"]),
             segment=min(segment, dataset.n),
             segments=dataset.n // min(segment, dataset.n),
             least_squares=ls.a,
@@ -747,7 +751,9 @@ def _output_error_checks(out, residual_model, ls) -> list[str]:
             "output error and least squares disagree on " + ", ".join(off) + " by more than "
             f"{_OE_LS_AGREEMENT:g} combined standard errors: at least one of them is biased on this log"
         )
-    if residual_model == "input_noise":
+    if residual_model == "input_noise" and not bool(out["input_noise_kept"]):
+        pass  # the white model's estimate was kept: noted in info["input_noise_kept"], not a defect
+    elif residual_model == "input_noise":
         wr = float(out["whitened_rms"])
         if not np.isfinite(wr) or wr > _OE_WHITE_RATIO:
             warns.append(
@@ -799,7 +805,7 @@ def fit_output_error(
     dt: float,
     window: int = 51,
     order: int = 3,
-    segment: int = 200,
+    segment: int | None = None,
     optimizer: optax.GradientTransformation | None = None,
     steps: int | None = None,
     torque_hold: TorqueHold | None = None,
@@ -812,6 +818,7 @@ def fit_output_error(
     from Savitzky-Golay filtering of `q`. `return_std=True` also returns the (segment-clustered)
     standard errors. See [`identify`][] for the arguments and the full result."""
     hold, _ = resolve_torque_hold(torque_hold, dataset, "fit_output_error")
+    segment = default_segment(dt) if segment is None else segment
     _check_option(residual_model, _RESIDUAL_MODELS, "residual_model", "fit_output_error")
     out = _output_error(
         dataset,
@@ -892,17 +899,45 @@ def _savgol_smoothing_weights(window: int, order: int) -> np.ndarray:
 
 
 def _rk4_step(a, q, v, u0, u1, dt, torque_hold):
-    """One classical RK4 step over a sample interval, the torque held (`"zoh"`) or
-    interpolated linearly from `u0` to `u1` (`"sample"`)."""
-    um, ue = (u0, u0) if torque_hold == "zoh" else (0.5 * (u0 + u1), u1)
-    a1 = forward_dynamics(a, q, v, u0)
-    v2 = v + 0.5 * dt * a1
-    a2 = forward_dynamics(a, q + 0.5 * dt * v, v2, um)
-    v3 = v + 0.5 * dt * a2
-    a3 = forward_dynamics(a, q + 0.5 * dt * v2, v3, um)
-    v4 = v + dt * a3
-    a4 = forward_dynamics(a, q + dt * v3, v4, ue)
-    return q + dt / 6 * (v + 2 * v2 + 2 * v3 + v4), v + dt / 6 * (a1 + 2 * a2 + 2 * a3 + a4)
+    """One sample interval: `_substeps(dt)` classical RK4 steps, the torque held (`"zoh"`) or
+    interpolated linearly from `u0` to `u1` (`"sample"`). Several substeps keep a coarse log
+    (100 Hz) from adding the integrator's error to the fit."""
+    k = _substeps(dt)
+    h = dt / k
+
+    def substep(i, state):
+        q, v = state
+        if torque_hold == "zoh":
+            ua = um = ue = u0
+        else:
+            ua, um, ue = (u0 + (u1 - u0) * (i + c) / k for c in (0.0, 0.5, 1.0))
+        a1 = forward_dynamics(a, q, v, ua)
+        v2 = v + 0.5 * h * a1
+        a2 = forward_dynamics(a, q + 0.5 * h * v, v2, um)
+        v3 = v + 0.5 * h * a2
+        a3 = forward_dynamics(a, q + 0.5 * h * v2, v3, um)
+        v4 = v + h * a3
+        a4 = forward_dynamics(a, q + h * v3, v4, ue)
+        return q + h / 6 * (v + 2 * v2 + 2 * v3 + v4), v + h / 6 * (a1 + 2 * a2 + 2 * a3 + a4)
+
+    if k == 1:
+        return substep(0, (q, v))
+    return jax.lax.fori_loop(0, k, substep, (q, v))
+
+
+OE_SEGMENT_SECONDS = 0.2  # output error's default shooting-segment length
+
+
+def default_segment(dt: float) -> int:
+    """Samples per output-error segment by default: 0.2 s worth, at least 20."""
+    return max(20, int(round(OE_SEGMENT_SECONDS / float(dt))))
+
+
+OE_MAX_STEP = 1e-3  # s: output error's integration step at most (substeps per sample interval)
+
+
+def _substeps(dt: float) -> int:
+    return max(1, int(np.ceil(float(dt) / OE_MAX_STEP - 1e-9)))
 
 
 def _output_error(
@@ -1056,33 +1091,57 @@ def _output_error(
             segment_residual, white1, jax.lax.stop_gradient(xa), jax.lax.stop_gradient(z), Jz1, taus, tau_next, qs, s_e2
         )
         solve = lm if optimizer is None else first_order
+        xa1, z1 = xa, z
         xa, z, rms2, ok2 = solve(xa, z, white1, b, steps - n1)
         rms_history, accepted = jnp.concatenate([rms1, rms2]), jnp.concatenate([ok1, ok2])
 
-    # uncertainty at the estimate: Schur complement of the undamped normal equations
-    r, Ja, Jz = linearize(xa, z)
-    white = white_of(xa, z, r) if residual_model == "white" else white1  # the whitening of the fit
-    (Haa, Haz, Hzz, ga, gz), wss = normal_equations(r, Ja, Jz, white)
-    Sc, g_seg, _ = eliminate(Haa, Haz, Hzz, ga, gz)
-    Sc_inv = jnp.linalg.inv(Sc)
-    cov_gn = wss / max(r.size - 7 - 4 * S, 1) * Sc_inv
-    # segments as independent clusters (sandwich); too few segments for a 7x7 estimate: Gauss-Newton
-    g_c = g_seg - b / S
-    meat = g_c.T @ g_c * (S / max(S - 1, 1))
-    cov_x = Sc_inv @ meat @ Sc_inv if S >= 15 else cov_gn
-    Jt = jax.jacfwd(to_a)(xa)
-    cov = Jt @ cov_x @ Jt.T
+    def uncertainty(xa, z, white, b):
+        """Schur complement of the undamped normal equations at the estimate; segments as
+        independent clusters (sandwich); too few segments for a 7x7 estimate: Gauss-Newton."""
+        r, Ja, Jz = linearize(xa, z)
+        (Haa, Haz, Hzz, ga, gz), wss = normal_equations(r, Ja, Jz, white)
+        Sc, g_seg, _ = eliminate(Haa, Haz, Hzz, ga, gz)
+        Sc_inv = jnp.linalg.inv(Sc)
+        cov_gn = wss / max(r.size - 7 - 4 * S, 1) * Sc_inv
+        g_c = g_seg - b / S
+        meat = g_c.T @ g_c * (S / max(S - 1, 1))
+        cov_x = Sc_inv @ meat @ Sc_inv if S >= 15 else cov_gn
+        Jt = jax.jacfwd(to_a)(xa)
+        return dict(
+            cov=Jt @ cov_x @ Jt.T,
+            cov_gn=Jt @ cov_gn @ Jt.T,
+            rms=jnp.sqrt(jnp.mean(r**2, axis=(0, 1))),
+            wrms=jnp.sqrt(wss / max(r.size - 7 - 4 * S, 1)),
+        )
+
+    if residual_model == "white":
+        u = uncertainty(xa, z, white_of(xa, z, residuals(xa, z)), b)
+        kept = jnp.asarray(True)
+    else:
+        # a guard: the input-noise phase corrects a bias of some tenths of a per cent; when it
+        # moves the simulation away from the log instead (a torque-noise estimate inflated by
+        # real, unlogged torque chatter), the white-model estimate of phase 1 is kept
+        u2 = uncertainty(xa, z, white1, b)
+        u1 = uncertainty(xa1, z1, white_of(xa1, z1, residuals(xa1, z1)), zero)
+        kept = jnp.all(u2["rms"] <= _INPUT_NOISE_GUARD * u1["rms"]) & jnp.all(jnp.isfinite(u2["cov"]))
+        u = jax.tree.map(lambda x2, x1: jnp.where(kept, x2, x1), u2, u1)
+        xa, z, b = jnp.where(kept, xa, xa1), jnp.where(kept, z, z1), jnp.where(kept, b, zero)
+    cov = u["cov"]
     return dict(
         a=to_a(xa),
         cov=cov,
         std=jnp.sqrt(jnp.diag(cov)),
-        std_gauss_newton=jnp.sqrt(jnp.diag(Jt @ cov_gn @ Jt.T)),
-        residual_rms=jnp.sqrt(jnp.mean(r**2, axis=(0, 1))),
+        std_gauss_newton=jnp.sqrt(jnp.diag(u["cov_gn"])),
+        residual_rms=u["rms"],
         rms_history=rms_history,
         accepted=accepted,
         noise_bias=b,
-        whitened_rms=jnp.sqrt(wss / max(r.size - 7 - 4 * S, 1)),
+        whitened_rms=u["wrms"],
+        input_noise_kept=kept,
     )
+
+
+_INPUT_NOISE_GUARD = 1.25  # the input-noise fit may leave at most this much more angle residual
 
 
 _output_error_jit = eqx.filter_jit(_output_error)  # compiled once per log shape and settings
