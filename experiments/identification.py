@@ -45,6 +45,7 @@ from _common import out_dir, write_json  # noqa: E402
 
 import scarajax as sj  # noqa: E402
 from scarajax.excitation import optimize_excitation, random_excitation, regressor_condition  # noqa: E402
+from scarajax.equation_error import choose_band  # noqa: E402
 from scarajax.identification import fit_least_squares, fit_output_error, identify  # noqa: E402
 from scarajax.sequential import identify_sequential, sequential_tests  # noqa: E402
 
@@ -77,20 +78,34 @@ def _measure(traj, key):
     return sj.measure(traj, key, counts_per_rev=COUNTS, torque_noise=TORQUE_NOISE)
 
 
+# the regression's band (the library's rule) for each kind of log, chosen from one log before
+# the batched fits compile (they share it: `fit_least_squares` under vmap needs it given)
+BANDS: dict = {}
+
+
+def choose_bands(traj, plant, key) -> None:
+    ds = _measure(traj, key)
+    BANDS["zoh"] = choose_band(ds, torque_hold="zoh")
+    BANDS["sample"] = choose_band(ds, torque_hold="sample")
+    BANDS["oracle"] = choose_band(ds.replace(q=traj.q, qd=traj.qd, qdd=exact_qdd(plant, traj)))
+
+
 def ls_one(traj, key):
-    """The library's default least squares on one noisy log, with its standard errors."""
-    return fit_least_squares(_measure(traj, key), window=WINDOW, order=ORDER, return_std=True)
+    """The library's default least squares on one noisy log, with its (HAC) standard errors."""
+    return fit_least_squares(_measure(traj, key), band=BANDS["zoh"], torque_hold="zoh", return_std=True)
 
 
 def fwls_one(traj, key):
-    return fit_least_squares(_measure(traj, key), window=WINDOW, order=ORDER, weights="per_joint", return_std=True)
+    return fit_least_squares(
+        _measure(traj, key), band=BANDS["zoh"], torque_hold="zoh", weights="per_joint", return_std=True
+    )
 
 
 def references_one(traj, plant, key):
     """The same log: LS with the torque uncentred, and LS with the exact q, qd, qdd (oracle)."""
     ds = _measure(traj, key)
-    a_sample = fit_least_squares(ds, window=WINDOW, order=ORDER, torque_hold="sample")
-    a_oracle = fit_least_squares(ds.replace(q=traj.q, qd=traj.qd, qdd=exact_qdd(plant, traj)))
+    a_sample = fit_least_squares(ds, band=BANDS["sample"], torque_hold="sample")
+    a_oracle = fit_least_squares(ds.replace(q=traj.q, qd=traj.qd, qdd=exact_qdd(plant, traj)), band=BANDS["oracle"])
     return a_sample, a_oracle
 
 
@@ -223,6 +238,7 @@ def main(quick: bool = False, out: str | None = None) -> dict:
     # --- 2./3. noisy logs, all seeds in one vmapped run per method -------------------------
     log(f"least squares over {n_seeds} noise seeds")
     keys = jax.random.split(jax.random.key(2024), n_seeds)
+    choose_bands(traj, p, keys[0])
     ls_c, timings["ls_compile_s"] = compiled(ls_one, (None, 0), traj, keys)
     (est_ls, std_ls), timings[f"ls_{n_seeds}_seeds_s"] = timed(ls_c, traj, keys)
     est_ls_rand, _ = timed(ls_c, traj_rand, keys)
@@ -244,12 +260,12 @@ def main(quick: bool = False, out: str | None = None) -> dict:
         for counts, qlabel in ((None, "exact q"), (COUNTS, "2^16 counts")):
             ds0 = sj.measure(tr, keys[0], counts_per_rev=counts, torque_noise=0.0)
             for hold, hlabel in (("sample", "as logged"), ("zoh", "centred")):
-                a0 = fit_least_squares(ds0, window=WINDOW, order=ORDER, torque_hold=hold)
+                a0 = fit_least_squares(ds0, torque_hold=hold)
                 rows[f"{hlabel}, {qlabel}"] = np.asarray(a0) / a_ref - 1
         decomposition[name] = rows
 
-    one = identify(_measure(traj, keys[0]), window=WINDOW, order=ORDER)
-    one_rand = identify(_measure(traj_rand, keys[0]), window=WINDOW, order=ORDER)
+    one = identify(_measure(traj, keys[0]))
+    one_rand = identify(_measure(traj_rand, keys[0]))
     cond_log = dict(random=float(one_rand.condition_number), optimized=float(one.condition_number))
 
     oe = {}

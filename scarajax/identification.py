@@ -548,7 +548,7 @@ def _noise_model_covariance(dataset, band, hold, ls, A, y, w, floor, dr):
     return 0.5 * (cov + cov.T), scale
 
 
-_MIN_DOF = 100
+_MIN_DOF = 30
 
 
 def _pinv_from(ls, A, w):
