@@ -221,7 +221,10 @@ def residual_checks(
             local = np.convolve(r[:, j] ** 2, kernel, mode="same") / floor[j] ** 2
             if not material[j]:
                 continue
-            for s, e in _intervals(np.sqrt(local) > LOCAL_RATIO):
+            # above the floor, and standing out from the rest of the log (a fit that spreads a
+            # local error lifts the residual everywhere)
+            level = max(LOCAL_RATIO, 2.0 * float(np.sqrt(np.median(local))))
+            for s, e in _intervals(np.sqrt(local) > level):
                 peak = float(np.sqrt(np.max(local[s : e + 1])))
                 over.append((j, float(t[s]), float(t[e]), peak))
     for j, t0, t1, peak in over[:6]:

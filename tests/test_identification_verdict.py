@@ -148,3 +148,74 @@ def test_absurd_torque_is_refused(tmp_path):
     path.write_text("\n".join(lines) + "\n")
     with pytest.raises(ValueError, match=r"line 6.*tau1"):
         sj.Dataset.from_csv(path)
+
+
+def _exc_log(t1=4.0, **measure_kw):
+    ref = sj.FourierSeries(
+        q0=jnp.array([0.3, 0.8]),
+        a=jnp.array([[0.8, 0.3], [0.9, -0.4]]),
+        b=jnp.array([[0.2, 0.3], [0.4, 0.1]]),
+        omega=1.5,
+    )
+    ctrl = sj.ComputedTorque(ref, jnp.asarray(A_TRUE) * 1.1, Kp=jnp.array([100.0, 100.0]), Kd=jnp.array([20.0, 20.0]))
+    tr = sj.simulate(P, ctrl, ref(0.0).q, ref(0.0).qd, t1=t1, dt=1e-3, sensor=sj.Sensor(velocity="exact"))
+    return sj.measure(tr, jax.random.key(1), **measure_kw)
+
+
+def test_a_log_that_does_not_say_its_convention_is_flagged():
+    ds = _exc_log(counts_per_rev=2**16, torque_noise=0.01)
+    assert ds.torque_hold == "zoh"
+    assert _quiet(ds).trusted or _quiet(ds).warnings  # it has a verdict either way
+    unknown = ds.replace(torque_hold=None)
+    with pytest.warns(IdentificationWarning, match="does not say"):
+        r = identify(unknown)
+    assert not r.trusted and r.info["torque_hold_assumed"]
+
+
+def test_an_unlogged_disturbance_is_located_in_time():
+    ds = _exc_log(counts_per_rev=2**16, torque_noise=0.01)
+    t = np.asarray(ds.t)
+    tau = np.asarray(ds.tau).copy()
+    tau[(t >= 2.0) & (t < 2.5), 1] += 2.0  # the log's torque is 2 N m off for half a second
+    r = _quiet(ds.replace(tau=tau))
+    assert not r.trusted
+    spans = [(j, t0, t1) for j, t0, t1, _ in r.info["over_floor"]]
+    assert any(j == 1 and 1.8 <= t0 <= 2.2 and 2.3 <= t1 <= 2.8 for j, t0, t1 in spans), spans
+    assert any("t = " in w and "noise floor" in w for w in r.warnings)
+
+
+def test_saturated_torque_is_flagged():
+    ds = _exc_log(counts_per_rev=2**16, torque_noise=0.0)
+    tau = np.asarray(ds.tau).copy()
+    lim = 0.8 * np.max(np.abs(tau[:, 0]))
+    tau[:, 0] = np.clip(tau[:, 0], -lim, lim)
+    r = _quiet(ds.replace(tau=tau))
+    assert any("saturation" in w for w in r.warnings), r.warnings
+
+
+# calibration on MuJoCo logs: would the error bars have covered the truth? 30 seeds of one run,
+# each with its own encoder offset and torque noise; 2-sigma coverage of a calibrated std is
+# 95 %, and with 30 seeds below 80 % happens with probability < 1e-3
+N_CAL = 30
+MIN_COVERAGE = 0.8
+
+
+def test_least_squares_error_bars_cover_the_truth_on_mujoco_logs():
+    p = sj.random_arm(jax.random.key(0))
+    a_true = np.asarray(sj.base_parameters(p))
+    _, truth = mujoco_log(p, duration=10.0, transient=True, seed=0, counts_per_rev=2**16, torque_noise=0.0)
+    delta = 2 * np.pi / 2**16
+    rng = np.random.default_rng(0)
+    est, std = [], []
+    for _ in range(N_CAL):
+        off = rng.uniform(0, delta, 2)
+        q = delta * np.round((truth["q"] + off) / delta) - off
+        tau = truth["tau"] + 0.01 * np.sqrt(np.mean(truth["tau"] ** 2, 0)) * rng.standard_normal(truth["tau"].shape)
+        r = _quiet(sj.Dataset(t=truth["t"], q=q, tau=tau, torque_hold="zoh"))
+        est.append(np.asarray(r.a))
+        std.append(np.asarray(r.std))
+    est, std = np.array(est), np.array(std)
+    coverage = np.mean(np.abs(est - a_true) <= 2 * std, axis=0)
+    assert np.all(coverage >= MIN_COVERAGE), coverage
+    # and the error bars are not inflated either: the spread is at least half the reported std
+    assert np.all(est.std(axis=0, ddof=1) >= 0.5 * np.median(std, axis=0)), (est.std(0), np.median(std, 0))
