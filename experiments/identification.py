@@ -44,8 +44,8 @@ import numpy as np  # noqa: E402
 from _common import out_dir, write_json  # noqa: E402
 
 import scarajax as sj  # noqa: E402
-from scarajax.excitation import optimize_excitation, random_excitation, regressor_condition  # noqa: E402
 from scarajax.equation_error import choose_band  # noqa: E402
+from scarajax.excitation import optimize_excitation, random_excitation, regressor_condition  # noqa: E402
 from scarajax.identification import fit_least_squares, fit_output_error, identify  # noqa: E402
 from scarajax.sequential import identify_sequential, sequential_tests  # noqa: E402
 

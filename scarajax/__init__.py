@@ -34,6 +34,8 @@ from .dynamics import mass_matrix as mass_matrix
 from .dynamics import mass_matrix_dot as mass_matrix_dot
 from .dynamics import potential_energy as potential_energy
 from .dynamics import skew_symmetry_matrix as skew_symmetry_matrix
+from .equation_error import Band as Band
+from .equation_error import choose_band as choose_band
 from .excitation import optimize_excitation as optimize_excitation
 from .excitation import random_excitation as random_excitation
 from .excitation import regressor_condition as regressor_condition
@@ -41,6 +43,7 @@ from .filtering import butter_filtfilt as butter_filtfilt
 from .filtering import differentiate as differentiate
 from .filtering import savgol_filter as savgol_filter
 from .identification import IdentificationResult as IdentificationResult
+from .identification import IdentificationWarning as IdentificationWarning
 from .identification import fit_least_squares as fit_least_squares
 from .identification import fit_output_error as fit_output_error
 from .identification import identify as identify

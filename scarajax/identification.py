@@ -58,17 +58,26 @@ Velocities and accelerations that the log itself carries are taken as instantane
 $t_k$ (under a hold: the right limit, which $\tau_k$ produces), so they are paired with
 $\tau_k$ whatever `torque_hold`.
 
-**Uncertainty.** The joints' torque noise generally differs (a sensor per joint, noise scaled
-to each joint's torque), so the residual variance is estimated per joint,
-$s_j^2 = \sum_{i \in j} r_i^2 / (n - p_j)$ with $p_j$ the leverage of joint $j$'s rows, and the
-covariance of the weighted estimate is the sandwich
-$(A^TWA)^{-1} A^TW\,\mathrm{diag}(s^2)\,WA\,(A^TWA)^{-1}$, which is
-$(A^T\mathrm{diag}(s^{-2})A)^{-1}$ when the rows are weighted by $1/s_j^2$
-(`variance="pooled"` gives the textbook $s^2 (A^TWA)^{-1}$ with one variance for all rows).
+**Uncertainty.** The equation-error standard errors of [`identify`][] come from the log's own
+noise model ([`scarajax.diagnostics`][]): white torque noise (std from the torque's second
+differences) and white angle noise (the encoder step found in the angles), propagated
+*exactly* through the linear pipeline (differentiation, regressor, centring, parallel filter)
+by reverse-mode differentiation: the score's covariance is
+$\sum_j \sigma_{e,j}^2 (J_{\tau}^T W A)_j (J_{\tau}^T W A)_j^T + \sigma_{q,j}^2 (J_q^T W A)_j (\dots)^T$
+and the estimate's $P\,(\cdot)\,P$ with $P = (A^TWA)^{-1}$. Each joint's noise is then scaled
+by how its fitted residual compares with what the same noise leaves after the same fit (the
+fit absorbs part of any noise, more so when the filtered band holds few independent samples);
+with fewer than 30 such samples ($2 f_p T$ per joint) the residual may only raise the noise
+model, never lower it. The filtered residual is correlated in time, which is why the textbook
+$s^2 (A^TWA)^{-1}$ (`variance="pooled"` of [`least_squares`][]) misstates the errors;
+`info["std_hac"]` keeps the Newey-West value over `hac_lag` samples for comparison.
 For output error the standard errors are the sandwich with the segments as independent
 clusters (each segment has its own initial state, so its residual depends only on the noise
 inside it); `info["std_gauss_newton"]` keeps the Gauss-Newton value $(J^TW^TWJ)^{-1}$ (which
 is right for the whitened residual and far too small for the white model's).
+
+**The verdict.** Every result carries `warnings` (also issued as `IdentificationWarning`)
+and `trusted`; see [`identify`][] and [`scarajax.diagnostics`][] for the checks.
 
 With `physical=True` the gradient methods keep the estimate physically consistent through a
 reparameterization: $m_{22} = \mathrm{softplus}(\theta_3)$,

@@ -10,7 +10,14 @@ EXPERIMENTS = Path(__file__).resolve().parents[1] / "experiments"
 SCRIPTS = sorted(p.stem for p in EXPERIMENTS.glob("*.py") if not p.stem.startswith("_"))
 # long cases, run with -m slow (the quick identification run takes about a minute; its methods
 # are covered by tests/test_identification.py)
-SLOW = {"bench_throughput", "bench_montecarlo", "gain_tuning", "identification", "identification_cases"}
+SLOW = {
+    "bench_throughput",
+    "bench_montecarlo",
+    "gain_tuning",
+    "identification",
+    "identification_cases",
+    "identification_coverage",
+}
 
 
 def _load(name):

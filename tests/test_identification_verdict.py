@@ -66,7 +66,7 @@ def test_100hz_log_is_right_or_flagged():
     assert ok, z
 
 
-@pytest.mark.parametrize("transient", [True, False])
+@pytest.mark.parametrize("transient", [True, pytest.param(False, marks=pytest.mark.slow)])
 def test_mujoco_closed_loop_log_is_right_or_flagged(transient):
     p = sj.random_arm(jax.random.key(0))
     ds, truth = mujoco_log(p, duration=10.0, transient=transient, seed=3)
