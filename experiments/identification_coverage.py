@@ -124,7 +124,7 @@ def summarize(a_true, est, std, warned) -> dict:
     )
 
 
-def main(quick: bool = False, out: str | None = None, seeds: int | None = None) -> dict:
+def main(quick: bool = False, out: str | None = None, seeds: int | None = None, methods=METHODS) -> dict:
     path = out_dir("identification_coverage", out)
     n_seeds = seeds if seeds is not None else (3 if quick else 100)
     p = sj.random_arm(jax.random.key(ARM_KEY))
@@ -138,7 +138,7 @@ def main(quick: bool = False, out: str | None = None, seeds: int | None = None) 
             cfg["duration"] = min(cfg["duration"], 3.0)
         truth = _run(p, cfg)
         cell = dict(settings=cfg)
-        for method in METHODS:
+        for method in methods:
             t0 = time.perf_counter()
             est, std, warned, examples = [], [], [], {}
             for s in range(n_seeds):
@@ -175,5 +175,6 @@ if __name__ == "__main__":
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--seeds", type=int, default=None)
     ap.add_argument("--out", default=None)
+    ap.add_argument("--methods", default=",".join(METHODS), help="comma-separated, default both")
     a = ap.parse_args()
-    main(quick=a.quick, out=a.out, seeds=a.seeds)
+    main(quick=a.quick, out=a.out, seeds=a.seeds, methods=tuple(a.methods.split(",")))

@@ -1113,7 +1113,16 @@ def _output_error(
         Sc_inv = jnp.linalg.inv(Sc)
         cov_gn = wss / max(r.size - 7 - 4 * S, 1) * Sc_inv
         g_c = g_seg - b / S
-        meat = g_c.T @ g_c * (S / max(S - 1, 1))
+        # the jackknife (CR3) correction of the cluster sandwich: each segment's score is taken
+        # as if its own data were left out of the fit, g_s <- (I - Sc_s Sc^-1)^-1 g_s, with
+        # Sc_s its block of the Schur complement (a fit with a few dozen segments otherwise
+        # leaves their scores too small: the standard errors came out 10-20 % low)
+        Jaw = white(Ja)  # the whitening acts column by column
+        Haa_s = jnp.einsum("slji,sljk->sik", Jaw, Jaw)
+        Sc_s = Haa_s - jnp.einsum("sik,skj->sij", Haz, jnp.linalg.solve(Hzz, jnp.swapaxes(Haz, 1, 2)))
+        lev = jnp.eye(7, dtype=dtype)[None] - jnp.einsum("sij,jk->sik", Sc_s, Sc_inv)
+        g_c = jnp.linalg.solve(lev, g_c[..., None])[..., 0]
+        meat = g_c.T @ g_c * ((S - 1) / S)
         cov_x = Sc_inv @ meat @ Sc_inv if S >= 15 else cov_gn
         Jt = jax.jacfwd(to_a)(xa)
         return dict(
