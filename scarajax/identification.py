@@ -467,6 +467,11 @@ def _equation_error(dataset, hold, assumed, band, weights, variance, on_unidenti
     t_rows = np.asarray(dataset.t)[first : first + m]
     checks = residual_checks(r, dr, t_rows, band, np.asarray(dataset.tau), np.asarray(dataset.t))
     cov, scale = _noise_model_covariance(dataset, band, hold, ls, A, y, w, floor, dr)
+    if dataset.qdd is None:  # differentiated: the pipeline's own resolution bounds what it can claim
+        res = jnp.abs(ls.a) * RESOLUTION
+        d = jnp.sqrt(jnp.maximum(jnp.diag(cov), 0.0))
+        k = jnp.maximum(d, res) / jnp.where(d > 0, d, 1.0)
+        cov = cov * jnp.outer(k, k)
     ls = eqx.tree_at(lambda x: (x.cov, x.std), ls, (cov, jnp.where(ls.identifiable, jnp.sqrt(jnp.diag(cov)), jnp.inf)))
     warns += checks.warnings
     warns += _weak_excitation(ls.a, ls.std, A, y, ex_ok)
@@ -558,6 +563,10 @@ def _noise_model_covariance(dataset, band, hold, ls, A, y, w, floor, dr):
 
 
 _MIN_DOF = 30
+# the smallest relative standard error reported for a log whose derivatives were estimated: the
+# differentiation filter keeps its gain within 1e-3 up to the band's edge, and on noise-free
+# logs the estimates land within a few 1e-4 (the README chain: 3e-4 on m22)
+RESOLUTION = 1e-4
 
 
 def _pinv_from(ls, A, w):
