@@ -173,7 +173,6 @@ def centred_torque(tau: Array) -> Array:
 def _motion_band(q: np.ndarray, sigma_q: np.ndarray, fs: float) -> float:
     """The frequency below which 99.9 % of the acceleration's power above its noise floor lies
     (module docstring), the larger of the two joints."""
-    n = q.shape[0]
     w7 = _MIN_WINDOW
     c2 = _sg_centre(w7, DEFAULT_ORDER, 2) * fs**2
     qdd = np.stack([np.convolve(q[:, j], c2[::-1], mode="valid") for j in range(q.shape[1])], axis=1)
@@ -199,7 +198,6 @@ def _motion_band(q: np.ndarray, sigma_q: np.ndarray, fs: float) -> float:
         if tot > 0:
             k = int(np.searchsorted(np.cumsum(excess[:, j]) / tot, _SIGNAL_FRACTION))
             f_m = max(f_m, float(f[min(k, f.size - 1)]))
-    del n
     return f_m
 
 

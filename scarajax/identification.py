@@ -541,7 +541,7 @@ def _noise_model_covariance(dataset, band, hold, ls, A, y, w, floor, dr):
     sq = jnp.asarray(floor.sigma_q, A.dtype)
     se = jnp.asarray(floor.sigma_e, A.dtype)
     # the residual of the same fit on noise alone: dr minus its projection on the regressor
-    P = _pinv_from(ls, A, w)
+    P = ls.info["pinv"]  # restricted to the excited directions when some are not
     drf = []
     for d in np.asarray(dr):
         dd = jnp.asarray(d).reshape(-1)
@@ -567,11 +567,6 @@ _MIN_DOF = 30
 # differentiation filter keeps its gain within 1e-3 up to the band's edge, and on noise-free
 # logs the estimates land within a few 1e-4 (the README chain: 3e-4 on m22)
 RESOLUTION = 1e-4
-
-
-def _pinv_from(ls, A, w):
-    """The (restricted, when directions are unexcited) inverse information of the fit `ls`."""
-    return ls.info["pinv"]
 
 
 def _emit(warns, stacklevel=3):
@@ -769,9 +764,8 @@ def _output_error_checks(out, residual_model, ls) -> list[str]:
             "output error and least squares disagree on " + ", ".join(off) + " by more than "
             f"{_OE_LS_AGREEMENT:g} combined standard errors: at least one of them is biased on this log"
         )
-    if residual_model == "input_noise" and not bool(out["input_noise_kept"]):
-        pass  # the white model's estimate was kept: noted in info["input_noise_kept"], not a defect
-    elif residual_model == "input_noise":
+    # when the white model's estimate was kept (info["input_noise_kept"]) its residual is not whitened
+    if residual_model == "input_noise" and bool(out["input_noise_kept"]):
         wr = float(out["whitened_rms"])
         if not np.isfinite(wr) or wr > _OE_WHITE_RATIO:
             warns.append(

@@ -31,6 +31,7 @@ from jaxtyping import Array, ArrayLike, Float
 
 from .control.base import Controller
 from .dynamics import gravity_torque
+from .equation_error import centred_torque
 from .params import ArmParams, is_physically_consistent
 
 
@@ -189,7 +190,7 @@ def _single_axis(ds_list, joint, g_hat, window, order, torque_hold):
     for ds in ds_list:
         d = ds.with_derivatives(window=window, order=order)
         g = g_of(d.q)
-        tau = d.tau if torque_hold == "sample" else jnp.concatenate([d.tau[:1], 0.5 * (d.tau[1:] + d.tau[:-1])])
+        tau = d.tau if torque_hold == "sample" else centred_torque(d.tau)
         outs.append((d.qd[:, joint], d.qdd[:, joint], tau[:, joint] - g[:, joint]))
     return outs
 

@@ -117,8 +117,8 @@ STD_RATIO = (0.75, 1.35)
 
 def test_standard_errors_match_the_spread_over_noise_seeds(clean):
     """1 % torque noise is 1 % of each joint's RMS torque, so joint 1's noise is about 5 times
-    joint 2's: the noise-model standard errors of `identify` match the spread over seeds, the
-    pooled textbook ones do not, and per-joint weighting is efficient."""
+    joint 2's: the noise-model standard errors of `identify` match the spread over seeds, and
+    per-joint weighting is efficient."""
     tr, _ = clean
     keys = jax.random.split(jax.random.key(5), N_SEEDS)
     logs = [sj.measure(tr, k, counts_per_rev=None, torque_noise=0.01) for k in keys]
@@ -129,8 +129,6 @@ def test_standard_errors_match_the_spread_over_noise_seeds(clean):
     ratio = np.median(s, axis=0) / emp
     assert np.all((ratio > STD_RATIO[0]) & (ratio < STD_RATIO[1])), ratio
     assert np.mean(np.abs(a - A_TRUE) <= 2 * s) >= 0.9
-    pooled = np.asarray(identify(logs[0], variance="pooled").info["pinv"])  # the textbook s^2 (A^T A)^-1
-    del pooled
     band = choose_band(logs[0])
     fw = jax.jit(
         jax.vmap(

@@ -165,7 +165,6 @@ def _exc_log(t1=4.0, **measure_kw):
 def test_a_log_that_does_not_say_its_convention_is_flagged():
     ds = _exc_log(counts_per_rev=2**16, torque_noise=0.01)
     assert ds.torque_hold == "zoh"
-    assert _quiet(ds).trusted or _quiet(ds).warnings  # it has a verdict either way
     unknown = ds.replace(torque_hold=None)
     with pytest.warns(IdentificationWarning, match="does not say"):
         r = identify(unknown)
