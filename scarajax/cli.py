@@ -162,12 +162,12 @@ TUNABLE = ("gravity_pd", "computed_torque", "sliding_mode", "adaptive")
 def _write_json(path, data) -> None:
     from pathlib import Path
 
-    from .robustness import _jsonable
+    from .files import jsonable
 
     path = Path(path)
     if path.parent and not path.parent.exists():
         path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(_jsonable(data), indent=2))
+    path.write_text(json.dumps(jsonable(data), indent=2))
     print(f"results written to {path}")
 
 

@@ -39,11 +39,12 @@ from jaxtyping import Array, Float
 
 from .control import ComputedTorque
 from .excitation import random_excitation, regressor_condition
+from .files import jsonable as _jsonable
 from .identification import identify
 from .losses import Effort, Overshoot, TrackingError
 from .measurement import measure
 from .params import BASE_PARAMETER_NAMES, base_parameters, default_arm, is_physically_consistent
-from .robustness import Uncertainty, _jsonable, monte_carlo, with_payload
+from .robustness import Uncertainty, monte_carlo, with_payload
 from .simulation import Sensor, simulate
 from .trajectories import Quintic
 from .tuning import batch_loss, tune

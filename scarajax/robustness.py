@@ -43,7 +43,6 @@ two such processes of two devices each and get the single-process results.)
 from __future__ import annotations
 
 import dataclasses
-import math
 import sys
 import time
 from collections.abc import Mapping, Sequence
@@ -58,6 +57,7 @@ from jaxtyping import Array, ArrayLike, Bool, Float, Int, PRNGKeyArray
 
 from ._checks import concrete_or_none
 from .control.base import Controller
+from .files import jsonable as _jsonable
 from .kinematics import forward_kinematics
 from .params import ArmParams
 from .simulation import Sensor, Trajectory, simulate
@@ -530,22 +530,6 @@ def _run_chunk(*args):
 
 # --------------------------------------------------------------------------------------------
 # Results
-
-
-def _jsonable(x):
-    if isinstance(x, dict):
-        return {k: _jsonable(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_jsonable(v) for v in x]
-    if isinstance(x, np.ndarray):
-        return _jsonable(x.tolist())
-    if isinstance(x, (np.bool_, bool)):
-        return bool(x)
-    if isinstance(x, (np.integer, int)):
-        return int(x)
-    if isinstance(x, (np.floating, float)):
-        return float(x) if math.isfinite(x) else None
-    return x
 
 
 def quantile_name(q: float) -> str:

@@ -24,8 +24,9 @@ import numpy as np
 from jaxtyping import ArrayLike, Float
 
 from .control.base import Controller
+from .files import jsonable as _jsonable
 from .params import PHYSICAL_FIELDS, ArmParams
-from .robustness import METRICS, _jsonable, initial_state, trajectory_metrics
+from .robustness import METRICS, initial_state, trajectory_metrics
 from .simulation import Sensor, _steps, simulate
 
 _FLAGS = ("diverged", "solver_ok", "success")
