@@ -35,3 +35,10 @@ def require_single(p, func: str) -> None:
         raise ValueError(
             f"{func}: p is a batch of arms with shape {shape}; functions take one arm, map over the batch with jax.vmap"
         )
+
+
+def as_float(x: ArrayLike) -> Array:
+    """`x` as a JAX array of a floating dtype: floats keep theirs, integers and booleans become
+    the default float (float64 with x64 enabled, else float32)."""
+    x = jnp.asarray(x)
+    return x if jnp.issubdtype(x.dtype, jnp.floating) else x.astype(jnp.result_type(float))
