@@ -33,14 +33,9 @@ import numpy as np
 from jax import lax
 from jaxtyping import Array, ArrayLike, Float
 
-from ._checks import concrete_or_none
+from ._checks import as_float, concrete_or_none
 
 _HIGHEST = lax.Precision.HIGHEST
-
-
-def _float(x: ArrayLike) -> Array:
-    x = jnp.asarray(x)
-    return x if jnp.issubdtype(x.dtype, jnp.floating) else x.astype(jnp.result_type(float))
 
 
 def _is_int(v) -> bool:
@@ -93,7 +88,7 @@ def savgol_coefficients(window: int, order: int, deriv: int = 0, dt: ArrayLike =
     """
     _check_sg(window, order, deriv, "savgol_coefficients")
     _check_dt(dt, "savgol_coefficients")
-    dt = _float(dt)
+    dt = as_float(dt)
     return _sg_centre(window, order, deriv, dt)
 
 
@@ -140,7 +135,7 @@ def savgol_filter(
     """
     _check_sg(window, order, deriv, "savgol_filter")
     _check_dt(dt, "savgol_filter")
-    x = _float(x)
+    x = as_float(x)
     if x.ndim == 0:
         raise ValueError("savgol_filter: x must have at least one axis (samples along axis 0); got a scalar")
     n = x.shape[0]
@@ -183,7 +178,7 @@ def uniform_spacing(
     **Returns:** $\Delta t$, a scalar in JAX's float dtype for `t`.
     """
     tc = concrete_or_none(t)  # the stored values, before any conversion to JAX's precision
-    t = _float(t)
+    t = as_float(t)
     if t.ndim != 1 or t.shape[0] < 2:
         raise ValueError(f"{func}: t must have shape (n,) with n >= 2; got shape {t.shape}")
     if tc is None:
@@ -236,8 +231,8 @@ def differentiate(
     """
     if not (_is_int(order) and order >= 2):
         raise ValueError(f"differentiate: order must be an int >= 2 (qdd needs a quadratic fit); got order={order!r}")
-    q = _float(q)
-    t = _float(t)
+    q = as_float(q)
+    t = as_float(t)
     if q.ndim == 0 or t.ndim != 1 or q.shape[0] != t.shape[0]:
         raise ValueError(f"differentiate: t must have shape (n,) and q shape (n, ...); got {t.shape} and {q.shape}")
     h = uniform_spacing(t, rtol=uniform_rtol, func="differentiate").astype(q.dtype)
@@ -280,7 +275,7 @@ def butter_coefficients(
             f"butter_coefficients: cutoff_hz must be a scalar in (0, fs/2); got cutoff_hz="
             f"{np.asarray(fc).tolist()!r}, fs={None if f is None else np.asarray(f).tolist()!r}"
         )
-    dtype = jnp.result_type(_float(cutoff_hz), _float(fs))
+    dtype = jnp.result_type(as_float(cutoff_hz), as_float(fs))
     return _butter_ba(jnp.asarray(cutoff_hz, dtype), jnp.asarray(fs, dtype), order)
 
 
@@ -348,7 +343,7 @@ def butter_filtfilt(
     accuracy (as in SciPy): prefer `order <= 4`.
     """
     b, a = butter_coefficients(cutoff_hz, fs, order)
-    x = _float(x)
+    x = as_float(x)
     if x.ndim == 0:
         raise ValueError("butter_filtfilt: x must have at least one axis (samples along axis 0); got a scalar")
     n = x.shape[0]

@@ -27,6 +27,9 @@ zero almost everywhere (or undefined), so `tune` would get no signal from it.
 
 from __future__ import annotations
 
+import abc
+from typing import final
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -57,10 +60,11 @@ def _integral(f: Array, t: Array) -> Array:
 
 
 class Loss(eqx.Module):
-    """Base class: `loss(traj) -> scalar`; supports `loss_a + loss_b` and `w * loss`."""
+    """Abstract base: `loss(traj) -> scalar`; supports `loss_a + loss_b` and `w * loss`."""
 
+    @abc.abstractmethod
     def __call__(self, traj: Trajectory) -> Float[Array, ""]:
-        raise NotImplementedError
+        """The loss of one run."""
 
     def __add__(self, other: Loss) -> Loss:
         if not isinstance(other, Loss):
@@ -73,6 +77,7 @@ class Loss(eqx.Module):
     __rmul__ = __mul__
 
 
+@final
 class Sum(Loss):
     """The sum of several losses."""
 
@@ -82,6 +87,7 @@ class Sum(Loss):
         return sum(term(traj) for term in self.terms)
 
 
+@final
 class Scaled(Loss):
     """`weight * loss`."""
 
@@ -92,6 +98,7 @@ class Scaled(Loss):
         return self.weight * self.loss(traj)
 
 
+@final
 class TrackingError(Loss):
     r"""$\int_0^T \lVert e(t) \rVert^2 dt$, from the controller's diagnostic `info["e"]`."""
 
@@ -101,6 +108,7 @@ class TrackingError(Loss):
         return _integral(jnp.sum(e**2, axis=-1), traj.t)
 
 
+@final
 class Effort(Loss):
     r"""$\int_0^T \lVert \tau(t) \rVert^2 dt$ of the applied (saturated) torque."""
 
@@ -109,6 +117,7 @@ class Effort(Loss):
         return _integral(jnp.sum(traj.tau**2, axis=-1), traj.t)
 
 
+@final
 class FinalError(Loss):
     r"""$\lVert e(T) \rVert^2$, the squared tracking error at the last saved sample."""
 
@@ -117,6 +126,7 @@ class FinalError(Loss):
         return jnp.sum(_error(traj, "FinalError")[-1] ** 2)
 
 
+@final
 class Overshoot(Loss):
     r"""Smooth overshoot past the final target, $\sum_j o_j^2$ (rad^2).
 
@@ -146,6 +156,7 @@ class Overshoot(Loss):
         return jnp.sum(jnp.where(s != 0, o, 0.0) ** 2)
 
 
+@final
 class SettlingTime(Loss):
     r"""Smooth time outside the band $\lVert e \rVert \le$ `band` (s):
     $\int_0^T \sigma((\lVert e \rVert - b)/w)\,dt$ with the logistic $\sigma$ and width `width`

@@ -13,13 +13,14 @@ to the task space by [`TaskFromJoint`][] (forward kinematics).
 
 from __future__ import annotations
 
-from typing import NamedTuple
+import abc
+from typing import NamedTuple, final
 
 import equinox as eqx
 import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Float
 
-from ._checks import as_vector, concrete_or_none
+from ._checks import as_float, as_vector, concrete_or_none
 from .kinematics import forward_kinematics, inverse_kinematics, jacobian, jacobian_dot
 from .params import ArmParams
 
@@ -36,29 +37,27 @@ class TaskSample(NamedTuple):
     pdd: Float[Array, "2"]
 
 
-def _arr(x) -> Array:
-    x = jnp.asarray(x)
-    return x if jnp.issubdtype(x.dtype, jnp.floating) else x.astype(jnp.result_type(float))
-
-
 class JointReference(eqx.Module):
-    """Base class: `ref(t) -> JointSample(q, qd, qdd)` (rad, rad/s, rad/s^2)."""
+    """Abstract base: `ref(t) -> JointSample(q, qd, qdd)` (rad, rad/s, rad/s^2)."""
 
+    @abc.abstractmethod
     def __call__(self, t: ArrayLike) -> JointSample:
-        raise NotImplementedError
+        """The reference and its exact derivatives at time `t` (s)."""
 
 
 class TaskReference(eqx.Module):
-    """Base class: `ref(t) -> TaskSample(p, pd, pdd)` of the tip (m, m/s, m/s^2)."""
+    """Abstract base: `ref(t) -> TaskSample(p, pd, pdd)` of the tip (m, m/s, m/s^2)."""
 
+    @abc.abstractmethod
     def __call__(self, t: ArrayLike) -> TaskSample:
-        raise NotImplementedError
+        """The tip reference and its exact derivatives at time `t` (s)."""
 
 
+@final
 class SetPoint(JointReference):
     """A constant joint target `q_d` (point-to-point regulation)."""
 
-    q_d: Float[Array, "2"] = eqx.field(converter=_arr)
+    q_d: Float[Array, "2"] = eqx.field(converter=as_float)
 
     def __check_init__(self):
         as_vector(self.q_d, 2, "q_d", "SetPoint")
@@ -78,14 +77,15 @@ def _quintic_scaling(t, t0, T):
     return s, sd, sdd
 
 
+@final
 class Quintic(JointReference):
     r"""Quintic point-to-point motion from `q0` to `q1` over `[t0, t0 + T]`, zero velocity and
     acceleration at both ends, held at `q1` afterwards."""
 
-    q0: Float[Array, "2"] = eqx.field(converter=_arr)
-    q1: Float[Array, "2"] = eqx.field(converter=_arr)
-    T: Float[Array, ""] = eqx.field(converter=_arr)
-    t0: Float[Array, ""] = eqx.field(converter=_arr, default=0.0)
+    q0: Float[Array, "2"] = eqx.field(converter=as_float)
+    q1: Float[Array, "2"] = eqx.field(converter=as_float)
+    T: Float[Array, ""] = eqx.field(converter=as_float)
+    t0: Float[Array, ""] = eqx.field(converter=as_float, default=0.0)
 
     def __check_init__(self):
         as_vector(self.q0, 2, "q0", "Quintic")
@@ -100,6 +100,7 @@ class Quintic(JointReference):
         return JointSample(self.q0 + s * dq, sd * dq, sdd * dq)
 
 
+@final
 class FourierSeries(JointReference):
     r"""A finite Fourier series per joint,
 
@@ -109,10 +110,10 @@ class FourierSeries(JointReference):
     excitation for identification; a single harmonic is a sinusoid (see [`sinusoid`][]).
     """
 
-    q0: Float[Array, "2"] = eqx.field(converter=_arr)
-    a: Float[Array, "2 K"] = eqx.field(converter=_arr)
-    b: Float[Array, "2 K"] = eqx.field(converter=_arr)
-    omega: Float[Array, ""] = eqx.field(converter=_arr)
+    q0: Float[Array, "2"] = eqx.field(converter=as_float)
+    a: Float[Array, "2 K"] = eqx.field(converter=as_float)
+    b: Float[Array, "2 K"] = eqx.field(converter=as_float)
+    omega: Float[Array, ""] = eqx.field(converter=as_float)
 
     def __check_init__(self):
         as_vector(self.q0, 2, "q0", "FourierSeries")
@@ -137,17 +138,18 @@ def sinusoid(
     phase: Float[ArrayLike, "2"] = (0.0, 0.0),
 ) -> FourierSeries:
     r"""$q(t) = q_{off} + A \sin(\omega t + \varphi)$ per joint, as a one-harmonic Fourier series."""
-    A, ph = _arr(amplitude), _arr(phase)
+    A, ph = as_float(amplitude), as_float(phase)
     return FourierSeries(q0=offset, a=(A * jnp.cos(ph))[:, None], b=(A * jnp.sin(ph))[:, None], omega=omega)
 
 
+@final
 class TaskLine(TaskReference):
     """Straight tip motion from `p0` to `p1` over `[t0, t0 + T]` with quintic time scaling."""
 
-    p0: Float[Array, "2"] = eqx.field(converter=_arr)
-    p1: Float[Array, "2"] = eqx.field(converter=_arr)
-    T: Float[Array, ""] = eqx.field(converter=_arr)
-    t0: Float[Array, ""] = eqx.field(converter=_arr, default=0.0)
+    p0: Float[Array, "2"] = eqx.field(converter=as_float)
+    p1: Float[Array, "2"] = eqx.field(converter=as_float)
+    T: Float[Array, ""] = eqx.field(converter=as_float)
+    t0: Float[Array, ""] = eqx.field(converter=as_float, default=0.0)
 
     def __check_init__(self):
         as_vector(self.p0, 2, "p0", "TaskLine")
@@ -162,13 +164,14 @@ class TaskLine(TaskReference):
         return TaskSample(self.p0 + s * dp, sd * dp, sdd * dp)
 
 
+@final
 class TaskCircle(TaskReference):
     r"""Tip on a circle: $p = c + r[\cos(\omega t + \varphi), \sin(\omega t + \varphi)]$."""
 
-    center: Float[Array, "2"] = eqx.field(converter=_arr)
-    radius: Float[Array, ""] = eqx.field(converter=_arr)
-    omega: Float[Array, ""] = eqx.field(converter=_arr)
-    phase: Float[Array, ""] = eqx.field(converter=_arr, default=0.0)
+    center: Float[Array, "2"] = eqx.field(converter=as_float)
+    radius: Float[Array, ""] = eqx.field(converter=as_float)
+    omega: Float[Array, ""] = eqx.field(converter=as_float)
+    phase: Float[Array, ""] = eqx.field(converter=as_float, default=0.0)
 
     def __check_init__(self):
         as_vector(self.center, 2, "center", "TaskCircle")
@@ -183,6 +186,7 @@ class TaskCircle(TaskReference):
         return TaskSample(self.center + self.radius * u, self.radius * self.omega * v, -self.radius * self.omega**2 * u)
 
 
+@final
 class JointFromTask(JointReference):
     r"""A task-space reference seen in joint space through closed-form inverse kinematics.
 
@@ -193,7 +197,7 @@ class JointFromTask(JointReference):
 
     task: TaskReference
     arm: ArmParams
-    elbow: Float[Array, ""] = eqx.field(converter=_arr, default=1.0)
+    elbow: Float[Array, ""] = eqx.field(converter=as_float, default=1.0)
 
     def __call__(self, t):
         from .dynamics import solve2
@@ -206,6 +210,7 @@ class JointFromTask(JointReference):
         return JointSample(q, qd, qdd)
 
 
+@final
 class TaskFromJoint(TaskReference):
     r"""A joint-space reference seen at the tip: $p = f(q)$, $\dot p = J\dot q$,
     $\ddot p = J\ddot q + \dot J\dot q$."""

@@ -25,6 +25,8 @@ $\dot{\hat a} = P Y_f^T(\tau_f - Y_f\hat a)$, $\dot P = \beta P - P Y_f^T Y_f P$
 
 from __future__ import annotations
 
+from typing import final
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -34,10 +36,11 @@ from .._checks import concrete_or_none
 from ..dynamics import inverse_dynamics
 from ..regressor import regressor, regressor_times, regressor_transpose_times
 from ..trajectories import JointReference, as_joint_reference
-from .base import Controller, apply, check_gain, gain, model
+from .base import Controller, Target, apply, check_gain, gain, model
 from .sliding import reference_velocity
 
 
+@final
 class Adaptive(Controller):
     r"""Slotine-Li adaptive control; the controller state is $\hat a$ (7,).
 
@@ -65,6 +68,9 @@ class Adaptive(Controller):
         tau = regressor_times(q, qd, qd_r, qdd_r, a_hat) - apply(self.K_D, s)
         a_hat_dot = -apply(self.Gamma, regressor_transpose_times(q, qd, qd_r, qdd_r, s))
         return tau, a_hat_dot
+
+    def target(self, t) -> Target:
+        return Target(q=self.reference(t).q)
 
     def diagnostics(self, t, q, qd, a_hat):
         r, e, ed, _, _, s = reference_velocity(self.reference, self.Lambda, t, q, qd)
@@ -94,6 +100,7 @@ class SelfTuningState(eqx.Module):
     P: Float[Array, "7 7"]
 
 
+@final
 class SelfTuning(Controller):
     r"""Self-tuning controller: continuous RLS on the filtered regressor feeding computed torque.
 
@@ -156,6 +163,9 @@ class SelfTuning(Controller):
             P=self.forgetting * z.P - PY @ PY.T,
         )
         return tau, dz
+
+    def target(self, t) -> Target:
+        return Target(q=self.reference(t).q)
 
     def diagnostics(self, t, q, qd, z: SelfTuningState):
         r = self.reference(t)

@@ -6,8 +6,14 @@ A controller is an `eqx.Module` (gains and model estimates are array leaves) wit
   estimate, filters); an empty array for static controllers;
 - `__call__(t, q, qd, z) -> (tau, z_dot)`: the torque from the *measured* `q, qd` and the
   rate of its internal state, integrated by the simulator together with the plant;
-- `diagnostics(t, q, qd, z) -> dict`: quantities recorded along a simulated trajectory
-  (tracking errors, sliding variables, whether damped least squares was active, ...).
+- `target(t) -> Target`: what it tracks at time `t`, a joint target `q` (rad) or a tip
+  target `p` (m); the simulator records it along a run (`Trajectory.target`), and the one
+  tracking-error definition ([`tracking_error`][scarajax.tracking.tracking_error]) reads it;
+- `diagnostics(t, q, qd, z) -> dict`: further quantities recorded along a simulated trajectory
+  (sliding variables, whether damped least squares was active, ...).
+
+`Controller` is abstract (`__call__` must be defined); the concrete controllers are final:
+compose them (as fields of a new controller) rather than subclass them.
 
 A controller never sees the true plant: model-based controllers hold their own estimate
 `a_hat` of the base parameters $a = [M_{12}, m_{11}, m_{22}, D_1, D_2, g_1, g_2]$ (an
@@ -16,36 +22,50 @@ A controller never sees the true plant: model-based controllers hold their own e
 
 from __future__ import annotations
 
+import abc
+from typing import NamedTuple
+
 import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
-from .._checks import concrete_or_none
+from .._checks import as_float, concrete_or_none
 from ..params import ArmParams, as_base_parameters
+
+
+class Target(NamedTuple):
+    """What a controller tracks at one time: a joint target `q` (rad, `(2,)`) or a tip target
+    `p` (m, `(2,)`); the other is `None`. Both `None` for a controller that tracks nothing
+    (a test input, zero torque). Along a run each field has a leading time axis."""
+
+    q: Float[Array, "*n 2"] | None = None
+    p: Float[Array, "*n 2"] | None = None
 
 
 class Controller(eqx.Module):
     """Abstract controller; see the module docstring for the interface."""
 
     def init_state(self, q0: Float[Array, "2"], qd0: Float[Array, "2"]):
+        """The controller's initial internal state (an empty array for a static controller)."""
         return jnp.zeros((0,), jnp.result_type(q0))
 
+    @abc.abstractmethod
     def __call__(self, t, q, qd, z) -> tuple[Float[Array, "2"], object]:
-        raise NotImplementedError
+        """`(tau, z_dot)`: the torque (N m) from the measured `q, qd` and the state's rate."""
+
+    def target(self, t) -> Target:
+        """The target at time `t`; `Target()` (none) unless the controller tracks one."""
+        return Target()
 
     def diagnostics(self, t, q, qd, z) -> dict[str, Array]:
+        """Quantities recorded along a run (none by default)."""
         return {}
-
-
-def _float(x) -> Array:
-    x = jnp.asarray(x)
-    return x if jnp.issubdtype(x.dtype, jnp.floating) else x.astype(jnp.result_type(float))
 
 
 def gain(x: ArrayLike) -> Array:
     """Converter for gain fields: a float array (a vector is a diagonal gain)."""
-    return _float(x)
+    return as_float(x)
 
 
 def model(x: ArmParams | ArrayLike) -> Array:

@@ -36,6 +36,7 @@ structure, pole pairs) run only on concrete values, as elsewhere in the package.
 from __future__ import annotations
 
 import functools
+from typing import final
 
 import equinox as eqx
 import jax
@@ -43,11 +44,11 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Complex, Float
 
-from .._checks import as_vector, concrete_or_none
+from .._checks import as_float, as_vector, concrete_or_none
 from ..dynamics import ParamsLike, forward_dynamics, gravity_torque, mass_matrix
 from ..params import ArmParams, as_base_parameters
 from ..trajectories import JointReference, as_joint_reference
-from .base import Controller, _float, as_matrix, check_gain, model
+from .base import Controller, Target, as_matrix, check_gain, model
 
 __all__ = [
     "LinearModel",
@@ -76,10 +77,10 @@ class LinearModel(eqx.Module):
     Here `D` is the feedthrough matrix (zero for the arm), not the friction.
     """
 
-    A: Float[Array, "4 4"] = eqx.field(converter=_float)
-    B: Float[Array, "4 2"] = eqx.field(converter=_float)
-    C: Float[Array, "2 4"] = eqx.field(converter=_float)
-    D: Float[Array, "2 2"] = eqx.field(converter=_float)
+    A: Float[Array, "4 4"] = eqx.field(converter=as_float)
+    B: Float[Array, "4 2"] = eqx.field(converter=as_float)
+    C: Float[Array, "2 4"] = eqx.field(converter=as_float)
+    D: Float[Array, "2 2"] = eqx.field(converter=as_float)
 
     def __check_init__(self):
         n, m, p = self.A.shape[0], self.B.shape[-1], self.C.shape[0]
@@ -218,8 +219,8 @@ def closed_loop(
 ) -> LinearModel:
     r"""The closed loop of $u = S_D r - Fx$: $(A - BF,\ BS_D,\ C - DF,\ DS_D)$ from the
     reference $r$ to $y$ (`S_D = None`: identity)."""
-    F = _float(F).astype(lin.A.dtype)
-    S = jnp.eye(lin.B.shape[1], dtype=lin.A.dtype) if S_D is None else _float(S_D)
+    F = as_float(F).astype(lin.A.dtype)
+    S = jnp.eye(lin.B.shape[1], dtype=lin.A.dtype) if S_D is None else as_float(S_D)
     return LinearModel(lin.A - lin.B @ F, lin.B @ S, lin.C - lin.D @ F, lin.D @ S)
 
 
@@ -227,7 +228,7 @@ def static_gain(lin: LinearModel, F: Float[ArrayLike, "2 4"]) -> Float[Array, "2
     r"""The static pre-filter $S_D = [C(-A + BF)^{-1}B]^{-1}$ that gives the closed loop
     $u = S_D r - Fx$ unit static gain from $r$ to $y$ (with a feedthrough $D \ne 0$ it is
     $[(C - DF)(-A + BF)^{-1}B + D]^{-1}$). Needs $A - BF$ stable (or at least invertible)."""
-    F = _float(F).astype(lin.A.dtype)
+    F = as_float(F).astype(lin.A.dtype)
     if F.shape != (lin.B.shape[1], lin.n_states):
         raise ValueError(f"static_gain: F must have shape {(lin.B.shape[1], lin.n_states)}; got {F.shape}")
     dc = (lin.C - lin.D @ F) @ jnp.linalg.solve(lin.B @ F - lin.A, lin.B) + lin.D
@@ -249,7 +250,7 @@ def check_stable(
     Checks only concrete values (a no-op under tracing, returning `None`); otherwise returns
     the eigenvalues (computed with NumPy on the host, so it works whatever the device).
     """
-    M = lin.A - (_float(F) @ lin.C if observer else lin.B @ _float(F))
+    M = lin.A - (as_float(F) @ lin.C if observer else lin.B @ as_float(F))
     m = concrete_or_none(M)
     if m is None:
         return None
@@ -378,7 +379,7 @@ def solve_lyapunov(A: Float[Array, "n n"], Q: Float[Array, "n n"]) -> Float[Arra
 
 
 def _symmetric_weight(W: ArrayLike, n: int, name: str, owner: str, semidefinite: bool) -> Array:
-    W = _float(W)
+    W = as_float(W)
     check_gain(W, name, owner, n, semidefinite=semidefinite)
     W = as_matrix(W, n)
     return 0.5 * (W + W.T)
@@ -490,13 +491,14 @@ def observer_gain(
 
 
 def _optional_float(x):
-    return None if x is None else _float(x)
+    return None if x is None else as_float(x)
 
 
 def _reference(ref) -> JointReference:
     return as_joint_reference(ref, name="StateFeedback: reference")
 
 
+@final
 class StateFeedback(Controller):
     r"""Linear state feedback about `q_op` with gravity compensation and an optional observer:
 
@@ -519,10 +521,10 @@ class StateFeedback(Controller):
     """
 
     reference: JointReference = eqx.field(converter=_reference)
-    q_op: Float[Array, "2"] = eqx.field(converter=_float)
+    q_op: Float[Array, "2"] = eqx.field(converter=as_float)
     lin: LinearModel
-    F: Float[Array, "2 4"] = eqx.field(converter=_float)
-    S_D: Float[Array, "2 2"] = eqx.field(converter=_float)
+    F: Float[Array, "2 4"] = eqx.field(converter=as_float)
+    S_D: Float[Array, "2 2"] = eqx.field(converter=as_float)
     a_hat: Float[Array, "7"] = eqx.field(converter=model)
     L: Float[Array, "4 2"] | None = eqx.field(converter=_optional_float, default=None)
 
@@ -624,6 +626,9 @@ class StateFeedback(Controller):
         y = q - self.q_op
         z_dot = lin.A @ x_hat + lin.B @ u + self.L @ (y - lin.C @ x_hat - lin.D @ u)
         return tau, z_dot
+
+    def target(self, t) -> Target:
+        return Target(q=self.reference(t).q)
 
     def diagnostics(self, t, q, qd, z):
         u, x_hat, q_d = self._u(t, q, qd, z)

@@ -26,6 +26,8 @@ torque chatters again (on the default arm with $K_2 = 5$, $\Delta t = 1$ ms: $\p
 
 from __future__ import annotations
 
+from typing import final
+
 import equinox as eqx
 import jax.numpy as jnp
 from jaxtyping import Array, Float
@@ -33,7 +35,7 @@ from jaxtyping import Array, Float
 from .._checks import concrete_or_none
 from ..regressor import regressor_times
 from ..trajectories import JointReference, as_joint_reference
-from .base import Controller, apply, check_gain, gain, model
+from .base import Controller, Target, apply, check_gain, gain, model
 
 
 def switching(s: Array, phi: Array) -> Array:
@@ -52,6 +54,7 @@ def reference_velocity(reference: JointReference, Lambda: Array, t, q, qd):
     return r, e, ed, qd_r, qdd_r, qd - qd_r
 
 
+@final
 class SlidingMode(Controller):
     r"""Sliding mode control $\tau = \zeta(q, \dot q, \dot q_r, \ddot q_r)\hat a - K\,\mathrm{sat}(s/\phi)$.
 
@@ -79,6 +82,9 @@ class SlidingMode(Controller):
         _, _, _, qd_r, qdd_r, s = reference_velocity(self.reference, self.Lambda, t, q, qd)
         tau_hat = regressor_times(q, qd, qd_r, qdd_r, self.a_hat)
         return tau_hat - self.K * switching(s, self.boundary_layer), z
+
+    def target(self, t) -> Target:
+        return Target(q=self.reference(t).q)
 
     def diagnostics(self, t, q, qd, z):
         r, e, ed, _, _, s = reference_velocity(self.reference, self.Lambda, t, q, qd)

@@ -18,23 +18,21 @@ approximate, by design.
 
 from __future__ import annotations
 
+from typing import final
+
 import equinox as eqx
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
-from .._checks import concrete_or_none
+from .._checks import as_float, concrete_or_none
 from ..dynamics import inverse_dynamics, solve2
 from ..kinematics import forward_kinematics, jacobian, jacobian_dot
 from ..params import ArmParams
 from ..trajectories import JointReference, TaskFromJoint, TaskReference
-from .base import Controller, apply, check_gain, gain, model
+from .base import Controller, Target, apply, check_gain, gain, model
 
 
-def _float(x):
-    x = jnp.asarray(x)
-    return x if jnp.issubdtype(x.dtype, jnp.floating) else x.astype(jnp.result_type(float))
-
-
+@final
 class ResolvedAcceleration(Controller):
     r"""Resolved acceleration control (task space), with damped least squares near singularities.
 
@@ -52,8 +50,8 @@ class ResolvedAcceleration(Controller):
     a_hat: Float[Array, "7"] = eqx.field(converter=model)
     Kp: Float[Array, "*2"] = eqx.field(converter=gain, kw_only=True)
     Kd: Float[Array, "*2"] = eqx.field(converter=gain, kw_only=True)
-    dls_damping: Float[Array, ""] = eqx.field(converter=_float, kw_only=True, default=0.05)
-    dls_threshold: Float[Array, ""] = eqx.field(converter=_float, kw_only=True, default=0.05)
+    dls_damping: Float[Array, ""] = eqx.field(converter=as_float, kw_only=True, default=0.05)
+    dls_threshold: Float[Array, ""] = eqx.field(converter=as_float, kw_only=True, default=0.05)
 
     def __init__(self, reference, arm, a_hat, *, Kp, Kd, dls_damping=0.05, dls_threshold=0.05):
         if isinstance(reference, JointReference):
@@ -67,7 +65,7 @@ class ResolvedAcceleration(Controller):
             raise ValueError(f"ResolvedAcceleration: arm must be ArmParams; got {type(arm).__name__}")
         self.reference, self.arm, self.a_hat = reference, arm, model(a_hat)
         self.Kp, self.Kd = gain(Kp), gain(Kd)
-        self.dls_damping, self.dls_threshold = _float(dls_damping), _float(dls_threshold)
+        self.dls_damping, self.dls_threshold = as_float(dls_damping), as_float(dls_threshold)
         check_gain(self.Kp, "Kp", "ResolvedAcceleration")
         check_gain(self.Kd, "Kd", "ResolvedAcceleration")
         for name in ("dls_damping", "dls_threshold"):
@@ -101,6 +99,9 @@ class ResolvedAcceleration(Controller):
         pdd_a = r.pdd - apply(self.Kd, ed) - apply(self.Kp, e)
         qdd_r, _, _ = self._resolve(q, qd, pdd_a)
         return inverse_dynamics(self.a_hat, q, qd, qdd_r), z
+
+    def target(self, t) -> Target:
+        return Target(p=self.reference(t).p)
 
     def diagnostics(self, t, q, qd, z):
         r, e, ed = self.task_errors(t, q, qd)
