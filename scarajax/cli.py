@@ -2,10 +2,32 @@
 
 Subcommands: `demo` (the whole pipeline on the built-in default arm), `info`, `simulate`,
 `identify`, `tune`, `montecarlo`, `sweep`. Each takes flags or a TOML file (`--config FILE`,
-keys named as the flags with underscores, e.g. `t1 = 0.5`, `move_time = 0.4`; flags given on
-the command line override the file), prints a summary, reports progress of long stages on
-stderr, and writes its results as JSON with `--out`. `--quick` runs a small version of any of
-them. Invalid arguments give a one-line message and exit status 2, never a traceback.
+keys named as the flags with underscores, e.g. `t1 = 0.5`, `move_time = 0.4`, at the top level
+or in a table named after the command, `[tune]`; flags given on the command line override the
+file), prints a summary, reports progress of long stages on stderr, and writes its results as
+JSON with `--out`. `--quick` runs a small version of any of them.
+
+**Inputs are checked before anything runs.** Every flag and config value is checked for its
+type (a config's booleans must be booleans, its numbers must not be), finiteness and range;
+vectors such as `--target` take exactly two numbers; numbers are written without underscores;
+the files read (`--model`, `--gains`, `--data`, `--config`) are validated by
+`scarajax.files`, naming the file, key or line and the value. A run whose saved arrays would
+exceed `MAX_BATCH_BYTES` (2 GiB, estimated as runs x steps x 16 numbers x 8 bytes) is refused,
+naming the flag (`--param`, `--chunk`, `--models`, `--t1`, `--seconds`).
+
+**Outputs never replace inputs.** An output path that resolves to an input (the config file
+included) or to another output is refused, as is an existing file that is not of the kind that
+would be written there; every file written by `info`, `simulate`, `identify`, `tune`,
+`montecarlo` and `sweep` is written to a temporary file and moved into place, so an
+interrupted run leaves no half-written file.
+
+**Exit status.** 0: done, results finite. 1 (`EXIT_DIVERGED`): the command ran but its result
+failed: `simulate`'s run diverged or its solver failed (when and why is printed; the metrics
+are NaN, `null` in the JSON, and no log is written), `tune` ended with a non-finite loss or
+gains, `identify` with a non-finite estimate, or every run of `montecarlo` or `sweep` failed
+(runs that fail among others are counted and flagged per sample or cell in the JSON, and the
+exit status is 0). 2 (`EXIT_USAGE`): invalid arguments or input files, reported on one line
+naming the flag, file, key or line and the value, never a traceback; nothing is written.
 
 The command line chooses the precision (float64 by default, `--float32` to opt out); the
 library itself never flips JAX's global switches.
@@ -15,6 +37,8 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
+import re
 import sys
 from collections.abc import Sequence
 
@@ -37,6 +61,7 @@ def _cmd_info(args: argparse.Namespace) -> int:
         is_physically_consistent,
     )
 
+    _guard(args, inputs={}, outputs={"--mjcf": (args.mjcf, "mjcf")})
     p = default_arm()
     if args.horizontal:
         p = p.replace(g=0.0)
@@ -73,8 +98,9 @@ def _cmd_info(args: argparse.Namespace) -> int:
         print("\nconsistency: M(q) positive definite for all q  <=>  m22 > 0 and m22 (m11 - m22) > M12^2")
         print(f"  m22 (m11 - m22) - M12^2 = {margin:.6g}  ->  {'consistent' if consistent else 'NOT consistent'}")
     if args.mjcf:
-        with open(args.mjcf, "w") as f:
-            f.write(to_mjcf(p))
+        from .files import write_atomic
+
+        write_atomic(args.mjcf, to_mjcf(p))
         print(f"\nMJCF model written to {args.mjcf}", file=sys.stderr if args.json else sys.stdout)
     return 0
 
@@ -84,34 +110,22 @@ def _cmd_identify(args: argparse.Namespace) -> int:
 
     import numpy as np
 
-    from .dataset import Dataset
+    from .files import read_log
     from .identification import identify
     from .params import BASE_PARAMETER_NAMES
 
+    _guard(args, inputs={"--data": args.data}, outputs={"--out": (args.out, "json")})
     if args.data is None:
         seconds = 2.0 if args.quick else args.seconds
+        _check_size("--seconds", 1, int(seconds / 1e-3))
         print(f"no --data: simulating a {seconds:g} s excitation log of the default arm", file=sys.stderr)
         ds = _excitation_log(seconds, args.seed)
         path = Path("<simulated default arm>")
     else:
         path = Path(args.data)
-        if not path.exists():
-            raise ValueError(f"--data {args.data}: no such file")
-        suffix = path.suffix.lower()
-        if suffix == ".csv":
-            ds = Dataset.from_csv(path)
-        elif suffix == ".npz":
-            ds = Dataset.from_npz(path)
-        else:
-            raise ValueError(f"--data {args.data}: expected a .csv or .npz file")
+        ds = read_log(path, flag="--data")
     if args.quick and args.steps is None and args.method != "least_squares":
         args.steps = 20
-    for name in ("window", "segment", "steps"):
-        v = getattr(args, name)
-        if v is not None and v < 1:
-            raise ValueError(f"--{name} must be a positive integer; got {v}")
-    if args.window is not None and args.window % 2 == 0:
-        raise ValueError(f"--window must be odd; got {args.window}")
     kw = dict(window=args.window, order=args.order, physical=args.physical, torque_hold=args.torque_hold)
     if args.cutoff is not None:
         kw["cutoff"] = args.cutoff
@@ -145,11 +159,14 @@ def _cmd_identify(args: argparse.Namespace) -> int:
         print(f"verdict: DO NOT TRUST as is ({len(r.warnings)} warning(s)):")
         for msg in r.warnings:
             print(f"  - {msg}")
+    finite = bool(np.all(np.isfinite(a)))
+    if not finite:
+        print("the estimate is not finite: the fit failed", file=sys.stderr)
     if args.out:
         out = r.as_dict()
-        out.update(data=str(path), samples=ds.n)
+        out.update(data=str(path), samples=ds.n, finite=finite)
         _write_json(args.out, out)
-    return 0
+    return 0 if finite else EXIT_DIVERGED
 
 
 # --- shared pieces --------------------------------------------------------------------------------
@@ -157,70 +174,175 @@ def _cmd_identify(args: argparse.Namespace) -> int:
 EXCITATION_SECONDS = 10.0
 CONTROLLERS = ("none", "gravity_pd", "ff", "ffpd", "fbpd", "computed_torque", "sliding_mode", "adaptive")
 TUNABLE = ("gravity_pd", "computed_torque", "sliding_mode", "adaptive")
+EXIT_DIVERGED = 1  # the run finished but diverged, or its results are not finite
+EXIT_USAGE = 2  # invalid arguments or input files; nothing was run or written
+MAX_SEED = 2**32 - 1
+# Refuse a run whose saved arrays would exceed this: cells (or samples) x saved steps x
+# _FLOATS_PER_STEP numbers x 8 bytes. A sweep of 81 cells over 1000 steps needs ~10 MB.
+MAX_BATCH_BYTES = 2 * 2**30
+_FLOATS_PER_STEP = 16  # q, qd, tau, the reference and the controller's diagnostics, per saved step
+_VECTORS = ("start", "target", "tau_max")
+_PATHS = ("out", "data", "model", "gains", "log", "plot", "mjcf")
+
+
+class _UsageError(Exception):
+    """An argparse error, reported on one line with a hint."""
+
+    def __init__(self, prog: str, message: str):
+        super().__init__(f"{prog}: error: {message}; see `{prog} --help`")
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str):
+        raise _UsageError(self.prog, message)
+
+
+def _real_arg(text: str) -> float:
+    from .files import parse_number
+
+    try:
+        v = parse_number(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not math.isfinite(v):
+        raise argparse.ArgumentTypeError(f"not a finite number: {text!r}")
+    return v
+
+
+def _int_arg(text: str) -> int:
+    if not re.fullmatch(r"[+-]?[0-9]+", text.strip()):
+        raise argparse.ArgumentTypeError(f"not an integer: {text!r}")
+    return int(text)
+
+
+def _flag(name: str) -> str:
+    return f"--{name.replace('_', '-')}"
+
+
+# dest -> (test, what it must be); applied to every option a command has (None: not given).
+_RULES = {
+    "seed": (lambda v: 0 <= v <= MAX_SEED, f"an integer in [0, {MAX_SEED}]"),
+    "t1": (lambda v: v > 0, "positive"),
+    "dt": (lambda v: v > 0, "positive"),
+    "move_time": (lambda v: v > 0, "positive"),
+    "omega": (lambda v: v > 0, "positive"),
+    "k": (lambda v: v > 0, "positive"),
+    "gamma": (lambda v: v > 0, "positive"),
+    "boundary_layer": (lambda v: v >= 0, "non-negative"),
+    "model_error": (lambda v: v > -1, "greater than -1 (the model is a (1 + this))"),
+    "save_every": (lambda v: v >= 1, "a positive integer"),
+    "counts": (lambda v: v >= 0, "a non-negative integer"),
+    "log_counts": (lambda v: v >= 0, "a non-negative integer"),
+    "angle_noise": (lambda v: v >= 0, "non-negative"),
+    "torque_noise": (lambda v: v >= 0, "non-negative"),
+    "seconds": (lambda v: v >= 1, "at least 1 s"),
+    "window": (lambda v: v >= 1 and v % 2 == 1, "a positive odd integer"),
+    "order": (lambda v: v >= 0, "a non-negative integer"),
+    "cutoff": (lambda v: v > 0, "positive"),
+    "segment": (lambda v: v >= 1, "a positive integer"),
+    "steps": (lambda v: v >= 1, "a positive integer"),
+    "lr": (lambda v: v > 0, "positive"),
+    "models": (lambda v: v >= 1, "a positive integer"),
+    "spread": (lambda v: 0 <= v < 1, "in [0, 1)"),
+    "alpha": (lambda v: 0 < v < 1, "in (0, 1)"),
+    "effort": (lambda v: v >= 0, "non-negative"),
+    "overshoot": (lambda v: v >= 0, "non-negative"),
+    "truncate": (lambda v: v >= 1, "a positive integer"),
+    "clip": (lambda v: v > 0, "positive"),
+    "n": (lambda v: v >= 1, "a positive integer"),
+    "uncertainty": (lambda v: 0 <= v < 1, "in [0, 1)"),
+    "payload": (lambda v: v >= 0, "non-negative"),
+    "chunk": (lambda v: v >= 1, "a positive integer"),
+    "tolerance": (lambda v: v > 0, "positive"),
+}
+
+
+def _check_args(args: argparse.Namespace) -> None:
+    """The range of every numeric option the command has, before anything runs."""
+    for dest, (ok, what) in _RULES.items():
+        v = getattr(args, dest, None)
+        if v is None:
+            continue
+        if not (isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and ok(v)):
+            raise ValueError(f"{_flag(dest)} must be {what}; got {v!r}")
+    for dest in _VECTORS:
+        if getattr(args, dest, None) is not None:
+            v = _vector(getattr(args, dest), dest)
+            if dest == "tau_max" and not all(x > 0 for x in v):
+                raise ValueError(f"--tau-max must be 2 positive torque limits; got {getattr(args, dest)!r}")
+
+
+def _check_size(flag: str, batch: int, steps: int) -> None:
+    """Refuse a run whose saved arrays would exceed `MAX_BATCH_BYTES`, naming `flag`."""
+    need = float(batch) * (float(steps) + 1) * _FLOATS_PER_STEP * 8
+    if need > MAX_BATCH_BYTES:
+        raise ValueError(
+            f"{flag}: {batch} run(s) x {steps} step(s) would need about {need / 2**30:.3g} GiB, more than the "
+            f"limit of {MAX_BATCH_BYTES / 2**30:g} GiB (scarajax.cli.MAX_BATCH_BYTES); use fewer points or a "
+            "larger --dt"
+        )
+
+
+def _steps_of(args) -> int:
+    return int(args.t1 / args.dt + 1e-9)
+
+
+def _guard(args, *, inputs: dict, outputs: dict) -> None:
+    """Refuse outputs that are inputs (the config file included) or each other's."""
+    from .files import check_outputs
+
+    check_outputs(inputs={"--config": getattr(args, "config", None), **inputs}, outputs=outputs)
 
 
 def _write_json(path, data) -> None:
     from pathlib import Path
 
-    from .files import jsonable
+    from .files import jsonable, write_atomic
 
     path = Path(path)
     if path.parent and not path.parent.exists():
         path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(jsonable(data), indent=2))
+    write_atomic(path, json.dumps(jsonable(data), indent=2) + "\n")
     print(f"results written to {path}")
 
 
-def _vector(text: str, name: str, n: int = 2) -> list[float]:
-    """`"0.8,-0.6"` -> [0.8, -0.6] (a single number is repeated)."""
-    if isinstance(text, (int, float)):
-        return [float(text)] * n
+def _vector(text, name: str, n: int = 2) -> list[float]:
+    """`"0.8,-0.6"` -> [0.8, -0.6]: exactly `n` finite numbers."""
+    from .files import parse_number
+
     if isinstance(text, (list, tuple)):
-        parts = list(text)
+        parts = [str(x) for x in text]
     else:
-        parts = [x for x in str(text).replace(" ", "").split(",") if x]
+        parts = [x for x in str(text).split(",")]
     try:
-        v = [float(x) for x in parts]
+        v = [parse_number(x) for x in parts]
     except ValueError:
-        raise ValueError(f"--{name.replace('_', '-')} must be {n} comma-separated numbers; got {text!r}") from None
-    if len(v) == 1:
-        v = v * n
-    if len(v) != n:
-        raise ValueError(f"--{name.replace('_', '-')} must be {n} comma-separated numbers; got {text!r}")
+        v = []
+    if len(v) != n or not all(math.isfinite(x) for x in v):
+        raise ValueError(f"{_flag(name)} must be {n} comma-separated finite numbers (e.g. 0.8,-0.6); got {text!r}")
     return v
 
 
 def _positive(args, *names) -> None:
-    import math
-
     for name in names:
         v = getattr(args, name)
         if v is None:
             continue
         if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
-            raise ValueError(f"--{name.replace('_', '-')} must be positive; got {v!r}")
+            raise ValueError(f"{_flag(name)} must be positive; got {v!r}")
 
 
 def _model_a(args):
-    """The controller's model: `--model FILE.json` (an `identify --out` result) or the default
-    arm's base parameters scaled by `1 + --model-error`."""
+    """The controller's model: `--model FILE.json` (an `identify --out` result, validated by
+    `scarajax.files.read_model`) or the default arm's base parameters scaled by
+    `1 + --model-error`."""
     import jax.numpy as jnp
-    import numpy as np
 
-    from .params import BASE_PARAMETER_NAMES, base_parameters, default_arm
+    from .files import read_model
+    from .params import base_parameters, default_arm
 
     if getattr(args, "model", None):
-        from pathlib import Path
-
-        path = Path(args.model)
-        if not path.exists():
-            raise ValueError(f"--model {args.model}: no such file")
-        try:
-            d = json.loads(path.read_text())
-            a = [float(d["a"][k]) for k in BASE_PARAMETER_NAMES]
-        except (json.JSONDecodeError, KeyError, TypeError) as err:
-            raise ValueError(f"--model {args.model}: expected the JSON of `scarajax identify --out` ({err})") from None
-        return jnp.asarray(np.array(a))
+        return jnp.asarray(read_model(args.model, flag="--model"))
     return base_parameters(default_arm()) * (1.0 + getattr(args, "model_error", 0.0))
 
 
@@ -272,25 +394,33 @@ def _controller(name: str, args, a_hat, ref):
 
 
 def _with_gains_file(controller, path):
-    """Replace the controller's gains by those of a `scarajax tune --out` JSON."""
-    from pathlib import Path
-
+    """Replace the controller's gains by those of a `scarajax tune --out` JSON (validated by
+    `scarajax.files.read_gains`: finite, positive, of the controller's shapes)."""
     import jax.numpy as jnp
 
     from .tuning import with_gains
 
-    p = Path(path)
-    if not p.exists():
-        raise ValueError(f"--gains {path}: no such file")
-    try:
-        gains = json.loads(p.read_text())["gains"]
-    except (json.JSONDecodeError, KeyError, TypeError) as err:
-        raise ValueError(f"--gains {path}: expected the JSON of `scarajax tune --out` ({err})") from None
+    gains = _gains_for(controller, path)
+    return with_gains(controller, {k: jnp.asarray(v) for k, v in gains.items()})
+
+
+def _gains_for(controller, path):
+    """The gains of `path` that `controller` has, each of the shape of its field."""
+    import numpy as np
+
+    from .files import read_gains
+
+    gains = read_gains(path, flag="--gains")
     for k, v in gains.items():
         cur = getattr(controller, k, None)
-        if cur is None or jnp.shape(cur) != jnp.shape(jnp.asarray(v)):
-            raise ValueError(f"--gains {path}: gain {k!r} does not fit {type(controller).__name__}")
-    return with_gains(controller, gains)
+        if not hasattr(cur, "shape"):
+            raise ValueError(f"--gains {path}: key 'gains.{k}' is not a gain of {type(controller).__name__}")
+        if np.shape(cur) != v.shape:
+            raise ValueError(
+                f"--gains {path}: key 'gains.{k}' has shape {v.shape}; {type(controller).__name__} needs "
+                f"{np.shape(cur)} (value {v.tolist()})"
+            )
+    return gains
 
 
 def _excitation_log(seconds: float, seed: int):
@@ -304,6 +434,7 @@ def _excitation_log(seconds: float, seed: int):
 
 
 def _quick_horizon(args, t1: float = 0.5, dt: float = 2e-3) -> None:
+    """`--quick`: at most `t1` seconds at a step of at least `dt` (after the values are checked)."""
     if args.quick:
         args.t1, args.dt = min(args.t1, t1), max(args.dt, dt)
 
@@ -317,6 +448,15 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     from .pipeline import run_demo
 
     out = Path(args.out or ("scarajax_demo_quick" if args.quick else "scarajax_demo"))
+    _guard(
+        args,
+        inputs={},
+        outputs={
+            "--out": (out, "dir"),
+            "--out results.json": (out / "results.json", "json"),
+            "--out report.md": (out / "report.md", "text"),
+        },
+    )
     r = run_demo(out, quick=args.quick, seed=args.seed, quiet=args.quiet)
     mc = r["monte_carlo"]
     print(f"scarajax demo ({r['mode']}): {r['timing']['total_s']:.1f} s")
@@ -336,6 +476,25 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     return 0
 
 
+def _divergence(tr, *, max_state: float = 1e4) -> str | None:
+    """Why and when one run failed (`None` if it did not): the first saved time at which the
+    state was non-finite or left `|q|, |qd| <= max_state` (the bound of `simulate`)."""
+    import numpy as np
+
+    if not bool(tr.diverged) and bool(tr.solver_ok):
+        return None
+    q, qd, t = np.asarray(tr.q), np.asarray(tr.qd), np.asarray(tr.t)
+    finite = np.all(np.isfinite(q), -1) & np.all(np.isfinite(qd), -1)
+    bounded = finite & (np.max(np.abs(q), -1) <= max_state) & (np.max(np.abs(qd), -1) <= max_state)
+    if not bounded.all():
+        k = int(np.argmax(~bounded))
+        why = "the state became non-finite" if not finite[k] else f"the state left the bound |q|, |qd| <= {max_state:g}"
+        return f"diverged at t = {float(t[k]):.6g} s: {why}"
+    if bool(tr.diverged):
+        return "diverged between saved samples (the state or the controller's state left the bound)"
+    return "the ODE solver failed"
+
+
 def _cmd_simulate(args: argparse.Namespace) -> int:
     import jax.numpy as jnp
     import numpy as np
@@ -344,8 +503,17 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     from .robustness import trajectory_metrics
     from .simulation import Sensor, simulate
 
+    if args.log is not None and not str(args.log).lower().endswith((".csv", ".npz")):
+        raise ValueError(f"--log {args.log}: must end in .csv or .npz (the formats identify reads)")
+    if args.plot is not None:
+        _check_figure_suffix("--plot", args.plot)
+    _guard(
+        args,
+        inputs={"--model": args.model, "--gains": args.gains},
+        outputs={"--out": (args.out, "json"), "--log": (args.log, "log"), "--plot": (args.plot, "figure")},
+    )
     _quick_horizon(args)
-    _positive(args, "t1", "dt", "move_time", "omega")
+    _check_size("--t1", 1, _steps_of(args))
     p = default_arm()
     ref = _reference(args)
     c = _controller(args.controller, args, _model_a(args), ref)
@@ -380,6 +548,7 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
         tr = simulate(
             p, c, q0, jnp.zeros(2), t1=args.t1, dt=args.dt, save_every=args.save_every, tau_max=tau_max, sensor=sensor
         )
+    failure = _divergence(tr)
     result = dict(
         controller=args.controller,
         t1=args.t1,
@@ -388,18 +557,26 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
         final_qd=np.asarray(tr.qd[-1]).tolist(),
         diverged=bool(tr.diverged),
         solver_ok=bool(tr.solver_ok),
+        failure=failure,
     )
     if c is not None and ("q_d" in tr.info or "e" in tr.info):
-        result["metrics"] = {k: float(v) for k, v in trajectory_metrics(tr, p).items()}
+        m = {k: float(v) for k, v in trajectory_metrics(tr, p).items() if k not in ("diverged", "solver_ok")}
+        # a failed run has no tracking error: NaN here, null in the JSON, never a number that looks fine
+        result["metrics"] = {k: math.nan for k in m} if failure else m
     print(f"final q = {result['final_q']}, qd = {result['final_qd']}, diverged: {result['diverged']}")
-    if "metrics" in result:
+    if failure:
+        print(f"RUN FAILED: {failure}; no tracking error is reported (metrics NaN)")
+    elif "metrics" in result:
         m = result["metrics"]
         print(
             f"tracking error: RMS {m['rms_error']:.4g} rad, max {m['max_error']:.4g} rad, final {m['final_error']:.4g}"
             f" rad; peak torque {m['peak_torque']:.4g} N m"
         )
-    if args.log:
+    if args.log and failure:
+        print(f"log not written to {args.log}: the run failed", file=sys.stderr)
+    elif args.log:
         from .dataset import Dataset
+        from .files import atomic_path
         from .measurement import measure
 
         if args.torque_noise > 0 or args.log_counts:
@@ -410,10 +587,11 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
             )
         else:
             ds = Dataset.from_trajectory(tr)
-        if str(args.log).lower().endswith(".npz"):
-            ds.to_npz(args.log)
-        else:
-            ds.to_csv(args.log)
+        with atomic_path(args.log) as tmp:
+            if str(args.log).lower().endswith(".npz"):
+                ds.to_npz(tmp)
+            else:
+                ds.to_csv(tmp)
         result["log"] = str(args.log)
         print(f"log written to {args.log}")
     if args.plot:
@@ -421,7 +599,15 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
         result["plot"] = str(args.plot)
     if args.out:
         _write_json(args.out, result)
-    return 0
+    return EXIT_DIVERGED if failure else 0
+
+
+def _check_figure_suffix(flag: str, path) -> None:
+    from pathlib import Path
+
+    formats = (".png", ".pdf", ".svg", ".jpg", ".jpeg")
+    if Path(path).suffix.lower() not in formats:
+        raise ValueError(f"{flag} {path}: a figure must end in one of {', '.join(formats)}")
 
 
 def _plot_run(tr, path, title) -> None:
@@ -443,7 +629,10 @@ def _plot_run(tr, path, title) -> None:
     ax[1].legend()
     fig.suptitle(title)
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
+    from .files import atomic_path
+
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=120)
     plt.close(fig)
     print(f"figure written to {path}")
 
@@ -457,17 +646,14 @@ def _cmd_tune(args: argparse.Namespace) -> int:
     from .pipeline import models_around
     from .tuning import tune
 
+    if args.controller not in TUNABLE:
+        raise ValueError(f"--controller must be one of {TUNABLE} for tune; got {args.controller!r}")
+    _guard(args, inputs={"--model": args.model}, outputs={"--out": (args.out, "json")})
     if args.quick:
         _quick_horizon(args)
         args.steps = min(args.steps, 5)
         args.models = min(args.models, 4)
-    _positive(args, "t1", "dt", "move_time", "omega", "lr", "clip")
-    if args.controller not in TUNABLE:
-        raise ValueError(f"--controller must be one of {TUNABLE} for tune; got {args.controller!r}")
-    if args.steps < 1 or args.models < 1:
-        raise ValueError(f"--steps and --models must be positive integers; got {args.steps}, {args.models}")
-    if not 0 <= args.spread < 1:
-        raise ValueError(f"--spread must be in [0, 1); got {args.spread}")
+    _check_size("--models", args.models, _steps_of(args))
     a_hat = _model_a(args)
     ref = _reference(args)
     c = _controller(args.controller, args, a_hat, ref)
@@ -510,26 +696,29 @@ def _cmd_tune(args: argparse.Namespace) -> int:
     print(f"loss {r.initial_loss:.5g} -> {r.final_loss:.5g} in {r.seconds:.1f} s (+ {r.compile_seconds:.1f} s compile)")
     for k, v in r.gains.items():
         print(f"  {k} = {jnp.asarray(v).tolist()}")
+    finite = math.isfinite(float(r.final_loss)) and all(bool(jnp.all(jnp.isfinite(v))) for v in r.gains.values())
+    if not finite:
+        print("TUNING FAILED: the loss or the gains are not finite (a rollout diverged)")
     if args.out:
-        _write_json(args.out, dict(controller=args.controller, **r.as_dict()))
-    return 0
+        _write_json(args.out, dict(controller=args.controller, finite=finite, **r.as_dict()))
+    return 0 if finite else EXIT_DIVERGED
 
 
 def _cmd_montecarlo(args: argparse.Namespace) -> int:
     import jax
     import jax.numpy as jnp
+    import numpy as np
 
     from .params import default_arm
     from .robustness import Uncertainty, monte_carlo
 
+    if args.controller == "none":
+        raise ValueError("--controller none has no tracking error to measure; pick a controller")
+    _guard(args, inputs={"--model": args.model, "--gains": args.gains}, outputs={"--out": (args.out, "json")})
     if args.quick:
         _quick_horizon(args)
         args.n = min(args.n, 64)
-    _positive(args, "t1", "dt", "move_time", "omega", "tolerance")
-    if args.n < 1 or args.chunk < 1:
-        raise ValueError(f"--n and --chunk must be positive integers; got {args.n}, {args.chunk}")
-    if args.controller == "none":
-        raise ValueError("--controller none has no tracking error to measure; pick a controller")
+    _check_size("--chunk", min(args.chunk, args.n), _steps_of(args))
     a_hat = _model_a(args)
     ref = _reference(args)
     c = _controller(args.controller, args, a_hat, ref)
@@ -554,64 +743,117 @@ def _cmd_montecarlo(args: argparse.Namespace) -> int:
         progress=not args.quiet,
     )
     s = r.summary
-    print(f"success {s['success_rate']:.1%} ({s['n_success']}/{s['n']}), diverged {s['n_diverged']}")
+    print(
+        f"success {s['success_rate']:.1%} ({s['n_success']}/{s['n']}), diverged {s['n_diverged']}, "
+        f"solver failed {s.get('n_solver_failed', 0)}"
+    )
     for m, st in s["metrics"].items():
         if st["mean"] is not None:
             print(f"  {m:12s} median {st['q50']:.4g}  95 % {st['q95']:.4g}  max {st['max']:.4g}")
+        else:
+            print(f"  {m:12s} not measured: every run diverged or failed")
     if args.out:
-        _write_json(args.out, dict(controller=args.controller, **r.as_dict(samples=args.samples)))
-    return 0
+        d = dict(controller=args.controller, **r.as_dict(samples=args.samples))
+        ok = ~np.asarray(r.samples["diverged"], bool) & np.asarray(r.samples["solver_ok"], bool)
+        d["failed_samples"] = np.flatnonzero(~ok).tolist()  # indices of the diverged or failed runs
+        _write_json(args.out, d)
+    return 0 if s["metrics_n"] > 0 else EXIT_DIVERGED
 
 
 def _grid_axis(text: str):
-    """`NAME=lo:hi:n` (linear) or `NAME=v1,v2,...` -> (name, values)."""
+    """`NAME=lo:hi:n` (linear) or `NAME=v1,v2,...` -> (name, number of values, a function that
+    makes the values): the count is known before any array is allocated."""
     import numpy as np
 
+    from .files import parse_number
+
+    bad = f"--param must be NAME=lo:hi:n or NAME=v1,v2,... with finite numbers; got {text!r}"
     if "=" not in text:
-        raise ValueError(f"--param must be NAME=lo:hi:n or NAME=v1,v2,...; got {text!r}")
-    name, spec = text.split("=", 1)
+        raise ValueError(bad)
+    name, spec = (x.strip() for x in text.split("=", 1))
+    if not name:
+        raise ValueError(bad)
     try:
         if ":" in spec:
             lo, hi, n = spec.split(":")
-            values = np.linspace(float(lo), float(hi), int(n))
+            lo, hi = parse_number(lo), parse_number(hi)
+            if not re.fullmatch(r"\s*[0-9]+\s*", n):
+                raise ValueError(bad)
+            n = int(n)
+            values = [lo, hi]
+
+            def make():
+                return np.linspace(lo, hi, n)
         else:
-            values = np.array([float(v) for v in spec.split(",") if v])
+            values = [parse_number(v) for v in spec.split(",")]
+            n = len(values)
+
+            def make():
+                return np.array(values)
     except ValueError:
-        raise ValueError(f"--param {text!r}: values must be lo:hi:n or a comma-separated list of numbers") from None
-    if values.size < 1:
+        raise ValueError(bad) from None
+    if not all(math.isfinite(v) for v in values):
+        raise ValueError(bad)
+    if n < 1:
         raise ValueError(f"--param {text!r}: no values")
-    return name.strip(), values
+    return name, n, make
 
 
 def _cmd_sweep(args: argparse.Namespace) -> int:
     from pathlib import Path
 
     import jax.numpy as jnp
+    import numpy as np
 
     from .params import default_arm
     from .sweep import plot_heatmap, sweep
 
-    _quick_horizon(args)
-    _positive(args, "t1", "dt", "move_time", "omega")
     params = args.param or (["m2=1:6:5", "Kp=25:400:5"] if args.quick else ["m2=1:6:9", "Kp=25:400:9"])
     if len(params) > 2:
-        raise ValueError(f"--param may be given once or twice; got {len(params)}")
-    grid = dict(_grid_axis(x) for x in params)
-    c = _controller(args.controller, args, _model_a(args), _reference(args))
-    if c is None:
+        raise ValueError(f"--param may be given once or twice (one or two grid axes); got {len(params)}: {params}")
+    axes = [_grid_axis(x) for x in params]
+    if len(axes) == 2 and axes[0][0] == axes[1][0]:
+        raise ValueError(f"--param {axes[0][0]!r} is given twice ({params[0]!r}, {params[1]!r}); name two axes")
+    if args.controller == "none":
         raise ValueError("--controller none has no tracking error to sweep; pick a controller")
+    out = Path(args.out or "scarajax_sweep")
+    fig = out / "sweep.png"
+    _guard(
+        args,
+        inputs={"--model": args.model},
+        outputs={
+            "--out": (out, "dir"),
+            "--out sweep.json": (out / "sweep.json", "json"),
+            "--out sweep.png": (fig, "figure"),
+        },
+    )
+    _quick_horizon(args)
+    _check_size("--param", math.prod(n for _, n, _ in axes), _steps_of(args))
+    grid = {name: make() for name, _, make in axes}
+    c = _controller(args.controller, args, _model_a(args), _reference(args))
     tau_max = None if args.tau_max is None else jnp.asarray(_vector(args.tau_max, "tau_max"))
     q0 = jnp.asarray(_vector(args.start, "start"))
     print(f"sweeping {' x '.join(f'{k} ({len(v)})' for k, v in grid.items())} as one batch ...", file=sys.stderr)
     r = sweep(c, default_arm(), grid, t1=args.t1, dt=args.dt, q0=q0, metric=args.metric, tau_max=tau_max)
-    out = Path(args.out or "scarajax_sweep")
     out.mkdir(parents=True, exist_ok=True)
-    fig = out / "sweep.png"
-    plot_heatmap(r, fig, metric=args.metric)
-    vals = r.values
-    print(f"{args.metric}: min {float(jnp.nanmin(vals)):.4g}, max {float(jnp.nanmax(vals)):.4g}; figure {fig}")
-    _write_json(out / "sweep.json", r.as_dict())
-    return 0
+    from .files import atomic_path
+
+    with atomic_path(fig) as tmp:
+        plot_heatmap(r, tmp, metric=args.metric)
+    failed = np.asarray(r.metrics["diverged"], bool) | ~np.asarray(r.metrics["solver_ok"], bool)
+    vals = np.asarray(r.values, np.float64)
+    measured = vals[~failed & np.isfinite(vals)]
+    if measured.size:
+        print(f"{args.metric}: min {measured.min():.4g}, max {measured.max():.4g} over {measured.size} cell(s)")
+    if failed.any():
+        print(
+            f"{int(failed.sum())} of {failed.size} cell(s) DIVERGED or failed (flagged in sweep.json, x in the figure)"
+        )
+    print(f"figure {fig}")
+    d = r.as_dict()
+    d["failed_cells"] = np.argwhere(failed).tolist()  # grid indices of the diverged or failed runs
+    _write_json(out / "sweep.json", d)
+    return 0 if measured.size else EXIT_DIVERGED
 
 
 # --- the parser -----------------------------------------------------------------------------------
@@ -621,7 +863,7 @@ def _common(p: argparse.ArgumentParser, *, out_help: str = "write the results as
     p.add_argument("--config", metavar="FILE.toml", help="read options from a TOML file (flags override it)")
     p.add_argument("--out", metavar="PATH", help=out_help)
     p.add_argument("--quick", action="store_true", help="a small, fast version (about a minute or less)")
-    p.add_argument("--seed", type=int, default=0, help="PRNG seed (default 0)")
+    p.add_argument("--seed", type=_int_arg, default=0, help="PRNG seed (default 0)")
     p.add_argument("--quiet", action="store_true", help="no progress output")
     p.add_argument("--float32", action="store_true", help="compute in float32 (default float64)")
 
@@ -631,21 +873,23 @@ def _motion(p: argparse.ArgumentParser, *, t1: float = 1.0, dt: float = 1e-3) ->
     g.add_argument("--controller", choices=CONTROLLERS, default="computed_torque")
     g.add_argument("--start", default="0,0", help="initial joint angles and start of the move, rad (default 0,0)")
     g.add_argument("--target", default="0.8,-0.6", help="target joint angles, rad (default 0.8,-0.6)")
-    g.add_argument("--move-time", type=float, default=0.5, help="duration of the quintic move, s (default 0.5)")
-    g.add_argument("--t1", type=float, default=t1, help=f"simulated time, s (default {t1:g})")
-    g.add_argument("--dt", type=float, default=dt, help=f"RK4 step, s (default {dt:g})")
-    g.add_argument("--save-every", type=int, default=1, help="keep every k-th step (default 1)")
-    g.add_argument("--omega", type=float, default=10.0, help="gains: Kp = omega^2, Kd = 2 omega (Lambda = omega)")
-    g.add_argument("--k", type=float, default=5.0, help="sliding mode K / adaptive K_D (default 5)")
-    g.add_argument("--boundary-layer", type=float, default=0.05, help="sliding-mode boundary layer phi (default 0.05)")
-    g.add_argument("--gamma", type=float, default=0.5, help="adaptive gain Gamma (default 0.5)")
+    g.add_argument("--move-time", type=_real_arg, default=0.5, help="duration of the quintic move, s (default 0.5)")
+    g.add_argument("--t1", type=_real_arg, default=t1, help=f"simulated time, s (default {t1:g})")
+    g.add_argument("--dt", type=_real_arg, default=dt, help=f"RK4 step, s (default {dt:g})")
+    g.add_argument("--save-every", type=_int_arg, default=1, help="keep every k-th step (default 1)")
+    g.add_argument("--omega", type=_real_arg, default=10.0, help="gains: Kp = omega^2, Kd = 2 omega (Lambda = omega)")
+    g.add_argument("--k", type=_real_arg, default=5.0, help="sliding mode K / adaptive K_D (default 5)")
+    g.add_argument(
+        "--boundary-layer", type=_real_arg, default=0.05, help="sliding-mode boundary layer phi (default 0.05)"
+    )
+    g.add_argument("--gamma", type=_real_arg, default=0.5, help="adaptive gain Gamma (default 0.5)")
     g.add_argument("--tau-max", default=None, help="torque limits, N m, e.g. 80,40 (default none)")
     g.add_argument("--model", metavar="FILE.json", help="controller model from `scarajax identify --out`")
-    g.add_argument("--model-error", type=float, default=0.0, help="without --model: the model is a (1 + this)")
+    g.add_argument("--model-error", type=_real_arg, default=0.0, help="without --model: the model is a (1 + this)")
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = _Parser(
         prog="scarajax",
         description="Differentiable JAX toolkit for the 2-DOF planar (SCARA-type) arm.",
     )
@@ -679,12 +923,12 @@ def build_parser() -> argparse.ArgumentParser:
     _motion(sim)
     sim.add_argument("--gains", metavar="FILE.json", help="gains from `scarajax tune --out`")
     sim.add_argument(
-        "--counts", type=int, default=0, help="sampled-data control through an encoder of this many counts"
+        "--counts", type=_int_arg, default=0, help="sampled-data control through an encoder of this many counts"
     )
-    sim.add_argument("--angle-noise", type=float, default=0.0, help="sampled-data control: angle noise std, rad")
+    sim.add_argument("--angle-noise", type=_real_arg, default=0.0, help="sampled-data control: angle noise std, rad")
     sim.add_argument("--log", metavar="FILE.csv|.npz", help="write the run as a log (t,q1,q2,tau1,tau2,...)")
-    sim.add_argument("--log-counts", type=int, default=0, help="quantize the logged angles to this many counts")
-    sim.add_argument("--torque-noise", type=float, default=0.0, help="relative noise on the logged torque")
+    sim.add_argument("--log-counts", type=_int_arg, default=0, help="quantize the logged angles to this many counts")
+    sim.add_argument("--torque-noise", type=_real_arg, default=0.0, help="relative noise on the logged torque")
     sim.add_argument("--plot", metavar="FILE.png", help="write a figure of q and tau")
     sim.add_argument(
         "--excitation",
@@ -703,18 +947,22 @@ def build_parser() -> argparse.ArgumentParser:
     )
     _common(ident, out_help="write the estimate and its uncertainty as JSON")
     ident.add_argument("--data", metavar="FILE", help="the log (.csv or .npz); default: a simulated log")
-    ident.add_argument("--seconds", type=float, default=10.0, help="length of the simulated log without --data")
+    ident.add_argument("--seconds", type=_real_arg, default=10.0, help="length of the simulated log without --data")
     ident.add_argument("--method", choices=["least_squares", "gradient", "output_error"], default="least_squares")
-    ident.add_argument("--window", type=int, default=None, help="Savitzky-Golay window (odd; default: from the log)")
-    ident.add_argument("--order", type=int, default=None, help="Savitzky-Golay polynomial order (default 4)")
-    ident.add_argument("--cutoff", type=float, default=None, help="parallel filter cutoff, Hz (default: from the log)")
+    ident.add_argument(
+        "--window", type=_int_arg, default=None, help="Savitzky-Golay window (odd; default: from the log)"
+    )
+    ident.add_argument("--order", type=_int_arg, default=None, help="Savitzky-Golay polynomial order (default 4)")
+    ident.add_argument(
+        "--cutoff", type=_real_arg, default=None, help="parallel filter cutoff, Hz (default: from the log)"
+    )
     ident.add_argument(
         "--torque-hold", choices=["zoh", "sample"], default=None, help="torque convention (default: the log's own)"
     )
     ident.add_argument(
-        "--segment", type=int, default=None, help="output error: samples per shooting segment (default: 0.2 s)"
+        "--segment", type=_int_arg, default=None, help="output error: samples per shooting segment (default: 0.2 s)"
     )
-    ident.add_argument("--steps", type=int, default=None, help="optimizer iterations (gradient methods)")
+    ident.add_argument("--steps", type=_int_arg, default=None, help="optimizer iterations (gradient methods)")
     ident.add_argument("--physical", action="store_true", help="keep the estimate physically consistent")
     ident.set_defaults(func=_cmd_identify)
 
@@ -727,16 +975,16 @@ def build_parser() -> argparse.ArgumentParser:
     )
     _common(tun)
     _motion(tun, dt=2e-3)
-    tun.add_argument("--steps", type=int, default=50, help="optimizer steps (default 50)")
-    tun.add_argument("--lr", type=float, default=0.2, help="Adam learning rate on the log-gains (default 0.2)")
-    tun.add_argument("--models", type=int, default=8, help="models drawn around the model for robust tuning")
-    tun.add_argument("--spread", type=float, default=0.2, help="relative spread of those models (default 0.2)")
+    tun.add_argument("--steps", type=_int_arg, default=50, help="optimizer steps (default 50)")
+    tun.add_argument("--lr", type=_real_arg, default=0.2, help="Adam learning rate on the log-gains (default 0.2)")
+    tun.add_argument("--models", type=_int_arg, default=8, help="models drawn around the model for robust tuning")
+    tun.add_argument("--spread", type=_real_arg, default=0.2, help="relative spread of those models (default 0.2)")
     tun.add_argument("--risk", choices=["mean", "max", "cvar"], default="mean", help="reduction over the models")
-    tun.add_argument("--alpha", type=float, default=0.9, help="CVaR level (default 0.9)")
-    tun.add_argument("--effort", type=float, default=1e-6, help="weight of the torque effort (default 1e-6)")
-    tun.add_argument("--overshoot", type=float, default=10.0, help="weight of the overshoot penalty (default 10)")
-    tun.add_argument("--truncate", type=int, default=None, help="truncated backpropagation: steps per segment")
-    tun.add_argument("--clip", type=float, default=None, help="clip the gradient to this norm")
+    tun.add_argument("--alpha", type=_real_arg, default=0.9, help="CVaR level (default 0.9)")
+    tun.add_argument("--effort", type=_real_arg, default=1e-6, help="weight of the torque effort (default 1e-6)")
+    tun.add_argument("--overshoot", type=_real_arg, default=10.0, help="weight of the overshoot penalty (default 10)")
+    tun.add_argument("--truncate", type=_int_arg, default=None, help="truncated backpropagation: steps per segment")
+    tun.add_argument("--clip", type=_real_arg, default=None, help="clip the gradient to this norm")
     tun.set_defaults(func=_cmd_tune, save_every=5)
 
     mc = sub.add_parser(
@@ -748,11 +996,11 @@ def build_parser() -> argparse.ArgumentParser:
     _common(mc)
     _motion(mc)
     mc.add_argument("--gains", metavar="FILE.json", help="gains from `scarajax tune --out`")
-    mc.add_argument("--n", type=int, default=1000, help="number of perturbed arms (default 1000)")
-    mc.add_argument("--uncertainty", type=float, default=0.2, help="relative uncertainty of every parameter")
-    mc.add_argument("--payload", type=float, default=0.5, help="maximum payload at the tip, kg (default 0.5)")
-    mc.add_argument("--chunk", type=int, default=1024, help="samples per compiled batch (default 1024)")
-    mc.add_argument("--tolerance", type=float, default=0.01, help="success: final error below this, rad")
+    mc.add_argument("--n", type=_int_arg, default=1000, help="number of perturbed arms (default 1000)")
+    mc.add_argument("--uncertainty", type=_real_arg, default=0.2, help="relative uncertainty of every parameter")
+    mc.add_argument("--payload", type=_real_arg, default=0.5, help="maximum payload at the tip, kg (default 0.5)")
+    mc.add_argument("--chunk", type=_int_arg, default=1024, help="samples per compiled batch (default 1024)")
+    mc.add_argument("--tolerance", type=_real_arg, default=0.01, help="success: final error below this, rad")
     mc.add_argument("--samples", action="store_true", help="include the per-sample metrics in the JSON")
     mc.set_defaults(func=_cmd_montecarlo)
 
@@ -770,44 +1018,84 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def _apply_config(parser: argparse.ArgumentParser, argv: Sequence[str] | None, args: argparse.Namespace):
-    """Re-parse with the TOML file's values as defaults (so flags still override them)."""
-    import tomllib
-    from pathlib import Path
+def _option_kinds(sub: argparse.ArgumentParser) -> dict:
+    """Each option of a subcommand -> the kind of value a config file may give it."""
+    kinds = {}
+    for a in sub._actions:
+        if not a.option_strings or a.dest in ("help", "config"):
+            continue
+        if isinstance(a, argparse._StoreTrueAction):
+            kinds[a.dest] = "bool"
+        elif isinstance(a, argparse._AppendAction):
+            kinds[a.dest] = "strings"
+        elif a.choices is not None:
+            kinds[a.dest] = tuple(a.choices)
+        elif a.type is _real_arg:
+            kinds[a.dest] = "float"
+        elif a.type is _int_arg:
+            kinds[a.dest] = "int"
+        elif a.dest in _VECTORS:
+            kinds[a.dest] = "vector"
+        elif a.dest in _PATHS:
+            kinds[a.dest] = "path"
+        else:
+            kinds[a.dest] = "str"
+    return kinds
 
-    path = Path(args.config)
-    if not path.exists():
-        raise ValueError(f"--config {args.config}: no such file")
-    try:
-        cfg = tomllib.loads(path.read_text())
-    except tomllib.TOMLDecodeError as err:
-        raise ValueError(f"--config {args.config}: not valid TOML ({err})") from None
-    cfg = cfg.get(args.command, cfg)  # a [tune] table, or top-level keys
-    sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction)).choices[args.command]
-    known = {a.dest for a in sub._actions} - {"help", "config"}
-    cfg = {k.replace("-", "_"): v for k, v in cfg.items()}
-    unknown = sorted(set(cfg) - known)
-    if unknown:
-        raise ValueError(f"--config {args.config}: unknown option(s) {unknown} for `scarajax {args.command}`")
-    sub.set_defaults(**cfg)
-    return parser.parse_args(argv)
+
+def _subparser(parser: argparse.ArgumentParser, command: str) -> argparse.ArgumentParser:
+    return next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction)).choices[command]
+
+
+def _apply_config(parser: argparse.ArgumentParser, argv: Sequence[str] | None, args: argparse.Namespace):
+    """Re-parse with the TOML file's values (checked by `scarajax.files.read_config`) as
+    defaults, so that flags still override them (a `--param` flag replaces the file's axes)."""
+    from .files import read_config
+
+    sub = _subparser(parser, args.command)
+    commands = tuple(next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction)).choices)
+    cfg = read_config(args.config, flag="--config", command=args.command, commands=commands, options=_option_kinds(sub))
+    lists = {k: v for k, v in cfg.items() if isinstance(v, list)}
+    sub.set_defaults(**{k: v for k, v in cfg.items() if k not in lists})
+    args = _parse(parser, argv)
+    for k, v in lists.items():
+        if getattr(args, k) is None:
+            setattr(args, k, v)
+    return args
+
+
+def _parse(parser: argparse.ArgumentParser, argv: Sequence[str] | None) -> argparse.Namespace:
+    args, extra = parser.parse_known_args(argv)
+    if extra:
+        raise _UsageError(f"scarajax {args.command}", f"unrecognized arguments: {' '.join(extra)}")
+    return args
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    """Run `scarajax ARGS`; returns the exit status (0 done, 1 a run diverged, 2 invalid input)."""
     parser = build_parser()
-    args = parser.parse_args(argv)
     import jax
 
     x64 = jax.config.jax_enable_x64  # restored on return: main() may be called in-process
+    command = "scarajax"
     try:
+        args = _parse(parser, argv)
+        command = f"scarajax {args.command}"
         if getattr(args, "config", None):
             args = _apply_config(parser, argv, args)
+        _check_args(args)
         _enable_precision(args)
         return int(args.func(args) or 0)
+    except _UsageError as err:
+        print(err, file=sys.stderr)
+        return EXIT_USAGE
     except (ValueError, OSError, KeyError) as err:
         msg = err.args[0] if isinstance(err, KeyError) and err.args else err
-        print(f"scarajax {args.command}: error: {msg}", file=sys.stderr)
-        return 2
+        if isinstance(err, OSError) and err.filename is not None:
+            msg = f"{err.filename}: {err.strerror or err}"
+        text = " ".join(str(msg).splitlines())  # one line
+        print(f"{command}: error: {text}", file=sys.stderr)
+        return EXIT_USAGE
     finally:
         jax.config.update("jax_enable_x64", x64)
 

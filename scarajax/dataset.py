@@ -25,11 +25,13 @@ regression as absurd estimates. Times are only required to be finite and strictl
   the header. Required columns `t, q1, q2, tau1, tau2`; optional pairs `qd1, qd2` and
   `qdd1, qdd2` (both of a pair or neither). Columns may come in any order; other columns are
   ignored (their cells are not read), but every line must have as many cells as the header.
-  Cell whitespace is stripped; each used cell must be a finite number within the limits; `t`
+  Cell whitespace is stripped; each used cell must be a finite number within the limits
+  (written as `[+-]digits[.digits][e[+-]digits]`: no underscores, `1_0` is not 10); `t`
   must strictly increase; at least 2 data lines. There are no blank lines (a blank line is
-  an error like any short line). Errors name the file, the 1-based line number in the file
-  (comment lines counted) and the column. The writer puts `# torque_hold: <value>` on the
-  first line when the convention is known.
+  an error like any short line). The file must be UTF-8 (a byte-order mark is accepted).
+  Errors name the file, the 1-based line number in the file (comment lines counted) and the
+  column. The writer puts `# torque_hold: <value>` on the first line when the convention is
+  known.
 - **NPZ** ([`Dataset.from_npz`][], [`Dataset.to_npz`][]): a NumPy archive with arrays `t`,
   `q`, `tau` and optionally `qd`, `qdd`, and optionally `torque_hold`, a 0-d string array
   (`np.array("zoh")` or `np.array("sample")`, readable without pickle); other keys are
@@ -43,11 +45,13 @@ Writing uses the shortest representation that reads back to the same float (`rep
 from __future__ import annotations
 
 import csv
+import io
 import itertools
 import math
 import os
 import re
 import zipfile
+import zlib
 
 import equinox as eqx
 import jax
@@ -56,6 +60,7 @@ import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
 from ._checks import concrete_or_none
+from .files import decode_text, parse_number
 from .filtering import UNIFORM_RTOL, differentiate, uniform_spacing
 from .simulation import TORQUE_HOLDS, TorqueHold, Trajectory, check_torque_hold
 
@@ -301,7 +306,9 @@ class Dataset(eqx.Module):
         previous line's, or fewer than 2 data lines.
         """
         name = os.fspath(path)
-        with open(path, newline="", encoding="utf-8-sig") as f:
+        with open(path, "rb") as raw:
+            text = decode_text(raw.read(), name)
+        with io.StringIO(text, newline="") as f:
             hold, first, n_comments = _read_comments(f, name)
             if first is None:
                 if n_comments == 0:
@@ -403,8 +410,8 @@ class Dataset(eqx.Module):
                     continue
                 try:
                     v = archive[k]
-                except ValueError as err:
-                    raise ValueError(f"{name}: key '{k}' cannot be read ({err})") from err
+                except (ValueError, OSError, EOFError, zipfile.BadZipFile, zlib.error) as err:
+                    raise ValueError(f"{name}: key '{k}' cannot be read (a corrupt archive? {err})") from err
                 if v.dtype.kind not in "iuf":
                     raise ValueError(f"{name}: key '{k}' must hold real numbers; got dtype {v.dtype}")
                 values[k] = v.astype(np.float64) if v.dtype.kind != "f" else v
@@ -465,7 +472,7 @@ def _read_comments(f, name: str) -> tuple[str | None, str | None, int]:
 def _npz_torque_hold(archive, name: str) -> str:
     try:
         v = archive["torque_hold"]
-    except ValueError as err:
+    except (ValueError, OSError, EOFError, zipfile.BadZipFile, zlib.error) as err:
         raise ValueError(
             f"{name}: key 'torque_hold' cannot be read ({err}); it must be a 0-d string array such as np.array('zoh')"
         ) from err
@@ -486,7 +493,7 @@ def _parse_header(header: list[str], name: str, line: int) -> list[str]:
 
     def numeric(s):
         try:
-            float(s)
+            parse_number(s)
         except ValueError:
             return False
         return True
@@ -543,7 +550,7 @@ def _parse_cell(cell: str, name: str, line: int, col: str, j: int) -> float:
     if not s:
         raise ValueError(f"{where}: empty cell")
     try:
-        v = float(s)
+        v = parse_number(s)
     except ValueError:
         raise ValueError(f"{where}: not a number: {cell!r}") from None
     if not math.isfinite(v):
