@@ -36,6 +36,7 @@ from .dynamics import potential_energy as potential_energy
 from .dynamics import skew_symmetry_matrix as skew_symmetry_matrix
 from .equation_error import Band as Band
 from .equation_error import choose_band as choose_band
+from .excitation import excitation_experiment as excitation_experiment
 from .excitation import optimize_excitation as optimize_excitation
 from .excitation import random_excitation as random_excitation
 from .excitation import regressor_condition as regressor_condition

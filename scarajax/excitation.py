@@ -12,10 +12,16 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 import optax
 from jaxtyping import Array, ArrayLike, Float
 
+from .control import ComputedTorque
+from .dataset import Dataset
 from .identification import stack_regressor
+from .measurement import measure
+from .params import ArmParams, base_parameters, default_arm
+from .simulation import Sensor, Trajectory, simulate
 from .trajectories import FourierSeries
 
 
@@ -89,3 +95,35 @@ def optimize_excitation(
 
     x, conds = run(x0)
     return build(x), conds
+
+
+def excitation_experiment(
+    seconds: float,
+    k_exc: Array,
+    k_meas: Array,
+    *,
+    arm: ArmParams | None = None,
+    harmonics: int = 5,
+    q_center: tuple[float, float] = (0.3, 0.6),
+    scale: float = 0.35,
+    model_error: float = 0.10,
+    omega_c: float = 20.0,
+    dt: float = 1e-3,
+    counts_per_rev: int = 2**16,
+    torque_noise: float = 0.01,
+) -> tuple[FourierSeries, Trajectory, Dataset]:
+    """The identification experiment of the demo and the command line: `arm` (default: the
+    default arm) tracks a [`random_excitation`][] (drawn from `k_exc`, period `seconds`) under
+    computed torque with a model `model_error` off (every base parameter that much high),
+    critically damped at `omega_c` (rad/s), as a digital controller at `1/dt` Hz holding its
+    torque; the run is then [`measure`][]d (from `k_meas`) with `counts_per_rev`-count encoders
+    and relative torque noise `torque_noise`.
+
+    **Returns:** `(excitation, trajectory, measured Dataset)`."""
+    p = default_arm() if arm is None else arm
+    exc = random_excitation(k_exc, harmonics=harmonics, omega=2 * np.pi / seconds, q_center=q_center, scale=scale)
+    Kp, Kd = ComputedTorque.critically_damped(omega_c)
+    ctrl = ComputedTorque(exc, base_parameters(p) * (1 + model_error), Kp=Kp, Kd=Kd)
+    r0 = exc(0.0)
+    traj = simulate(p, ctrl, r0.q, r0.qd, t1=seconds, dt=dt, sensor=Sensor(velocity="exact"))
+    return exc, traj, measure(traj, k_meas, counts_per_rev=counts_per_rev, torque_noise=torque_noise)

@@ -38,14 +38,14 @@ import optax
 from jaxtyping import Array, Float
 
 from .control import ComputedTorque
-from .excitation import random_excitation, regressor_condition
+from .excitation import excitation_experiment as _excitation
+from .excitation import regressor_condition
 from .files import jsonable as _jsonable
 from .identification import identify
 from .losses import Effort, Overshoot, TrackingError
-from .measurement import measure
 from .params import BASE_PARAMETER_NAMES, base_parameters, default_arm, is_physically_consistent
 from .robustness import Uncertainty, monte_carlo, with_payload
-from .simulation import Sensor, simulate
+from .simulation import simulate
 from .trajectories import Quintic
 from .tuning import batch_loss, tune
 
@@ -104,18 +104,17 @@ def _timed(fn: Callable, *args, **kwargs):
 
 
 def excitation_experiment(seconds: float, k_exc: Array, k_meas: Array):
-    """Stage 1: the default arm tracking a random Fourier excitation (period `seconds`) under
-    computed torque with a model `MODEL_ERROR` off, digital control at 1 kHz with the torque
-    held, measured with `COUNTS`-count encoders and `TORQUE_NOISE` torque noise.
-
-    **Returns:** `(excitation, trajectory, measured Dataset)`."""
-    p = default_arm()
-    exc = random_excitation(k_exc, harmonics=5, omega=2 * np.pi / seconds, q_center=(0.3, 0.6), scale=0.35)
-    Kp, Kd = ComputedTorque.critically_damped(EXCITATION_OMEGA)
-    ctrl = ComputedTorque(exc, base_parameters(p) * (1 + MODEL_ERROR), Kp=Kp, Kd=Kd)
-    r0 = exc(0.0)
-    traj = simulate(p, ctrl, r0.q, r0.qd, t1=seconds, dt=LOG_DT, sensor=Sensor(velocity="exact"))
-    return exc, traj, measure(traj, k_meas, counts_per_rev=COUNTS, torque_noise=TORQUE_NOISE)
+    """Stage 1 with the demo's settings (see [`scarajax.excitation.excitation_experiment`][])."""
+    return _excitation(
+        seconds,
+        k_exc,
+        k_meas,
+        model_error=MODEL_ERROR,
+        omega_c=EXCITATION_OMEGA,
+        dt=LOG_DT,
+        counts_per_rev=COUNTS,
+        torque_noise=TORQUE_NOISE,
+    )
 
 
 def _rel(est, truth) -> np.ndarray:
