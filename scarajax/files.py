@@ -323,7 +323,7 @@ def read_config(
         cfg = tomllib.loads(text)
     except tomllib.TOMLDecodeError as err:
         raise ValueError(f"{source}: not valid TOML ({err})") from None
-    tables = {k: v for k, v in cfg.items() if isinstance(v, dict)}
+    tables = {k: v for k, v in cfg.items() if isinstance(v, dict) and k.replace("-", "_") not in options}
     for k in tables:
         if k not in commands:
             raise ValueError(
@@ -336,7 +336,11 @@ def read_config(
             f"`scarajax {command}`; add a [{command}] table or top-level keys"
         )
     merged = {k: v for k, v in cfg.items() if k not in tables}
-    merged.update(tables.get(command, {}))
+    table = tables.get(command, {})
+    for k, v in table.items():
+        if isinstance(v, dict) and k.replace("-", "_") not in options:
+            raise ValueError(f"{source}: table [{command}.{k}] is not supported; options are `key = value`")
+    merged.update(table)
     out = {}
     for key, value in merged.items():
         name = key.replace("-", "_")
@@ -450,6 +454,9 @@ def _looks_like(path: Path, kind: str) -> bool:
     return True
 
 
+_KIND_NAMES = {"json": "a JSON file", "mjcf": "an MJCF model", "log": "a CSV or NPZ log", "figure": "a figure"}
+
+
 def check_outputs(*, inputs: Mapping[str, PathLike | None], outputs: Mapping[str, tuple[PathLike | None, str]]) -> None:
     """Refuse, with a `ValueError` naming both flags, an output that resolves to an input or to
     another output; refuse an output that is a directory, whose parent directory does not exist
@@ -480,8 +487,8 @@ def check_outputs(*, inputs: Mapping[str, PathLike | None], outputs: Mapping[str
             raise ValueError(f"{flag} {os.fspath(path)}: the directory {os.fspath(p.parent)} does not exist")
         if p.exists() and not _looks_like(p, kind):
             raise ValueError(
-                f"{flag} {os.fspath(path)}: exists and is not a {kind} file; refusing to overwrite it "
-                "(remove it or choose another name)"
+                f"{flag} {os.fspath(path)}: exists and is not {_KIND_NAMES.get(kind, kind)}; refusing to overwrite "
+                "it (remove it or choose another name)"
             )
     items = list(given_out.items())
     for i, (flag, (path, _)) in enumerate(items):
