@@ -1,8 +1,28 @@
-"""Shared fixtures. Tests run in float64 (the library itself never flips this switch)."""
+"""Shared fixtures. Tests run in float64 (the library itself never flips this switch).
 
-import jax
+Compiled programs are kept in a persistent cache in the user's cache directory (never the
+repository), shared with the command-line runs the tests start in subprocesses, so a second
+run of the suite, and every subprocess after the first, loads instead of compiling. Set
+`SCARAJAX_TEST_CACHE=off` to compile everything afresh, or to a directory to use that one.
+"""
+
+import os
+from pathlib import Path
+
+_cache = os.environ.get("SCARAJAX_TEST_CACHE", "")
+if _cache.lower() != "off":
+    _dir = Path(_cache) if _cache else Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "scarajax-tests"
+    os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", str(_dir / "jax"))
+    os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.2")
+
+import jax  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
+if "JAX_COMPILATION_CACHE_DIR" in os.environ:  # jax may have been imported before this file
+    jax.config.update("jax_compilation_cache_dir", os.environ["JAX_COMPILATION_CACHE_DIR"])
+    jax.config.update(
+        "jax_persistent_cache_min_compile_time_secs", float(os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"])
+    )
 
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
