@@ -9,6 +9,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 import scarajax as sj
 from scarajax import filtering as sj_filtering
@@ -800,3 +802,93 @@ def test_measure_rejects_batches_and_divergence(run):
         sj.measure(batched, jax.random.key(0))
     with pytest.raises(ValueError, match="diverged"):
         sj.measure(eqx.tree_at(lambda tr: tr.diverged, traj, jnp.asarray(True)), jax.random.key(0))
+
+
+# --------------------------------------------------------------------------------------------
+# Malformed files: a clear ValueError naming the file, never another exception
+
+
+def test_csv_cell_with_underscore_is_not_a_number(tmp_path):
+    p = tmp_path / "u.csv"
+    p.write_text("t,q1,q2,tau1,tau2\n0,0,0,0,0\n1_0,0,0,0,0\n")
+    with pytest.raises(ValueError, match=r"u\.csv: line 3, column 't' \(column 1\): not a number: '1_0'"):
+        sj.Dataset.from_csv(p)
+
+
+def test_csv_not_utf8_names_the_file_and_line(tmp_path):
+    p = tmp_path / "latin1.csv"
+    p.write_bytes("# café\nt,q1,q2,tau1,tau2\n0,0,0,0,0\n1,0,0,0,0\n".encode("latin-1"))
+    with pytest.raises(ValueError, match=r"latin1\.csv: not UTF-8 text: byte 0xe9 at line 1"):
+        sj.Dataset.from_csv(p)
+
+
+def test_npz_corrupt_member_is_a_value_error(tmp_path):
+    p = tmp_path / "log.npz"
+    _random_dataset().to_npz(p)
+    data = bytearray(p.read_bytes())
+    data[120:128] = b"\xff" * 8  # inside the first member's data: a CRC error when read
+    p.write_bytes(bytes(data))
+    with pytest.raises(ValueError, match=r"log\.npz: "):
+        sj.Dataset.from_npz(p)
+
+
+_CELL = st.one_of(
+    st.floats(allow_nan=True, allow_infinity=True).map(repr),
+    st.sampled_from(["", " ", "1_0", "abc", "1e400", "١", "0x1", "-0.0", "1e8", "1e9"]),
+    st.text(alphabet='0123456789.,e-+_ "#', max_size=6),
+)
+
+
+@settings(max_examples=80, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(
+    header=st.sampled_from(["t,q1,q2,tau1,tau2", "t,q1,q2,tau1", "q1,t,tau2,q2,tau1,x", "t,q1,q2,tau1,tau2,qd1"]),
+    rows=st.lists(st.lists(_CELL, min_size=4, max_size=7), max_size=5),
+    comment=st.sampled_from(["", "# torque_hold: zoh\n", "# torque_hold: bad\n", "#x\n"]),
+    bom=st.booleans(),
+)
+def test_csv_parser_property(tmp_path, header, rows, comment, bom):
+    """Any CSV: a valid Dataset, or a ValueError naming the file; never another exception."""
+    p = tmp_path / "f.csv"
+    text = comment + header + "\n" + "".join(",".join(r) + "\n" for r in rows)
+    p.write_bytes((b"\xef\xbb\xbf" if bom else b"") + text.encode())
+    try:
+        d = sj.Dataset.from_csv(p)
+    except ValueError as err:
+        assert str(err).startswith(str(p)), err
+    else:
+        assert d.n >= 2 and bool(np.all(np.diff(np.asarray(d.t)) > 0))
+        assert np.all(np.isfinite(np.asarray(d.q))) and np.all(np.isfinite(np.asarray(d.tau)))
+
+
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(
+    n=st.integers(0, 4),
+    keys=st.sets(st.sampled_from(["t", "q", "tau", "qd", "torque_hold", "x"])),
+    fill=st.sampled_from([0.0, np.nan, 1e300, -1.0]),
+    dtype=st.sampled_from(["f8", "f4", "i4", "U3", "c16"]),
+    corrupt=st.one_of(st.none(), st.integers(0, 2000)),
+)
+def test_npz_parser_property(tmp_path, n, keys, fill, dtype, corrupt):
+    """Any NPZ (wrong keys, shapes, dtypes, values, corrupt bytes): a Dataset or a ValueError."""
+    p = tmp_path / "f.npz"
+    arrays = {}
+    for k in keys:
+        if k == "torque_hold":
+            arrays[k] = np.array("zoh")
+        else:
+            a = np.cumsum(np.ones(n)) if k == "t" else np.full((n, 2), fill)
+            with np.errstate(invalid="ignore"):
+                arrays[k] = a.astype(dtype) if k != "t" else a
+    with open(p, "wb") as f:
+        np.savez(f, **arrays)
+    if corrupt is not None:
+        data = bytearray(p.read_bytes())
+        if corrupt < len(data):
+            data[corrupt : corrupt + 4] = b"\xa5" * 4
+        p.write_bytes(bytes(data))
+    try:
+        d = sj.Dataset.from_npz(p)
+    except ValueError as err:
+        assert str(p) in str(err), err
+    else:
+        assert d.n >= 2
