@@ -29,29 +29,22 @@ from __future__ import annotations
 import argparse
 import json
 import platform
-import resource
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
-from _common import out_dir, write_json  # noqa: E402
+from _bench import mjx_batch, mujoco_rollout, peak_rss_mib, run_jax  # noqa: E402
+from _common import cli, option, out_dir, write_json  # noqa: E402
 
 import scarajax as sj  # noqa: E402
-from scarajax.robustness import Uncertainty, monte_carlo, sample_plants, trajectory_metrics  # noqa: E402
 
 DT = 1e-3
 REL = 0.2  # 20 % on every uncertain field
 SEED = 0
-
-
-def _rss_mib() -> float:
-    """Peak RSS of this process so far (MiB): `ru_maxrss` (KiB on Linux)."""
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
 
 def _hwm_mib() -> float | None:
@@ -75,16 +68,18 @@ def case(t1: float):
     ref = sj.Quintic(np.zeros(2), np.array([0.8, -0.6]), 0.75 * t1)
     Kp, Kd = sj.ComputedTorque.critically_damped(20.0)
     ct = sj.ComputedTorque(ref, nom, Kp=Kp, Kd=Kd)
-    return nom, ct, Uncertainty.all(REL), jax.random.key(SEED)
+    return nom, ct, sj.Uncertainty.all(REL), jax.random.key(SEED)
 
 
 def _child(n: int, t1: float, chunk: int) -> dict:
     """The memory run (in its own process): a one-chunk warm-up (compiles), then n samples."""
     nom, ct, unc, key = case(t1)
-    rss_import, hwm_import = _rss_mib(), _hwm_mib()
-    warm = monte_carlo(ct, nom, unc, chunk, key, t1=t1, dt=DT, chunk_size=chunk, progress=False, memory_analysis=True)
-    rss_warm, hwm_warm = _rss_mib(), _hwm_mib()
-    res = monte_carlo(ct, nom, unc, n, key, t1=t1, dt=DT, chunk_size=chunk, progress=False)
+    rss_import, hwm_import = peak_rss_mib(), _hwm_mib()
+    warm = sj.monte_carlo(
+        ct, nom, unc, chunk, key, t1=t1, dt=DT, chunk_size=chunk, progress=False, memory_analysis=True
+    )
+    rss_warm, hwm_warm = peak_rss_mib(), _hwm_mib()
+    res = sj.monte_carlo(ct, nom, unc, n, key, t1=t1, dt=DT, chunk_size=chunk, progress=False)
     return dict(
         n=n,
         t1=t1,
@@ -95,7 +90,7 @@ def _child(n: int, t1: float, chunk: int) -> dict:
         compile_s=warm.timing.get("compile_s"),
         ru_maxrss_after_import_mib=rss_import,
         ru_maxrss_after_warmup_mib=rss_warm,
-        ru_maxrss_mib=_rss_mib(),
+        ru_maxrss_mib=peak_rss_mib(),
         peak_rss_after_import_mib=hwm_import,
         peak_rss_after_warmup_mib=hwm_warm,
         peak_rss_mib=_hwm_mib(),
@@ -120,22 +115,10 @@ def _run_child(n: int, t1: float, chunk: int, timeout: float) -> dict:
 
 def _mjx_closed_loop(models, ct, q0, n_steps: int, repeats: int) -> tuple[dict, dict]:
     """Computed torque on mjx.Data, ctrl held over each step, over B models; per-run metrics."""
-    from bench_throughput import _MJX_FIELDS, _best_time, _memory
     from mujoco import mjx
 
-    base = mjx.put_model(models[0])
-    fields = {
-        k: jnp.asarray(np.stack([np.asarray(getattr(m, k)) for m in models]))
-        for k in _MJX_FIELDS
-        if isinstance(getattr(base, k), jax.Array)
-    }
-    fields["opt.gravity"] = jnp.asarray(np.stack([m.opt.gravity for m in models]))
-    d0 = mjx.make_data(base)
+    fields, model_of, d0 = mjx_batch(models)
     B = len(models)
-
-    def model_of(f):
-        f = dict(f)
-        return base.replace(opt=base.opt.replace(gravity=f.pop("opt.gravity")), **f)
 
     def roll(fields, q0):
         def one(f, q):
@@ -161,31 +144,17 @@ def _mjx_closed_loop(models, ct, q0, n_steps: int, repeats: int) -> tuple[dict, 
 
         return jax.vmap(one)(fields, jnp.broadcast_to(q0, (B, 2)))
 
-    t = time.perf_counter()
-    compiled = jax.jit(roll).lower(fields, q0).compile()
-    compile_s = time.perf_counter() - t
-    out = jax.block_until_ready(compiled(fields, q0))
-    sec = _best_time(lambda: compiled(fields, q0), repeats)
-    rate = dict(
-        engine="mjx closed loop (computed torque on mjx.Data)",
-        batch=B,
-        steps=n_steps,
-        sample_steps_per_s=B * n_steps / sec,
-        samples_per_s=B / sec,
-        seconds=sec,
-        compile_s=compile_s,
-        xla_memory=_memory(compiled),
-        dtype=str(d0.qpos.dtype),
-    )
+    tmp: dict = {}
+    out = run_jax("mjx", roll, (fields, q0), B * n_steps, repeats, tmp, dtype=str(d0.qpos.dtype))
+    rate = dict(engine="mjx closed loop (computed torque on mjx.Data)", batch=B, steps=n_steps, **tmp["mjx"])
+    rate["samples_per_s"] = B / rate["seconds"]
     return rate, {k: np.asarray(v) for k, v in out.items()}
 
 
 def _rollout(plants, q0, n_steps: int, repeats: int) -> dict:
-    from bench_throughput import _mujoco
-
     B = plants.batch_shape[0]
     results: dict = {}
-    _mujoco(plants, np.broadcast_to(q0, (B, 2)), np.zeros((B, 2)), n_steps, repeats, results)
+    mujoco_rollout(plants, np.broadcast_to(q0, (B, 2)), np.zeros((B, 2)), n_steps, repeats, results, dt=DT)
     r = results["mujoco.rollout"]
     r.update(engine="mujoco.rollout open loop (zero torque)", batch=B, steps=n_steps, samples_per_s=B / r["seconds"])
     return r
@@ -209,8 +178,10 @@ def main(quick: bool = False, out: str | None = None, mjx: bool | None = None, m
     rows: dict[str, dict] = {}
 
     # (a) Monte Carlo rate: the first call compiles (ahead, timed apart), the next are cached
-    first = monte_carlo(ct, nom, unc, n_rate, key, memory_analysis=True, **kw)
-    res = min((monte_carlo(ct, nom, unc, n_rate, key, **kw) for _ in range(repeats)), key=lambda r: r.timing["total_s"])
+    first = sj.monte_carlo(ct, nom, unc, n_rate, key, memory_analysis=True, **kw)
+    res = min(
+        (sj.monte_carlo(ct, nom, unc, n_rate, key, **kw) for _ in range(repeats)), key=lambda r: r.timing["total_s"]
+    )
     rows["scarajax.monte_carlo"] = dict(
         engine="scarajax.monte_carlo (draws, closed loop, metrics, summary)",
         batch=n_rate,
@@ -227,17 +198,15 @@ def main(quick: bool = False, out: str | None = None, mjx: bool | None = None, m
 
     # the same closed loop without the Monte Carlo machinery: vmap(simulate) of one chunk
     if not quick:
-        from bench_throughput import _run_jax
-
-        P = sample_plants(nom, unc, key, chunk)
+        P = sj.sample_plants(nom, unc, key, chunk)
         q0 = ct.reference(0.0).q
 
         def plain(P):
             tr = jax.vmap(lambda p: sj.simulate(p, ct, q0, jnp.zeros(2), t1=t1, dt=DT))(P)
-            return jax.vmap(trajectory_metrics)(tr, P)
+            return jax.vmap(sj.trajectory_metrics)(tr, P)
 
         tmp: dict = {}
-        _run_jax("plain", plain, (P,), chunk * n_steps, repeats, tmp)
+        run_jax("plain", plain, (P,), chunk * n_steps, repeats, tmp)
         tmp["plain"].update(
             engine="jax.vmap(scarajax.simulate) + metrics, one chunk", batch=chunk, steps=n_steps, samples_per_s=None
         )
@@ -264,11 +233,11 @@ def main(quick: bool = False, out: str | None = None, mjx: bool | None = None, m
     if mjx:
         from scarajax.references import mujoco_model
 
-        P = sample_plants(nom, unc, key, b_mjx)
+        P = sj.sample_plants(nom, unc, key, b_mjx)
         models = [mujoco_model(p, timestep=DT, integrator="RK4") for p in sj.unstack_params(P)]
         rows["mjx"], m_mjx = _mjx_closed_loop(models, ct, jnp.asarray(q0), n_steps, repeats)
-        zoh = Uncertainty(sensor=sj.Sensor(velocity="exact"))  # exact measurements, torque held per step
-        sampled = monte_carlo(ct, nom, zoh, b_mjx, key, plants=P, **dict(kw, chunk_size=b_mjx))
+        zoh = sj.Uncertainty(sensor=sj.Sensor(velocity="exact"))  # exact measurements, torque held per step
+        sampled = sj.monte_carlo(ct, nom, zoh, b_mjx, key, plants=P, **dict(kw, chunk_size=b_mjx))
         rel = {
             k: float(np.max(np.abs(sampled.samples[k] - m_mjx[k]) / np.abs(m_mjx[k])))
             for k in ("rms_error", "final_error", "peak_torque")
@@ -282,7 +251,7 @@ def main(quick: bool = False, out: str | None = None, mjx: bool | None = None, m
         rows["mjx"] = dict(engine="mjx", sample_steps_per_s=None, skipped="not run (quick mode; --mjx runs it)")
 
     # (d) mujoco.rollout, open loop, on perturbed plants
-    P = sample_plants(nom, unc, key, b_roll)
+    P = sj.sample_plants(nom, unc, key, b_roll)
     rows["mujoco.rollout"] = _rollout(P, q0, n_steps, 1)  # one timed call: no compilation, steady rate
 
     ours = rows["scarajax.monte_carlo"]["sample_steps_per_s"]
@@ -316,7 +285,7 @@ def main(quick: bool = False, out: str | None = None, mjx: bool | None = None, m
         summary=res.summary,
         repeat_calls_identical=same,
         agreement=agreement,
-        peak_rss_mib_this_process=_rss_mib(),
+        peak_rss_mib_this_process=peak_rss_mib(),
     )
     write_json(path / "bench_montecarlo.json", result)
 
@@ -351,13 +320,11 @@ def main(quick: bool = False, out: str | None = None, mjx: bool | None = None, m
 
 
 if __name__ == "__main__":
-    if len(sys.argv) > 1 and sys.argv[1] == "--child":
+    if len(sys.argv) > 1 and sys.argv[1] == "--child":  # the memory run, started by _run_child
         print(json.dumps(_child(int(sys.argv[2]), float(sys.argv[3]), int(sys.argv[4])), default=float))
         sys.exit(0)
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--quick", action="store_true")
-    ap.add_argument("--out", default=None)
-    ap.add_argument("--mjx", action=argparse.BooleanOptionalAction, default=None, help="include MJX")
-    ap.add_argument("--million", action="store_true", help="run n = 10^6 (otherwise estimated)")
-    a = ap.parse_args()
-    main(quick=a.quick, out=a.out, mjx=a.mjx, million=a.million)
+    cli(
+        main,
+        option("--mjx", action=argparse.BooleanOptionalAction, default=None, help="include MJX"),
+        option("--million", action="store_true", help="run n = 10^6 (otherwise estimated)"),
+    )

@@ -27,9 +27,7 @@ from __future__ import annotations
 import argparse
 import os
 import platform
-import resource
 import sys
-import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -38,50 +36,12 @@ import equinox as eqx  # noqa: E402
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
-from _common import out_dir, write_json  # noqa: E402
+from _bench import mjx_batch, mujoco_rollout, peak_rss_mib, run_jax, threads  # noqa: E402
+from _common import cli, option, out_dir, write_json  # noqa: E402
 
 import scarajax as sj  # noqa: E402
 
 DT = 1e-3
-
-
-def _threads() -> int:
-    # os.cpu_count() counts the host's cores, not the ones this process may run on
-    return len(os.sched_getaffinity(0))
-
-
-def _best_time(fn, repeats: int) -> float:
-    best = float("inf")
-    for _ in range(repeats):
-        t = time.perf_counter()
-        jax.block_until_ready(fn())
-        best = min(best, time.perf_counter() - t)
-    return best
-
-
-def _memory(compiled) -> dict | None:
-    """XLA's memory analysis of a compiled function (bytes), where the backend provides it."""
-    try:
-        m = compiled.memory_analysis()
-    except Exception:  # noqa: BLE001 - not every backend/version implements it
-        return None
-    if m is None:
-        return None
-    keys = ("argument_size_in_bytes", "output_size_in_bytes", "temp_size_in_bytes", "generated_code_size_in_bytes")
-    return {k: int(getattr(m, k)) for k in keys if hasattr(m, k)}
-
-
-def _run_jax(name: str, fn, args: tuple, n: int, repeats: int, results: dict, **extra) -> tuple:
-    """Compile (timed), warm up, time; record the rate of `n` sample-steps per call."""
-    t = time.perf_counter()
-    compiled = jax.jit(fn).lower(*args).compile()
-    compile_s = time.perf_counter() - t
-    out = jax.block_until_ready(compiled(*args))  # warm-up
-    sec = _best_time(lambda: compiled(*args), repeats)
-    results[name] = dict(
-        sample_steps_per_s=n / sec, seconds=sec, compile_s=compile_s, xla_memory=_memory(compiled), **extra
-    )
-    return out
 
 
 # --------------------------------------------------------------------------------------------
@@ -156,84 +116,10 @@ def _hand_rk4_soa(a, q0, qd0, n_steps: int):
 # MuJoCo and MJX.
 
 
-def _mujoco(P, q0, qd0, n_steps: int, repeats: int, results: dict) -> tuple[np.ndarray, np.ndarray, list]:
-    import mujoco
-    from mujoco import rollout
-
-    from scarajax.references import mujoco_model
-
-    arms = sj.unstack_params(P)
-    t = time.perf_counter()
-    models = [mujoco_model(p, timestep=DT, integrator="RK4") for p in arms]
-    create_s = time.perf_counter() - t
-    nthread = _threads()
-    datas = [mujoco.MjData(models[0]) for _ in range(nthread)]  # one per thread, reused
-    spec = mujoco.mjtState.mjSTATE_FULLPHYSICS
-    nstate = mujoco.mj_stateSize(models[0], spec)
-    state0 = np.zeros((len(models), nstate))
-    for i, m in enumerate(models):
-        d = datas[0]
-        mujoco.mj_resetData(m, d)
-        d.qpos[:], d.qvel[:] = q0[i], qd0[i]
-        mujoco.mj_getState(m, d, state0[i], spec)
-    state = np.empty((len(models), n_steps, nstate))  # output buffer, allocated once
-    with rollout.Rollout(nthread=nthread) as pool:
-
-        def run():
-            pool.rollout(models, datas, state0, None, nstep=n_steps, state=state)
-            return ()
-
-        k = min(len(models), 4 * nthread)
-        pool.rollout(models[:k], datas, state0[:k], None, nstep=2)  # warm-up: start the threads
-        # mujoco has no compile step and costs the same each call: two repeats are plenty
-        sec = _best_time(run, min(repeats, 2))
-    results["mujoco.rollout"] = dict(
-        sample_steps_per_s=len(models) * n_steps / sec,
-        seconds=sec,
-        model_creation_s=create_s,
-        threads=nthread,
-        note="state output (B, steps, nstate) preallocated; model creation excluded from the rate",
-    )
-    # FULLPHYSICS layout: time, qpos, qvel, ...
-    return state[:, -1, 1:3].copy(), state[:, -1, 3:5].copy(), models
-
-
-# mjx.Model fields that differ between two arms (found by comparing compiled MjModels); the
-# static (NumPy) ones among them are display-only sizes and are left as in the base model.
-_MJX_FIELDS = (
-    "body_pos",
-    "body_ipos",
-    "body_mass",
-    "body_subtreemass",
-    "body_inertia",
-    "body_invweight0",
-    "dof_damping",
-    "dof_invweight0",
-    "dof_M0",
-    "geom_size",
-    "geom_aabb",
-    "geom_rbound",
-    "geom_pos",
-    "site_pos",
-    "actuator_acc0",
-)
-
-
 def _mjx(models, q0, qd0, n_steps: int, repeats: int, results: dict):
     from mujoco import mjx
 
-    base = mjx.put_model(models[0])
-    fields = {
-        k: jnp.asarray(np.stack([np.asarray(getattr(m, k)) for m in models]))
-        for k in _MJX_FIELDS
-        if isinstance(getattr(base, k), jax.Array)
-    }
-    fields["opt.gravity"] = jnp.asarray(np.stack([m.opt.gravity for m in models]))
-    d0 = mjx.make_data(base)
-
-    def model_of(f):
-        f = dict(f)
-        return base.replace(opt=base.opt.replace(gravity=f.pop("opt.gravity")), **f)
+    fields, model_of, d0 = mjx_batch(models)
 
     def roll(fields, q0, qd0):
         d = jax.vmap(lambda q, v: d0.replace(qpos=q, qvel=v))(q0, qd0)
@@ -241,7 +127,7 @@ def _mjx(models, q0, qd0, n_steps: int, repeats: int, results: dict):
         d = jax.lax.scan(lambda d, _: (step(fields, d), None), d, None, length=n_steps)[0]
         return d.qpos, d.qvel
 
-    out = _run_jax(
+    out = run_jax(
         "mjx",
         roll,
         (fields, q0, qd0),
@@ -281,15 +167,15 @@ def main(quick: bool = False, out: str | None = None, mjx: bool | None = None) -
         tr = jax.vmap(lambda p, x, v: sj.simulate(p, None, x, v, t1=t1, dt=DT, save_every=n_steps))(P, q0, qd0)
         return tr.q[:, -1], tr.qd[:, -1], tr.diverged
 
-    q_ours, qd_ours, div = _run_jax("scarajax.simulate_batch", ours, (P, q0, qd0), n, repeats, passive)
-    q_vm, _, _ = _run_jax("jax.vmap(scarajax.simulate)", vmapped, (P, q0, qd0), n, repeats, passive)
-    q_hand, _ = _run_jax(
+    q_ours, qd_ours, div = run_jax("scarajax.simulate_batch", ours, (P, q0, qd0), n, repeats, passive)
+    q_vm, _, _ = run_jax("jax.vmap(scarajax.simulate)", vmapped, (P, q0, qd0), n, repeats, passive)
+    q_hand, _ = run_jax(
         "hand_rk4_vmap_scan", lambda a, x, v: _hand_rk4(a, x, v, n_steps), (a, q0, qd0), n, repeats, passive
     )
-    q_soa, _ = _run_jax(
+    q_soa, _ = run_jax(
         "hand_rk4_soa_sincos", lambda a, x, v: _hand_rk4_soa(a, x, v, n_steps), (a, q0, qd0), n, repeats, passive
     )
-    q_mj, qd_mj, models = _mujoco(P, q0, qd0, n_steps, repeats, passive)
+    q_mj, qd_mj, models = mujoco_rollout(P, q0, qd0, n_steps, repeats, passive, dt=DT)
     if mjx:
         q_mjx, _ = _mjx(models, q0, qd0, n_steps, repeats, passive)
     else:
@@ -330,7 +216,7 @@ def main(quick: bool = False, out: str | None = None, mjx: bool | None = None) -
         return run
 
     for name, c, axes in (("computed_torque", ct, ct_axes), ("adaptive", ad, ad_axes)):
-        _, e_end, dv = _run_jax(name, closed_loop(c, axes), (P, c, qc0, qdc0), n, repeats, closed)
+        _, e_end, dv = run_jax(name, closed_loop(c, axes), (P, c, qc0, qdc0), n, repeats, closed)
         closed[name].update(final_error_max=float(jnp.abs(e_end).max()), diverged=int(jnp.sum(dv)))
 
     # (c) gradient of a tracking loss w.r.t. the CT gains (saved every 10 steps for the loss)
@@ -348,8 +234,8 @@ def main(quick: bool = False, out: str | None = None, mjx: bool | None = None) -
 
     loss = make_loss()  # diffrax's default recursive checkpointing (simulate's default)
     largs = (Kp, Kd, P, qc0, qdc0)
-    _run_jax("forward", loss, largs, n, repeats, grad, save_every=save)
-    _, (g_kp, g_kd) = _run_jax("forward_backward", jax.value_and_grad(loss, argnums=(0, 1)), largs, n, repeats, grad)
+    run_jax("forward", loss, largs, n, repeats, grad, save_every=save)
+    _, (g_kp, g_kd) = run_jax("forward_backward", jax.value_and_grad(loss, argnums=(0, 1)), largs, n, repeats, grad)
     grad["forward_backward"]["grad_finite"] = bool(np.all(np.isfinite(np.asarray(g_kp))) and np.all(np.isfinite(g_kd)))
     # a check of the gradient: central difference in Kp[0]
     f_loss, eps = jax.jit(loss), 1e-3
@@ -360,7 +246,7 @@ def main(quick: bool = False, out: str | None = None, mjx: bool | None = None) -
         # the same gradient with a checkpoint at every step of a save interval: no recomputation
         # beyond one forward pass, for memory ~ all the steps' states (B x steps x 4 floats)
         every = diffrax.RecursiveCheckpointAdjoint(checkpoints=save + 1)
-        _run_jax(
+        run_jax(
             "forward_backward_every_step_checkpointed",
             jax.value_and_grad(make_loss(every), argnums=(0, 1)),
             largs,
@@ -397,7 +283,7 @@ def main(quick: bool = False, out: str | None = None, mjx: bool | None = None) -
         "closed_loop_over_passive >= 0.5 (adaptive)": ratios["adaptive_over_passive"] >= 0.5,
         "gradient_over_forward >= 0.2": ratios["gradient_over_forward"] >= 0.2,
     }
-    rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss  # KiB on Linux
+    rss = peak_rss_mib()
     result = dict(
         config=dict(
             quick=quick,
@@ -406,7 +292,7 @@ def main(quick: bool = False, out: str | None = None, mjx: bool | None = None) -
             dt=DT,
             dtype="float64",
             repeats=repeats,
-            threads=_threads(),
+            threads=threads(),
             os_cpu_count=os.cpu_count(),
             jax=jax.__version__,
             backend=jax.default_backend(),
@@ -418,11 +304,11 @@ def main(quick: bool = False, out: str | None = None, mjx: bool | None = None) -
         agreement=agreement,
         ratios=ratios,
         goals=goals,
-        memory=dict(peak_rss_mib=rss / 1024),
+        memory=dict(peak_rss_mib=rss),
     )
     write_json(path / "bench_throughput.json", result)
 
-    print(f"B = {B}, {n_steps} steps of {DT * 1e3:g} ms, float64, {_threads()} threads (best of {repeats})")
+    print(f"B = {B}, {n_steps} steps of {DT * 1e3:g} ms, float64, {threads()} threads (best of {repeats})")
     print(f"{'engine':40s} {'M sample-steps/s':>17s} {'time s':>8s} {'compile s':>9s} {'XLA temp MiB':>12s}")
     for group in (passive, closed, grad):
         for k, v in group.items():
@@ -439,16 +325,14 @@ def main(quick: bool = False, out: str | None = None, mjx: bool | None = None) -
     for k, v in goals.items():
         print(f"  goal {k:52s} {'met' if v else 'NOT met'}")
     print(f"agreement with mujoco: {agreement}")
-    print(f"peak RSS {rss / 1024:.0f} MiB; results in {path}")
+    print(f"peak RSS {rss:.0f} MiB; results in {path}")
     return result
 
 
 if __name__ == "__main__":
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--quick", action="store_true")
-    ap.add_argument("--out", default=None)
-    ap.add_argument(
-        "--mjx", action=argparse.BooleanOptionalAction, default=None, help="include MJX (default: not with --quick)"
+    cli(
+        main,
+        option(
+            "--mjx", action=argparse.BooleanOptionalAction, default=None, help="include MJX (default: not with --quick)"
+        ),
     )
-    a = ap.parse_args()
-    main(quick=a.quick, out=a.out, mjx=a.mjx)

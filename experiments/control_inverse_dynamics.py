@@ -11,7 +11,6 @@ FB+PD act on torque (N m / rad), so they are the CT gains (1/s^2, 1/s) scaled by
 of the mass matrix at the start of the reference, for a comparable bandwidth.
 """
 
-import argparse
 import sys
 from pathlib import Path
 
@@ -21,7 +20,7 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
-from _common import out_dir, write_json  # noqa: E402
+from _common import Bundle, cli, draw_arm, error_norm, out_dir, tracking_metrics, write_json  # noqa: E402
 
 import scarajax as sj  # noqa: E402
 
@@ -29,6 +28,7 @@ OMEGA_CT = 10.0  # computed-torque error dynamics: critically damped at 10 rad/s
 E0 = np.array([0.05, -0.05])  # initial position error (rad); the velocity starts on the reference
 CONTROLLERS = ("FF", "FF+PD", "FB+PD", "CT")
 MODELS = {"exact model": 1.0, "20% model error (0.8 a)": 0.8}
+LATE_S = np.pi / 2  # the "late" window: the last half period of the reference (s)
 
 
 def reference() -> sj.FourierSeries:
@@ -38,36 +38,6 @@ def reference() -> sj.FourierSeries:
         b=jnp.array([[0.0, 0.1], [0.2, 0.0]]),
         omega=2.0,
     )
-
-
-class OneOf(sj.Controller):
-    """One of several controllers (with the same state and diagnostics structure), picked by an
-    array `index`: all four laws share one compiled simulation."""
-
-    members: tuple
-    index: jax.Array
-
-    def __call__(self, t, q, qd, z):
-        return jax.lax.switch(self.index, [lambda c=c: c(t, q, qd, z) for c in self.members])
-
-    def diagnostics(self, t, q, qd, z):
-        return jax.lax.switch(self.index, [lambda c=c: c.diagnostics(t, q, qd, z) for c in self.members])
-
-
-def draw_arm(ax, p, qs, times, *, color="tab:blue", label=None, ref_qs=None):
-    """Arm snapshots (base-elbow-tip), darker for later times; the reference pose dashed."""
-    for i, (q, t) in enumerate(zip(qs, times, strict=True)):
-        P = np.asarray(sj.joint_positions(p, jnp.asarray(q)))
-        alpha = 0.3 + 0.7 * i / max(len(qs) - 1, 1)
-        ax.plot(P[:, 0], P[:, 1], "-o", color=color, alpha=alpha, lw=2.5, ms=4, label=label if i == 0 else None)
-        ax.annotate(f"{t:.1f} s", P[-1], fontsize=7, xytext=(3, 3), textcoords="offset points")
-        if ref_qs is not None:
-            R = np.asarray(sj.joint_positions(p, jnp.asarray(ref_qs[i])))
-            ax.plot(R[:, 0], R[:, 1], "--", color="k", lw=1, label="reference pose" if i == 0 else None)
-    ax.plot(0, 0, "ks", ms=6)
-    ax.set_aspect("equal")
-    ax.set(xlabel="x [m]", ylabel="y [m]")
-    ax.grid(alpha=0.3)
 
 
 @jax.jit
@@ -81,19 +51,8 @@ def ode_solution(Kp, Kd, e0, ed0, t):
     return jnp.stack([joint(Kp[j], Kd[j], jnp.array([e0[j], ed0[j]])) for j in range(2)], axis=1)
 
 
-def _row(tr, model, name, t1) -> dict:
-    t, e = np.asarray(tr.t), np.asarray(tr.info["e"])
-    en = np.linalg.norm(e, axis=1)
-    last = t >= t1 - np.pi / 2  # the last pi/2 s (half a period of the reference)
-    return dict(
-        model=model,
-        controller=name,
-        rms_error_rad=float(np.sqrt(np.mean(en**2))),
-        max_error_late_rad=float(en[last].max()),
-        final_error_rad=float(en[-1]),
-        max_torque_Nm=np.abs(np.asarray(tr.tau)).max(axis=0).tolist(),
-        diverged=bool(tr.diverged),
-    )
+def _row(tr, model, name) -> dict:
+    return dict(model=model, controller=name, **tracking_metrics(tr, late_s=LATE_S))
 
 
 def main(quick: bool = False, out: str | None = None) -> dict:
@@ -124,12 +83,12 @@ def main(quick: bool = False, out: str | None = None) -> dict:
     runs, rows = {}, []
     for model, scale in MODELS.items():
         for i, name in enumerate(CONTROLLERS):
-            tr = jax.tree.map(np.asarray, run(OneOf(members(a * scale), jnp.asarray(i)), q0))
+            tr = jax.tree.map(np.asarray, run(Bundle(members(a * scale), jnp.asarray(i)), q0))
             runs[(model, name)] = tr
-            rows.append(_row(tr, model, name, t1))
+            rows.append(_row(tr, model, name))
     # open loop from the reference's own initial state: FF alone, exact model
-    tr_ff0 = jax.tree.map(np.asarray, run(OneOf(members(a), jnp.asarray(0)), r0.q))
-    rows.append(_row(tr_ff0, "exact model", "FF, e0 = 0", t1))
+    tr_ff0 = jax.tree.map(np.asarray, run(Bundle(members(a), jnp.asarray(0)), r0.q))
+    rows.append(_row(tr_ff0, "exact model", "FF, e0 = 0"))
 
     # computed torque vs the analytic solution of its linear error ODE
     ode = {}
@@ -145,8 +104,7 @@ def main(quick: bool = False, out: str | None = None) -> dict:
     for ax, model in zip(axes, MODELS, strict=True):
         for name in CONTROLLERS:
             tr = runs[(model, name)]
-            en = np.linalg.norm(np.asarray(tr.info["e"]), axis=1)
-            ax.semilogy(np.asarray(tr.t), np.maximum(en, 1e-14), color=colors[name], label=name)
+            ax.semilogy(np.asarray(tr.t), np.maximum(error_norm(tr), 1e-14), color=colors[name], label=name)
         ax.set(title=f"tracking error, {model}", xlabel="t [s]", ylabel="|e| = |q - q_d| [rad]")
         ax.grid(alpha=0.3, which="both")
         ax.legend(fontsize=8)
@@ -243,8 +201,4 @@ def main(quick: bool = False, out: str | None = None) -> dict:
 
 
 if __name__ == "__main__":
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--quick", action="store_true")
-    ap.add_argument("--out", default=None)
-    a = ap.parse_args()
-    main(quick=a.quick, out=a.out)
+    cli(main)

@@ -12,7 +12,6 @@ that shrinks like 1/Kp, and V is no longer a Lyapunov function of (q_d, 0).
 
 from __future__ import annotations
 
-import argparse
 import sys
 from pathlib import Path
 
@@ -22,7 +21,7 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
-from _common import out_dir, write_json  # noqa: E402
+from _common import cli, draw_arm, lyapunov_check, out_dir, settling_time, write_json  # noqa: E402
 
 import scarajax as sj  # noqa: E402
 from scarajax.control import gravity_pd_V, gravity_pd_Vdot  # noqa: E402
@@ -31,24 +30,6 @@ Q0 = np.array([0.0, 0.0])
 Q_D = np.array([0.8, 0.6])
 KP = np.array([120.0, 40.0])  # N m / rad
 KD = np.array([25.0, 4.0])  # N m s / rad
-
-
-def draw_arm(ax, p, qs, times, *, target=None, color="tab:blue"):
-    """Arm snapshots (base-elbow-tip) at the given poses, darker for later times."""
-    for i, (q, t) in enumerate(zip(qs, times, strict=True)):
-        P = np.asarray(sj.joint_positions(p, jnp.asarray(q)))
-        alpha = 0.25 + 0.75 * i / max(len(qs) - 1, 1)
-        ax.plot(P[:, 0], P[:, 1], "-o", color=color, alpha=alpha, lw=2.5, ms=4, label=f"t = {t:.2f} s")
-    if target is not None:
-        P = np.asarray(sj.joint_positions(p, jnp.asarray(target)))
-        ax.plot(P[:, 0], P[:, 1], "--", color="k", lw=1.5, label="target q_d")
-    r = float(p.l1 + p.l2)
-    th = np.linspace(0, 2 * np.pi, 200)
-    ax.plot(r * np.cos(th), r * np.sin(th), color="grey", lw=0.5)
-    ax.plot(0, 0, "ks", ms=6)
-    ax.set_aspect("equal")
-    ax.set(xlabel="x [m]", ylabel="y [m]")
-    ax.grid(alpha=0.3)
 
 
 @jax.jit
@@ -88,9 +69,8 @@ def main(quick: bool = False, out: str | None = None) -> dict:
         tr, V, Vdot = jax.tree.map(np.asarray, run(ctrl))  # numpy from here: no eager jax ops
         t, q, e = np.asarray(tr.t), np.asarray(tr.q), np.asarray(tr.info["e"])
         V, Vdot = np.asarray(V), np.asarray(Vdot)
-        Vdot_num = np.gradient(V, t)
+        lyap, Vdot_num = lyapunov_check(t, V, Vdot)
         q_ss = np.asarray(_steady_state(p, a_hat, jnp.asarray(Kp), jnp.asarray(Q_D)))
-        inner = slice(2, -2)  # np.gradient is one-sided (first order) at the ends
         runs[name] = dict(tr=tr, V=V, Vdot=Vdot, Vdot_num=Vdot_num)
         rows.append(
             dict(
@@ -99,14 +79,9 @@ def main(quick: bool = False, out: str | None = None) -> dict:
                 final_error_rad=np.abs(e[-1]).tolist(),
                 predicted_steady_state_error_rad=np.abs(q_ss - Q_D).tolist(),
                 final_vs_predicted_rad=float(np.abs(q[-1] - q_ss).max()),
-                settling_2pct_s=_settling(t, e, np.abs(Q_D - Q0)),
+                settling_2pct_s=settling_time(t, e, Q_D - Q0),
                 max_torque_Nm=np.abs(np.asarray(tr.tau)).max(axis=0).tolist(),
-                V0=float(V[0]),
-                V_final=float(V[-1]),
-                V_max_increase=float(max(np.diff(V).max(), 0.0)),
-                Vdot_closed_vs_numerical_rel=float(
-                    np.abs(Vdot_num[inner] - Vdot[inner]).max() / np.abs(Vdot[inner]).max()
-                ),
+                **lyap,
                 diverged=bool(tr.diverged),
             )
         )
@@ -160,7 +135,18 @@ def main(quick: bool = False, out: str | None = None) -> dict:
     for ax, name in zip(axes, ("exact gravity compensation", "no gravity compensation"), strict=True):
         tr = runs[name]["tr"]
         idx = [int(round(s / dt)) for s in snap_t]
-        draw_arm(ax, p, np.asarray(tr.q)[idx], snap_t, target=Q_D, color=colors[name])
+        draw_arm(
+            ax,
+            p,
+            np.asarray(tr.q)[idx],
+            snap_t,
+            color=colors[name],
+            time_format="t = {:.2f} s",
+            times_in_legend=True,
+            fade=0.25,
+            target=Q_D,
+            reach=True,
+        )
         ax.set_title(f"{name}\nfinal error {np.abs(np.asarray(tr.info['e'][-1])).max():.1e} rad", fontsize=10)
         ax.set(xlim=(-0.3, 0.75), ylim=(-0.3, 0.75))
         ax.legend(fontsize=8, loc="lower right")
@@ -193,17 +179,5 @@ def main(quick: bool = False, out: str | None = None) -> dict:
     return result
 
 
-def _settling(t, e, size, band=0.02) -> float:
-    """Last time the error is outside +-band of the step size (any joint)."""
-    out = np.any(np.abs(e) > band * np.maximum(size, 1e-12), axis=1)
-    if out[-1]:
-        return float("inf")  # never settles into the band (steady-state error)
-    return float(t[np.where(out)[0].max() + 1]) if out.any() else 0.0
-
-
 if __name__ == "__main__":
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--quick", action="store_true")
-    ap.add_argument("--out", default=None)
-    a = ap.parse_args()
-    main(quick=a.quick, out=a.out)
+    cli(main)

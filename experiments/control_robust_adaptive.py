@@ -12,7 +12,6 @@ non-adaptive computed-torque baseline with the same wrong model (a_hat = 0.5 a).
 one compiled simulation (a `Bundle` of the controllers).
 """
 
-import argparse
 import sys
 from pathlib import Path
 
@@ -22,7 +21,7 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
-from _common import out_dir, write_json  # noqa: E402
+from _common import Bundle, cli, draw_arm, error_norm, lyapunov_check, out_dir, tracking_metrics, write_json  # noqa: E402
 
 import scarajax as sj  # noqa: E402
 from scarajax.control import adaptive_V, adaptive_Vdot  # noqa: E402
@@ -34,6 +33,7 @@ SM_PHIS = (0.0, 0.01, 0.05)  # boundary layers (rad/s); 0 = pure sgn
 AD_KD = np.array([20.0, 5.0])
 AD_GAMMA = np.array([0.5, 2.0, 0.5, 5.0, 5.0, 200.0, 50.0])
 ST_OMEGA, ST_P0, ST_LAMBDA_F = 10.0, 100.0, 20.0
+LATE_S = 2.0  # the "late" window: the last 2 s of a run
 
 
 def reference() -> sj.FourierSeries:
@@ -42,75 +42,6 @@ def reference() -> sj.FourierSeries:
         a=jnp.array([[0.4, 0.1], [0.3, -0.2]]),
         b=jnp.array([[0.0, 0.1], [0.2, 0.0]]),
         omega=2.0,
-    )
-
-
-class Bundle(sj.Controller):
-    """Several controllers in one compiled simulation, `index` picking the active one.
-
-    Compiling the closed loop dominates these short runs, and every controller type compiles
-    its own; a bundle compiles once. The state is the tuple of the members' states (the
-    inactive ones frozen), the diagnostics the union of the members' keys (zeros where a
-    member has none). `lax.switch` runs only the active member.
-    """
-
-    members: tuple
-    index: jax.Array
-
-    def init_state(self, q0, qd0):
-        return tuple(c.init_state(q0, qd0) for c in self.members)
-
-    def __call__(self, t, q, qd, z):
-        def branch(i):
-            def f():
-                tau, dz = self.members[i](t, q, qd, z[i])
-                zeros = [jax.tree.map(jnp.zeros_like, zj) for zj in z]
-                return tau, tuple(dz if j == i else zeros[j] for j in range(len(z)))
-
-            return f
-
-        return jax.lax.switch(self.index, [branch(i) for i in range(len(self.members))])
-
-    def diagnostics(self, t, q, qd, z):
-        shapes = {}
-        for c, zc in zip(self.members, z, strict=True):
-            shapes.update(jax.eval_shape(lambda c=c, zc=zc: c.diagnostics(t, q, qd, zc)))
-
-        def branch(i):
-            def f():
-                d = self.members[i].diagnostics(t, q, qd, z[i])
-                return {k: d[k] if k in d else jnp.zeros(v.shape, v.dtype) for k, v in shapes.items()}
-
-            return f
-
-        return jax.lax.switch(self.index, [branch(i) for i in range(len(self.members))])
-
-
-def draw_arm(ax, p, qs, times, *, color="tab:blue", label=None, ref_qs=None):
-    """Arm snapshots (base-elbow-tip), darker for later times; the reference pose dashed."""
-    for i, (q, t) in enumerate(zip(qs, times, strict=True)):
-        P = np.asarray(sj.joint_positions(p, jnp.asarray(q)))
-        alpha = 0.3 + 0.7 * i / max(len(qs) - 1, 1)
-        ax.plot(P[:, 0], P[:, 1], "-o", color=color, alpha=alpha, lw=2.5, ms=4, label=label if i == 0 else None)
-        ax.annotate(f"{t:.1f} s", P[-1], fontsize=7, xytext=(3, 3), textcoords="offset points")
-        if ref_qs is not None:
-            R = np.asarray(sj.joint_positions(p, jnp.asarray(ref_qs[i])))
-            ax.plot(R[:, 0], R[:, 1], "--", color="k", lw=1, label="reference pose" if i == 0 else None)
-    ax.plot(0, 0, "ks", ms=6)
-    ax.set_aspect("equal")
-    ax.set(xlabel="x [m]", ylabel="y [m]")
-    ax.grid(alpha=0.3)
-
-
-def _errors(tr, t1, late_s=2.0) -> dict:
-    t, e = np.asarray(tr.t), np.asarray(tr.info["e"])
-    en = np.linalg.norm(e, axis=1)
-    return dict(
-        rms_error_rad=float(np.sqrt(np.mean(en**2))),
-        max_error_last_2s_rad=float(en[t >= t1 - late_s].max()),
-        final_error_rad=float(en[-1]),
-        max_torque_Nm=np.abs(np.asarray(tr.tau)).max(axis=0).tolist(),
-        diverged=bool(tr.diverged),
     )
 
 
@@ -180,13 +111,13 @@ def main(quick: bool = False, out: str | None = None) -> dict:
         name = "sliding mode, sgn" if phi == 0 else f"sliding mode, boundary layer {phi}"
         tr, tips[name] = run(0, phi)
         tau, s = np.asarray(tr.tau), np.asarray(tr.info["s"])
-        late = np.asarray(tr.t) >= t1 - 2.0
+        late = np.asarray(tr.t) >= t1 - LATE_S
         sm[name] = tr
         # inside the layer tau ~ -(K / phi) s and M s_dot ~ tau: the layer's rate is the largest
         # eigenvalue of M^-1 K / phi, against RK4's stability limit 2.785 / dt on the real axis
         rates = np.asarray(layer_rates(tr.q, SM_K / phi)) if phi > 0 else np.array([np.inf])
         rows[name] = dict(
-            **_errors(tr, t1),
+            **tracking_metrics(tr, late_s=LATE_S),
             layer_rate_max_per_s=float(rates.max()),
             layer_rate_median_per_s=float(np.median(rates)),
             rk4_limit_per_s=2.785 / dt,
@@ -199,16 +130,10 @@ def main(quick: bool = False, out: str | None = None) -> dict:
     tr_ad, tips["Slotine-Li adaptive"] = run(1)
     V, Vdot = (np.asarray(v) for v in lyapunov(ad, tr_ad))  # saved at every step: V'(t) numerically
     t_ad = np.asarray(tr_ad.t)
-    Vdot_num = np.gradient(V, t_ad)
-    inner = slice(2, -2)
+    lyap, Vdot_num = lyapunov_check(t_ad, V, Vdot)
     ratio_ad = np.asarray(tr_ad.z) / a_np
     rows["Slotine-Li adaptive"] = dict(
-        **_errors(tr_ad, t1),
-        V0=float(V[0]),
-        V_final=float(V[-1]),
-        V_max_increase=float(max(np.diff(V).max(), 0.0)),
-        Vdot_closed_vs_numerical_rel=float(np.abs(Vdot_num[inner] - Vdot[inner]).max() / np.abs(Vdot).max()),
-        a_hat_over_a_final=ratio_ad[-1].tolist(),
+        **tracking_metrics(tr_ad, late_s=LATE_S), **lyap, a_hat_over_a_final=ratio_ad[-1].tolist()
     )
 
     # ---- 3. self-tuning: RLS on the filtered regressor + computed torque
@@ -216,12 +141,12 @@ def main(quick: bool = False, out: str | None = None) -> dict:
     ratio_st = np.asarray(tr_st.info["a_hat"]) / a_np
     t_st = np.asarray(tr_st.t)
     i5 = min(int(round(5.0 / dt)), len(t_st) - 1)
-    en_st = np.linalg.norm(np.asarray(tr_st.info["e"]), axis=1)
+    en_st = error_norm(tr_st)
     consistent = np.asarray(
         jax.jit(jax.vmap(lambda x: sj.is_physically_consistent(x, require_friction=False)))(tr_st.info["a_hat"])
     )
     rows["self-tuning (RLS + CT)"] = dict(
-        **_errors(tr_st, t1),
+        **tracking_metrics(tr_st, late_s=LATE_S),
         max_error_rad=float(en_st.max()),
         time_of_max_error_s=float(t_st[en_st.argmax()]),
         time_a_hat_physically_inconsistent_s=float((~consistent).sum() * dt),
@@ -233,7 +158,7 @@ def main(quick: bool = False, out: str | None = None) -> dict:
 
     # ---- 4. the non-adaptive baseline with the same wrong model
     tr_ct, _ = run(3)
-    rows["computed torque, fixed 0.5 a"] = _errors(tr_ct, t1)
+    rows["computed torque, fixed 0.5 a"] = tracking_metrics(tr_ct, late_s=LATE_S)
 
     # ---- figures
     sm_colors = dict(zip(sm, ("tab:red", "tab:orange", "tab:blue"), strict=True))
@@ -243,8 +168,7 @@ def main(quick: bool = False, out: str | None = None) -> dict:
         t = np.asarray(tr.t)
         w = (t >= win[0]) & (t <= win[1])
         lw = 0.6 if k == 0 else 0.9
-        en = np.linalg.norm(np.asarray(tr.info["e"]), axis=1)
-        axes[0, 0].semilogy(t, en, color=sm_colors[name], label=name)
+        axes[0, 0].semilogy(t, error_norm(tr), color=sm_colors[name], label=name)
         axes[0, 1].plot(t, np.asarray(tr.info["s"][:, 1]), color=sm_colors[name], lw=lw, label=name)
         for j in range(2):
             axes[1, j].plot(t, np.asarray(tr.tau[:, j]), color=sm_colors[name], lw=lw, label=name)
@@ -279,8 +203,7 @@ def main(quick: bool = False, out: str | None = None) -> dict:
         ("self-tuning (a_hat0 = 0.5 a)", tr_st, "tab:green"),
         ("computed torque, fixed a_hat = 0.5 a", tr_ct, "tab:gray"),
     ):
-        en = np.linalg.norm(np.asarray(tr.info["e"]), axis=1)
-        ax.semilogy(np.asarray(tr.t), np.maximum(en, 1e-14), color=c, label=name)
+        ax.semilogy(np.asarray(tr.t), np.maximum(error_norm(tr), 1e-14), color=c, label=name)
     ax.set(title="tracking error", xlabel="t [s]", ylabel="|e| [rad]")
     ax.legend(fontsize=8)
     ax = axes[0, 1]
@@ -347,7 +270,7 @@ def main(quick: bool = False, out: str | None = None) -> dict:
     for name, r in rows.items():
         tm = "/".join(f"{v:.0f}" for v in r["max_torque_Nm"])
         print(
-            f"{name:40s} {r['rms_error_rad']:9.2e} {r['max_error_last_2s_rad']:14.2e} "
+            f"{name:40s} {r['rms_error_rad']:9.2e} {r['max_error_late_rad']:14.2e} "
             f"{r['final_error_rad']:9.2e} {tm:>12s}"
         )
     for name in sm:
@@ -379,8 +302,4 @@ def main(quick: bool = False, out: str | None = None) -> dict:
 
 
 if __name__ == "__main__":
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--quick", action="store_true")
-    ap.add_argument("--out", default=None)
-    a = ap.parse_args()
-    main(quick=a.quick, out=a.out)
+    cli(main)

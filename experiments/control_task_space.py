@@ -13,7 +13,6 @@ Cases (exact model, task gains Kp = 100 1/s^2, Kd = 20 1/s, a 1-2 cm initial tip
   threshold 0.2 (|sin theta2| below it switches DLS on).
 """
 
-import argparse
 import sys
 from pathlib import Path
 
@@ -23,16 +22,17 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
-from _common import out_dir, write_json  # noqa: E402
+from _common import cli, draw_arm, draw_reach, out_dir, write_json  # noqa: E402
 
 import scarajax as sj  # noqa: E402
 
 KP, KD = np.array([100.0, 100.0]), np.array([20.0, 20.0])
 DQ0 = np.array([0.02, -0.03])  # initial joint offset from the reference's IK (rad)
 ANG = 0.5  # direction (rad) of the boundary cases
+ARM = dict(label="arm", time_format="{:.2f} s")  # how the arm snapshots are drawn
 
 
-class Path(sj.TaskReference):
+class TipPath(sj.TaskReference):
     """A `TaskCircle` or a `TaskLine`, picked by `use_line`: with one reference type, every
     case shares one compiled simulation (compiling dominates these short runs)."""
 
@@ -45,12 +45,12 @@ class Path(sj.TaskReference):
         return jax.tree.map(lambda u, v: jnp.where(self.use_line, v, u), c, ln)
 
 
-def _path(ref) -> Path:
+def _path(ref) -> TipPath:
     dummy_c = sj.TaskCircle(center=np.array([0.3, 0.2]), radius=0.1, omega=1.0)
     dummy_l = sj.TaskLine(p0=np.array([0.3, 0.2]), p1=np.array([0.4, 0.2]), T=1.0)
     if isinstance(ref, sj.TaskLine):
-        return Path(dummy_c, ref, jnp.asarray(True))
-    return Path(ref, dummy_l, jnp.asarray(False))
+        return TipPath(dummy_c, ref, jnp.asarray(True))
+    return TipPath(ref, dummy_l, jnp.asarray(False))
 
 
 def cases(reach: float) -> dict:
@@ -74,20 +74,8 @@ def cases(reach: float) -> dict:
     }
 
 
-def draw_arm(ax, p, qs, times, *, color="tab:blue"):
-    """Arm snapshots (base-elbow-tip), darker for later times, labelled with the time."""
-    for i, (q, t) in enumerate(zip(qs, times, strict=True)):
-        P = np.asarray(sj.joint_positions(p, jnp.asarray(q)))
-        alpha = 0.3 + 0.7 * i / max(len(qs) - 1, 1)
-        ax.plot(P[:, 0], P[:, 1], "-o", color=color, alpha=alpha, lw=2.5, ms=4, label="arm" if i == 0 else None)
-        ax.annotate(f"{t:.2f} s", P[-1], fontsize=7, xytext=(3, 3), textcoords="offset points")
-    ax.plot(0, 0, "ks", ms=6)
-
-
 def _workspace(ax, p):
-    th = np.linspace(0, 2 * np.pi, 400)
-    for r, ls in ((float(p.l1 + p.l2), "-"), (abs(float(p.l1 - p.l2)), "--")):
-        ax.plot(r * np.cos(th), r * np.sin(th), "k" + ls, lw=0.6)
+    draw_reach(ax, p, inner=True, lw=0.6, n=400)
     ax.set_aspect("equal")
     ax.set(xlabel="x [m]", ylabel="y [m]")
     ax.grid(alpha=0.3)
@@ -152,7 +140,7 @@ def main(quick: bool = False, out: str | None = None) -> dict:
         ax.plot(r["ref_p"][:, 0], r["ref_p"][:, 1], "k--", lw=1)
         ax.plot(r["tip"][:, 0], r["tip"][:, 1], color=c, lw=1.5, label=f"{name}: tip")
         idx = [int(round(v / (dt * save_every))) for v in (0.0, 0.75, 1.5)]
-        draw_arm(ax, p, np.asarray(r["tr"].q)[idx], np.asarray(r["tr"].t)[idx], color=c)
+        draw_arm(ax, p, np.asarray(r["tr"].q)[idx], np.asarray(r["tr"].t)[idx], color=c, **ARM)
     ax.plot([], [], "k--", lw=1, label="references")
     _workspace(ax, p)
     ax.set(xlim=(-0.15, 0.75), ylim=(-0.4, 0.6))
@@ -167,7 +155,7 @@ def main(quick: bool = False, out: str | None = None) -> dict:
     t_touch = np.pi / 2  # the reference is outermost at omega t = pi, omega = 2
     snaps = [0.0, t_touch - 0.25, t_touch + 0.25]
     idx = [min(int(round(s / dt_s)), len(r["tip"]) - 1) for s in snaps]
-    draw_arm(ax, p, np.asarray(r["tr"].q)[idx], np.asarray(r["tr"].t)[idx], color="tab:blue")
+    draw_arm(ax, p, np.asarray(r["tr"].q)[idx], np.asarray(r["tr"].t)[idx], color="tab:blue", **ARM)
     _workspace(ax, p)
     ax.set(xlim=(-0.05, 0.75), ylim=(-0.15, 0.6))
     ax.set_title("Circle tangent to the outer boundary\n(the elbow passes theta2 = 0 and changes branch)", fontsize=10)
@@ -260,8 +248,4 @@ def main(quick: bool = False, out: str | None = None) -> dict:
 
 
 if __name__ == "__main__":
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--quick", action="store_true")
-    ap.add_argument("--out", default=None)
-    a = ap.parse_args()
-    main(quick=a.quick, out=a.out)
+    cli(main)

@@ -9,7 +9,6 @@ the same for M(q) and the bias torques C qd + g.
 
 from __future__ import annotations
 
-import argparse
 import itertools
 import sys
 from pathlib import Path
@@ -17,7 +16,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
-from _common import out_dir, write_json  # noqa: E402
+from _common import cli, out_dir, write_json  # noqa: E402
 
 import scarajax as sj  # noqa: E402
 from scarajax.references import mujoco_terms, pinocchio_terms  # noqa: E402
@@ -78,8 +77,4 @@ def main(quick: bool = False, out: str | None = None) -> dict:
 
 
 if __name__ == "__main__":
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--quick", action="store_true")
-    ap.add_argument("--out", default=None)
-    a = ap.parse_args()
-    main(quick=a.quick, out=a.out)
+    cli(main)

@@ -19,7 +19,6 @@ and the gradient-norm-vs-horizon diagnostic with and without truncated backpropa
 
 from __future__ import annotations
 
-import argparse
 import sys
 import time
 from pathlib import Path
@@ -30,16 +29,15 @@ import jax.numpy as jnp  # noqa: E402
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 import optax  # noqa: E402
-from _common import out_dir, write_json  # noqa: E402
+from _common import cli, out_dir, write_json  # noqa: E402
 
 import scarajax as sj  # noqa: E402
-from scarajax.losses import Effort, Overshoot, TrackingError  # noqa: E402
-from scarajax.tuning import batch_loss, gradient_norm_vs_horizon, random_search, tune  # noqa: E402
+from scarajax.tuning import batch_loss  # noqa: E402
 
 MOVE = dict(q0=(0.0, 0.0), q1=(0.8, -0.6), T=0.5)
 HORIZON = 1.0
 TAU_MAX = (80.0, 40.0)
-LOSS = TrackingError() + 1e-6 * Effort() + 10.0 * Overshoot()
+LOSS = sj.TrackingError() + 1e-6 * sj.Effort() + 10.0 * sj.Overshoot()
 BOXES = {
     "computed_torque": {"Kp": (4.0, 2500.0), "Kd": (1.0, 150.0)},
     "sliding_mode": {"Lambda": (1.0, 50.0), "K": (0.5, 50.0)},
@@ -71,10 +69,10 @@ def main(quick: bool = False, out: str | None = None) -> dict:
     for ax, name in zip(axes[0], names, strict=True):
         c = controllers(a_hat)[name]
         t0 = time.perf_counter()
-        g = tune(c, plants, LOSS, optax.adam(0.25), steps=steps, q0=q0, **kw)
+        g = sj.tune(c, plants, LOSS, optax.adam(0.25), steps=steps, q0=q0, **kw)
         g_wall = time.perf_counter() - t0
         t0 = time.perf_counter()
-        rs = random_search(
+        rs = sj.random_search(
             c, plants, LOSS, BOXES[name], steps + 1, jax.random.key(2), q0=q0, batch_size=min(16, steps + 1), **kw
         )
         rs_wall = time.perf_counter() - t0
@@ -123,8 +121,8 @@ def main(quick: bool = False, out: str | None = None) -> dict:
     c = controllers(a_hat)["computed_torque"]
     horizons = [0.5, 1.0] if quick else [0.25, 0.5, 1.0, 2.0, 4.0]
     diag_kw = dict(dt=dt, q0=q0, save_every=5, tau_max=jnp.asarray(TAU_MAX), verbose=False)
-    full = gradient_norm_vs_horizon(c, p, LOSS, horizons, **diag_kw)
-    trunc = gradient_norm_vs_horizon(c, p, LOSS, horizons, truncate=int(round(0.25 / dt)), **diag_kw)
+    full = sj.gradient_norm_vs_horizon(c, p, LOSS, horizons, **diag_kw)
+    trunc = sj.gradient_norm_vs_horizon(c, p, LOSS, horizons, truncate=int(round(0.25 / dt)), **diag_kw)
     results["gradient_norm_vs_horizon"] = dict(full=full, truncated_0_25_s=trunc)
     write_json(path / "gain_tuning.json", results)
 
@@ -150,8 +148,4 @@ def main(quick: bool = False, out: str | None = None) -> dict:
 
 
 if __name__ == "__main__":
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--quick", action="store_true")
-    ap.add_argument("--out", default=None)
-    a = ap.parse_args()
-    main(quick=a.quick, out=a.out)
+    cli(main)

@@ -31,7 +31,6 @@ sampled-data control at 1 kHz with the torque held over each sample (`Sensor(vel
 
 from __future__ import annotations
 
-import argparse
 import sys
 import time
 from pathlib import Path
@@ -41,13 +40,9 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
-from _common import out_dir, write_json  # noqa: E402
+from _common import cli, out_dir, write_json  # noqa: E402
 
 import scarajax as sj  # noqa: E402
-from scarajax.equation_error import choose_band  # noqa: E402
-from scarajax.excitation import optimize_excitation, random_excitation, regressor_condition  # noqa: E402
-from scarajax.identification import fit_least_squares, fit_output_error, identify  # noqa: E402
-from scarajax.sequential import identify_sequential, sequential_tests  # noqa: E402
 
 NAMES = sj.BASE_PARAMETER_NAMES
 INERTIA = ("M12", "m11", "m22")
@@ -85,18 +80,18 @@ BANDS: dict = {}
 
 def choose_bands(traj, plant, key) -> None:
     ds = _measure(traj, key)
-    BANDS["zoh"] = choose_band(ds, torque_hold="zoh")
-    BANDS["sample"] = choose_band(ds, torque_hold="sample")
-    BANDS["oracle"] = choose_band(ds.replace(q=traj.q, qd=traj.qd, qdd=exact_qdd(plant, traj)))
+    BANDS["zoh"] = sj.choose_band(ds, torque_hold="zoh")
+    BANDS["sample"] = sj.choose_band(ds, torque_hold="sample")
+    BANDS["oracle"] = sj.choose_band(ds.replace(q=traj.q, qd=traj.qd, qdd=exact_qdd(plant, traj)))
 
 
 def ls_one(traj, key):
     """The library's default least squares on one noisy log, with its (HAC) standard errors."""
-    return fit_least_squares(_measure(traj, key), band=BANDS["zoh"], torque_hold="zoh", return_std=True)
+    return sj.fit_least_squares(_measure(traj, key), band=BANDS["zoh"], torque_hold="zoh", return_std=True)
 
 
 def fwls_one(traj, key):
-    return fit_least_squares(
+    return sj.fit_least_squares(
         _measure(traj, key), band=BANDS["zoh"], torque_hold="zoh", weights="per_joint", return_std=True
     )
 
@@ -104,15 +99,15 @@ def fwls_one(traj, key):
 def references_one(traj, plant, key):
     """The same log: LS with the torque uncentred, and LS with the exact q, qd, qdd (oracle)."""
     ds = _measure(traj, key)
-    a_sample = fit_least_squares(ds, band=BANDS["sample"], torque_hold="sample")
-    a_oracle = fit_least_squares(ds.replace(q=traj.q, qd=traj.qd, qdd=exact_qdd(plant, traj)), band=BANDS["oracle"])
+    a_sample = sj.fit_least_squares(ds, band=BANDS["sample"], torque_hold="sample")
+    a_oracle = sj.fit_least_squares(ds.replace(q=traj.q, qd=traj.qd, qdd=exact_qdd(plant, traj)), band=BANDS["oracle"])
     return a_sample, a_oracle
 
 
 def make_oe_one(steps, residual_model):
     def oe_one(traj, key, a_start):
         """Output error on the log of `key`, from `a_start` (its LS estimate)."""
-        return fit_output_error(
+        return sj.fit_output_error(
             _measure(traj, key),
             a_start,
             dt=DT,
@@ -198,13 +193,13 @@ def main(quick: bool = False, out: str | None = None) -> dict:
 
     # --- excitation: a random Fourier series (one period = the log) and its optimized version
     log("optimizing the excitation")
-    ref_rand = random_excitation(jax.random.key(1), harmonics=5, omega=2 * np.pi / T)
+    ref_rand = sj.random_excitation(jax.random.key(1), harmonics=5, omega=2 * np.pi / T)
     t0 = time.perf_counter()
-    ref_opt, cond_hist = optimize_excitation(ref_rand, duration=T, steps=exc_steps)
+    ref_opt, cond_hist = sj.optimize_excitation(ref_rand, duration=T, steps=exc_steps)
     timings["optimize_excitation_s (incl. compile)"] = time.perf_counter() - t0
     grid = jnp.linspace(0.0, T, 400)
     cond_design = dict(
-        random=float(regressor_condition(ref_rand, grid)), optimized=float(regressor_condition(ref_opt, grid))
+        random=float(sj.regressor_condition(ref_rand, grid)), optimized=float(sj.regressor_condition(ref_opt, grid))
     )
 
     # --- logs: one jitted simulation, re-used for every arm and excitation (same shapes) -----
@@ -231,7 +226,7 @@ def main(quick: bool = False, out: str | None = None) -> dict:
         (f"random_{i}", pa, tr, a) for i, (pa, tr, a) in enumerate(zip(arm_list, trajs_arms, a_arms, strict=True))
     ]
     for name, plant, tr, a in cases:
-        res = identify(sj.Dataset.from_trajectory(tr, qdd=exact_qdd(plant, tr)))
+        res = sj.identify(sj.Dataset.from_trajectory(tr, qdd=exact_qdd(plant, tr)))
         noise_free[name] = dict(rel_err=rel_err(res.a, a), condition_number=float(res.condition_number))
     nf_max = max(float(v["rel_err"].max()) for v in noise_free.values())
 
@@ -260,12 +255,12 @@ def main(quick: bool = False, out: str | None = None) -> dict:
         for counts, qlabel in ((None, "exact q"), (COUNTS, "2^16 counts")):
             ds0 = sj.measure(tr, keys[0], counts_per_rev=counts, torque_noise=0.0)
             for hold, hlabel in (("sample", "as logged"), ("zoh", "centred")):
-                a0 = fit_least_squares(ds0, torque_hold=hold)
+                a0 = sj.fit_least_squares(ds0, torque_hold=hold)
                 rows[f"{hlabel}, {qlabel}"] = np.asarray(a0) / a_ref - 1
         decomposition[name] = rows
 
-    one = identify(_measure(traj, keys[0]))
-    one_rand = identify(_measure(traj_rand, keys[0]))
+    one = sj.identify(_measure(traj, keys[0]))
+    one_rand = sj.identify(_measure(traj_rand, keys[0]))
     cond_log = dict(random=float(one_rand.condition_number), optimized=float(one.condition_number))
 
     oe = {}
@@ -296,8 +291,8 @@ def main(quick: bool = False, out: str | None = None) -> dict:
     if not quick:
         log("sequential identification")
         t0 = time.perf_counter()
-        tests = sequential_tests(p, jax.random.key(7), counts_per_rev=COUNTS, torque_noise=TORQUE_NOISE)
-        a_seq, details = identify_sequential(tests, window=WINDOW, order=ORDER)
+        tests = sj.sequential_tests(p, jax.random.key(7), counts_per_rev=COUNTS, torque_noise=TORQUE_NOISE)
+        a_seq, details = sj.identify_sequential(tests, window=WINDOW, order=ORDER)
         timings["sequential_s (incl. compile)"] = time.perf_counter() - t0
         seq = dict(a=np.asarray(a_seq), rel_err=rel_err(a_seq, a_true), consistent=bool(details["consistent"]))
     timings["total_until_report_s"] = time.perf_counter() - t_start
@@ -539,8 +534,4 @@ def main(quick: bool = False, out: str | None = None) -> dict:
 
 
 if __name__ == "__main__":
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--quick", action="store_true")
-    ap.add_argument("--out", default=None)
-    a = ap.parse_args()
-    main(quick=a.quick, out=a.out)
+    cli(main)

@@ -28,7 +28,6 @@ warning, and among the seeds that did not, the fraction with |error| <= 2 standa
 
 from __future__ import annotations
 
-import argparse
 import sys
 import time
 import warnings
@@ -38,10 +37,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
-from _common import out_dir, write_json  # noqa: E402
+from _common import cli, option, out_dir, write_json  # noqa: E402
 
 import scarajax as sj  # noqa: E402
-from scarajax.identification import IdentificationWarning  # noqa: E402
 from scarajax.references import mujoco_log  # noqa: E402
 
 NAMES = sj.BASE_PARAMETER_NAMES
@@ -100,7 +98,7 @@ def _measure(truth, cfg, seed: int) -> sj.Dataset:
 
 def _fit(ds, method):
     with warnings.catch_warnings():
-        warnings.simplefilter("ignore", IdentificationWarning)
+        warnings.simplefilter("ignore", sj.IdentificationWarning)
         try:
             r = sj.identify(ds, method)
         except ValueError as err:  # unexcited directions: the verdict is a refusal
@@ -171,10 +169,13 @@ def main(quick: bool = False, out: str | None = None, seeds: int | None = None, 
 
 
 if __name__ == "__main__":
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--quick", action="store_true")
-    ap.add_argument("--seeds", type=int, default=None)
-    ap.add_argument("--out", default=None)
-    ap.add_argument("--methods", default=",".join(METHODS), help="comma-separated, default both")
-    a = ap.parse_args()
-    main(quick=a.quick, out=a.out, seeds=a.seeds, methods=tuple(a.methods.split(",")))
+    cli(
+        main,
+        option("--seeds", type=int, default=None, help="noise seeds per cell (default: 3 with --quick, else 100)"),
+        option(
+            "--methods",
+            type=lambda s: tuple(s.split(",")),
+            default=METHODS,
+            help=f"comma-separated, default {','.join(METHODS)}",
+        ),
+    )

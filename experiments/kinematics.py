@@ -6,7 +6,6 @@ kinematics branches drawn on the arm.
 
 from __future__ import annotations
 
-import argparse
 import sys
 from pathlib import Path
 
@@ -15,7 +14,7 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
-from _common import out_dir, write_json  # noqa: E402
+from _common import cli, draw_reach, out_dir, write_json  # noqa: E402
 
 import scarajax as sj  # noqa: E402
 
@@ -33,9 +32,7 @@ def main(quick: bool = False, out: str | None = None) -> dict:
     l1, l2 = float(p.l1), float(p.l2)
     fig, ax = plt.subplots(figsize=(6, 6))
     sc = ax.scatter(tips[:, 0], tips[:, 1], c=w, s=2, cmap="viridis")
-    for r, ls in ((l1 + l2, "-"), (abs(l1 - l2), "--")):
-        t = np.linspace(0, 2 * np.pi, 200)
-        ax.plot(r * np.cos(t), r * np.sin(t), "k" + ls, lw=1)
+    draw_reach(ax, p, inner=True)
     ax.set_aspect("equal")
     ax.set(title="Workspace: |l1-l2| <= L <= l1+l2, colour = |det J|", xlabel="x [m]", ylabel="y [m]")
     fig.colorbar(sc, ax=ax, label="manipulability |det J| [m^2]")
@@ -76,8 +73,7 @@ def main(quick: bool = False, out: str | None = None) -> dict:
         ax.plot(*xy, "kx", ms=10)
     handles, labels = ax.get_legend_handles_labels()
     ax.legend(handles[:2], labels[:2], loc="lower left")
-    t = np.linspace(0, 2 * np.pi, 200)
-    ax.plot((l1 + l2) * np.cos(t), (l1 + l2) * np.sin(t), "k-", lw=0.5)
+    draw_reach(ax, p, lw=0.5)
     ax.set_aspect("equal")
     ax.set(title="Inverse kinematics: both elbow branches", xlabel="x [m]", ylabel="y [m]")
     fig.savefig(path / "ik_branches.png", dpi=120)
@@ -95,8 +91,4 @@ def main(quick: bool = False, out: str | None = None) -> dict:
 
 
 if __name__ == "__main__":
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--quick", action="store_true")
-    ap.add_argument("--out", default=None)
-    a = ap.parse_args()
-    main(quick=a.quick, out=a.out)
+    cli(main)

@@ -14,7 +14,6 @@ eigenvector (alpha > |lambda_s|, no sliding), and the boundary-layer version.
 
 from __future__ import annotations
 
-import argparse
 import sys
 from pathlib import Path
 
@@ -24,10 +23,10 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
-from _common import out_dir, write_json  # noqa: E402
+from _common import cli, out_dir, write_json  # noqa: E402
 from matplotlib.colors import ListedColormap  # noqa: E402
 
-from scarajax.control.sliding_example import SecondOrderSlidingExample  # noqa: E402
+import scarajax as sj  # noqa: E402
 
 A, K, ALPHA = 1.0, 4.0, 0.8
 PHI = 0.1  # boundary layer (1/s), the sector |S| < PHI |x1|
@@ -71,9 +70,9 @@ def main(quick: bool = False, out: str | None = None) -> dict:
     path = out_dir("sliding_phase_plane", out)
     t1, dt = (8.0, 1e-3) if quick else (15.0, 1e-3)
     n0 = 8 if quick else 12
-    ex = SecondOrderSlidingExample(A, K, ALPHA)
-    steep = SecondOrderSlidingExample(A, K, 2.0)  # alpha > |lambda_s| = 1.56: no sliding
-    smooth = SecondOrderSlidingExample(A, K, ALPHA, boundary_layer=PHI)
+    ex = sj.SecondOrderSlidingExample(A, K, ALPHA)
+    steep = sj.SecondOrderSlidingExample(A, K, 2.0)  # alpha > |lambda_s| = 1.56: no sliding
+    smooth = sj.SecondOrderSlidingExample(A, K, ALPHA, boundary_layer=PHI)
     x0s = jnp.asarray(initial_states(n0))
 
     @eqx.filter_jit
@@ -271,8 +270,4 @@ def main(quick: bool = False, out: str | None = None) -> dict:
 
 
 if __name__ == "__main__":
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--quick", action="store_true")
-    ap.add_argument("--out", default=None)
-    a = ap.parse_args()
-    main(quick=a.quick, out=a.out)
+    cli(main)

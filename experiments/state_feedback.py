@@ -13,7 +13,6 @@ prediction x(t) = A_cl^-1 (exp(A_cl t) - I) B S_D r.
 
 from __future__ import annotations
 
-import argparse
 import sys
 from pathlib import Path
 
@@ -23,11 +22,10 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
-from _common import out_dir, write_json  # noqa: E402
+from _common import cli, out_dir, settling_time, write_json  # noqa: E402
 
 import scarajax as sj  # noqa: E402
-from scarajax.control.linear import closed_loop, linearize  # noqa: E402
-from scarajax.simulation import simulate  # noqa: E402
+from scarajax.control.linear import closed_loop  # noqa: E402
 
 Q_LQR = np.diag([400.0, 400.0, 1.0, 1.0])
 R_LQR = np.eye(2)
@@ -50,14 +48,6 @@ def _linear_step(lin, F, S_D, r, ts):
     return np.asarray(jax.vmap(x_at)(ts)[:, :2])
 
 
-def _settling(t, y, target, start, band=0.02) -> float:
-    """Last time the response is outside +-band of the step (per joint, worst joint)."""
-    size = np.abs(target - start)
-    out = np.abs(y - target) > band * np.maximum(size, 1e-12)
-    outside = np.any(out, axis=1)
-    return float(t[np.where(outside)[0].max() + 1]) if outside.any() else 0.0
-
-
 def main(quick: bool = False, out: str | None = None) -> dict:
     p = sj.default_arm()
     path = out_dir("state_feedback", out)
@@ -68,11 +58,11 @@ def main(quick: bool = False, out: str | None = None) -> dict:
     # 1. Open-loop poles: gravity stiffness at three poses, and K = 0 under compensation.
     poses = {"hanging [-pi/2, 0]": [-np.pi / 2, 0.0], "q_op [0.6, 0.4]": q_op, "upright [pi/2, 0]": [np.pi / 2, 0.0]}
     open_loop = {
-        f"gravity, {k}": np.linalg.eigvals(np.asarray(linearize(p, jnp.asarray(v)).A)) for k, v in poses.items()
+        f"gravity, {k}": np.linalg.eigvals(np.asarray(sj.linearize(p, jnp.asarray(v)).A)) for k, v in poses.items()
     }
-    lin = linearize(p, q_op, gravity_compensated=True)
+    lin = sj.linearize(p, q_op, gravity_compensated=True)
     open_loop["compensated (K = 0), q_op"] = np.linalg.eigvals(np.asarray(lin.A))
-    exact = linearize(p, q_op, gravity_compensated=True, exact=True)
+    exact = sj.linearize(p, q_op, gravity_compensated=True, exact=True)
     spec_vs_exact = float(jnp.max(jnp.abs(exact.A - lin.A)) / jnp.max(jnp.abs(lin.A)))
 
     # 2. Designs on the compensated model.
@@ -106,7 +96,7 @@ def main(quick: bool = False, out: str | None = None) -> dict:
     # 3. Step responses of the nonlinear arm. One compilation per controller structure.
     @eqx.filter_jit
     def run(controller, q0):
-        return simulate(p, controller, q0, jnp.zeros(2), t1=t1, dt=dt, save_every=save_every)
+        return sj.simulate(p, controller, q0, jnp.zeros(2), t1=t1, dt=dt, save_every=save_every)
 
     designs = {"pole placement": dict(poles=POLES), "LQR": dict(Q=Q_LQR, R=R_LQR)}
     runs = []
@@ -130,7 +120,7 @@ def main(quick: bool = False, out: str | None = None) -> dict:
                     design=name,
                     observer=observer,
                     step_rad=step,
-                    settling_2pct_s=_settling(t, q, np.asarray(q_d), np.asarray(q_op)),
+                    settling_2pct_s=settling_time(t, q - np.asarray(q_d), np.asarray(r)),
                     overshoot_pct=float(100 * np.max((q - np.asarray(q_op)) / np.asarray(r) - 1)),
                     final_error_rad=float(np.abs(q[-1] - np.asarray(q_d)).max()),
                     max_dev_from_linear_rad=float(np.abs(q - lin_pred).max()),
@@ -197,8 +187,4 @@ def main(quick: bool = False, out: str | None = None) -> dict:
 
 
 if __name__ == "__main__":
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--quick", action="store_true")
-    ap.add_argument("--out", default=None)
-    a = ap.parse_args()
-    main(quick=a.quick, out=a.out)
+    cli(main)
