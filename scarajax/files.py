@@ -421,17 +421,26 @@ def _same(a: PathLike, b: PathLike) -> bool:
         return False
 
 
+_SUFFIXES = {
+    "json": (".json",),
+    "mjcf": (".xml", ".mjcf"),
+    "log": (".csv", ".npz"),
+    "figure": (".png", ".pdf", ".svg", ".jpg", ".jpeg"),
+}
+
+
 def _looks_like(path: Path, kind: str) -> bool:
     """Whether the existing file `path` is of the kind `kind` ("json", "mjcf", "log", "figure",
     "text"), so that writing a new one over it replaces a file of the same kind. An empty file
-    is of every kind."""
+    is of the kind its suffix names (or of any kind without a suffix)."""
     try:
         with open(path, "rb") as f:
             head = f.read(1 << 16)
     except OSError:
         return False
-    if not head.strip():
-        return True
+    if not head.strip():  # an empty file loses nothing, if its name is of the kind
+        suffixes = _SUFFIXES.get(kind)
+        return suffixes is None or path.suffix.lower() in suffixes or not path.suffix
     if kind == "json":
         try:
             json.loads(path.read_bytes().decode("utf-8-sig"))
