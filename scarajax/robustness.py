@@ -4,7 +4,8 @@ A draw perturbs the nominal arm's physical parameters by relative amounts, adds 
 the tip, and gives the sampled-data sensor its own noise. [`monte_carlo`][] simulates the
 drawn plants in closed loop as one jit-compiled, vmapped batch per chunk, reduces every run
 inside the chunk to a few numbers (RMS, maximum and final tracking error, peak torque, a
-divergence flag), and keeps only those and their summary, so `n = 10^6` runs in bounded memory.
+divergence flag and time), and keeps only those and their summary, so `n = 10^6` runs in
+bounded memory.
 
 **Draws.** Sample `i` depends only on `(key, i)` (through `jax.random.fold_in` of the key's
 two streams, parameters and sensor noise, with `i`), never on the chunk it falls in or on the
@@ -356,36 +357,49 @@ def tracking_error(traj: Trajectory, plant: ArmParams) -> Float[Array, "n k"]:
 
 
 def trajectory_metrics(traj: Trajectory, plant: ArmParams, *, max_state: float = 1e4) -> dict[str, Array]:
-    r"""Reduce one simulated run to the numbers of [`METRICS`][] plus `diverged` and `solver_ok`.
+    r"""Reduce one simulated run to the numbers of [`METRICS`][] plus `diverged`, `solver_ok`
+    and `t_diverged`.
 
     With $e_k$ the norm of the tracking error (see [`tracking_error`][]) at the saved times:
     `rms_error` $= \sqrt{\mathrm{mean}_k\, e_k^2}$, `max_error` $= \max_k e_k$, `final_error`
     the last $e_k$, `peak_torque` $= \max_{k,j} |\tau_{kj}|$ (the applied, saturated torque).
 
-    A run that diverged is measured over the saved times before it left the state bound
-    `max_state` or became non-finite, so every metric is finite (its `final_error` is the
-    error at the last such time); the `diverged` flag tells it apart.
+    A run that diverged (`traj.diverged`, or a saved state beyond `max_state`, a non-finite
+    torque or tracking error) or whose solver failed (`traj.solver_ok` false) has every metric
+    NaN and `diverged` true: it did not track, and a number measured over its part before the
+    failure (often a single sample, with zero error) would read as a perfect run. `t_diverged`
+    is the first saved time at which the state, the applied torque or the tracking error was
+    non-finite or the state beyond `max_state`; NaN for a run that left no such saved state.
+    Gradients stay NaN-free for the runs that did not fail.
     """
     q, qd, tau = traj.q, traj.qd, traj.tau
     valid = jnp.all(jnp.isfinite(q), -1) & jnp.all(jnp.isfinite(qd), -1) & jnp.all(jnp.isfinite(tau), -1)
     valid = valid & (jnp.max(jnp.abs(q), -1) <= max_state) & (jnp.max(jnp.abs(qd), -1) <= max_state)
+    for leaf in jax.tree.leaves(traj.z):
+        valid = valid & jnp.all(jnp.isfinite(leaf), axis=tuple(range(1, jnp.ndim(leaf))))
     e = tracking_error(traj, plant)
-    e = jnp.where(valid[:, None] & jnp.isfinite(e), e, 0.0)
+    valid = valid & jnp.all(jnp.isfinite(e), -1)  # a NaN target is no zero error
+    e = jnp.where(valid[:, None], e, 0.0)
     e2 = jnp.sum(e**2, -1)
     e2_safe = jnp.where(e2 > 0, e2, 1.0)  # double where: a NaN-free gradient of the norm at 0
     en = jnp.where(e2 > 0, jnp.sqrt(e2_safe), 0.0)
     count = jnp.maximum(jnp.sum(valid), 1)
     ms = jnp.sum(e2) / count
     rms = jnp.where(ms > 0, jnp.sqrt(jnp.where(ms > 0, ms, 1.0)), 0.0)
-    last = valid.shape[0] - 1 - jnp.argmax(valid[::-1])
     peak = jnp.max(jnp.where(valid[:, None], jnp.abs(tau), 0.0))
+    left = jnp.any(~valid)  # a saved state beyond this call's max_state also counts as diverged
+    diverged = traj.diverged | left
+    failed = diverged | ~traj.solver_ok
+    nan = jnp.asarray(jnp.nan, rms.dtype)
+    t_div = jnp.where(left, traj.t.astype(rms.dtype)[jnp.argmax(~valid)], nan)
     return dict(
-        rms_error=rms,
-        max_error=jnp.max(en),
-        final_error=en[last],
-        peak_torque=peak,
-        diverged=traj.diverged,
+        rms_error=jnp.where(failed, nan, rms),
+        max_error=jnp.where(failed, nan, jnp.max(en)),
+        final_error=jnp.where(failed, nan, en[-1]),
+        peak_torque=jnp.where(failed, nan, peak),
+        diverged=diverged,
         solver_ok=traj.solver_ok,
+        t_diverged=t_div,
     )
 
 
@@ -542,20 +556,27 @@ def summarize(
 ) -> dict[str, Any]:
     """The summary of per-sample results (as in `MonteCarloResult.summary`).
 
-    `success`: neither diverged nor failed in the solver, and `final_error < tolerance`. The
-    metric statistics (mean, standard deviation, min, quantiles, max) are over the runs that
-    neither diverged nor failed (`metrics_n` of them); `None` where there are none.
+    `success`: neither diverged nor failed in the solver, and `final_error < tolerance`; a
+    diverged or failed run counts as a failure in `success_rate`. `n_diverged` and
+    `n_solver_failed` count those runs, `n_failed` the runs that did either. The metric
+    statistics (mean, standard deviation, min, quantiles, max) are over the runs that neither
+    diverged nor failed and whose value is finite (`n` of them per metric, `metrics_n` runs
+    that neither diverged nor failed); `None` where there are none. A diverged run's metrics
+    are NaN ([`trajectory_metrics`][]) and never enter them.
     """
     diverged = np.asarray(samples["diverged"], bool)
     solver_ok = np.asarray(samples["solver_ok"], bool)
     n = int(diverged.size)
     ok = ~diverged & solver_ok
-    success = ok & (np.asarray(samples["final_error"]) < tolerance)
+    final = np.asarray(samples["final_error"], np.float64)
+    success = ok & np.isfinite(final) & (final < tolerance)
     stats = {}
     for m in METRICS:
-        x = np.asarray(samples[m], np.float64)[ok]
+        x = np.asarray(samples[m], np.float64)
+        x = x[ok & np.isfinite(x)]
         if x.size == 0:
             stats[m] = {k: None for k in ("mean", "std", "min", *map(quantile_name, quantiles), "max")}
+            stats[m]["n"] = 0
             continue
         qs = np.quantile(x, list(quantiles))
         stats[m] = dict(
@@ -564,6 +585,7 @@ def summarize(
             min=float(x.min()),
             **{quantile_name(q): float(v) for q, v in zip(quantiles, qs, strict=True)},
             max=float(x.max()),
+            n=int(x.size),
         )
     out = dict(
         n=n,
@@ -573,9 +595,14 @@ def summarize(
         n_diverged=int(diverged.sum()),
         diverged_rate=float(diverged.mean()),
         n_solver_failed=int((~solver_ok).sum()),
+        n_failed=int((~ok).sum()),
         metrics_n=int(ok.sum()),
         metrics=stats,
     )
+    if "t_diverged" in samples:
+        td = np.asarray(samples["t_diverged"], np.float64)[diverged]
+        td = td[np.isfinite(td)]
+        out["t_diverged_min"] = float(td.min()) if td.size else None
     if "resampled" in samples:
         out["draws"] = dict(
             n_resampled=int(np.sum(samples["resampled"])),
@@ -590,10 +617,12 @@ class MonteCarloResult:
     """The outcome of [`monte_carlo`][] for one controller.
 
     **Fields:**
-    - `samples`: name -> `(n,)` NumPy array: the [`METRICS`][], `diverged`, `solver_ok`,
+    - `samples`: name -> `(n,)` NumPy array: the [`METRICS`][] (NaN for a run that diverged
+      or whose solver failed), `diverged`, `t_diverged` (s, NaN where none), `solver_ok`,
       `success`, and for drawn plants `payload` (kg), `resampled`, `clipped`.
-    - `summary`: a plain dict (see [`summarize`][]): success rate, divergence count, per-metric
-      mean, standard deviation, quantiles and maximum.
+    - `summary`: a plain dict (see [`summarize`][]): success rate (a diverged run is a
+      failure), divergence and solver-failure counts, per-metric mean, standard deviation,
+      quantiles and maximum over the runs that did not fail.
     - `config`: the run's settings; `timing`: wall times (s), `first_chunk_s` including the
       compilation (when not cached from an earlier call, nor done ahead by `memory_analysis`).
     - `resources`: `per_sample_host_bytes` (the per-sample arrays of all controllers kept on
@@ -716,7 +745,8 @@ def monte_carlo(
       `timing["compile_s"]`, apart from the run's.
 
     **Returns:** a [`MonteCarloResult`][], or a dict of them for a dict of controllers.
-    A diverging sample is flagged in `samples["diverged"]` and leaves the others untouched.
+    A diverging sample is flagged in `samples["diverged"]` (with `samples["t_diverged"]`), its
+    metrics are NaN, and it leaves the others untouched.
     """
     func = "monte_carlo"
     single = not isinstance(controller, Mapping)
@@ -844,7 +874,7 @@ def monte_carlo(
         s = dict(out[name])
         if plants is None:
             s.update(draws)
-        s["success"] = ~s["diverged"] & s["solver_ok"] & (s["final_error"] < tolerance)
+        s["success"] = ~s["diverged"] & s["solver_ok"] & (np.nan_to_num(s["final_error"], nan=np.inf) < tolerance)
         cfg = dict(config, controller=type(controllers[name]).__name__)
         cfg["q0"], cfg["qd0"] = (np.asarray(x).tolist() for x in starts[name])
         results[name] = MonteCarloResult(

@@ -24,13 +24,19 @@ diffrax solve whose state is the whole batch, the per-arm vector field `vmap`ped
 ODE term. With fixed steps both give the same numbers; which is faster depends on the batch
 size and the controller, and `experiments/bench_throughput.py` measures both side by side
 (at B = 256 passive rollouts on the 2-core CPU here, `jax.vmap(simulate)` was the faster).
-With an adaptive step-size controller the batched solve takes, for every member, the steps
-the hardest member needs (the error norm is taken over the whole batch), and `vmap` over
-`diffeqsolve` also runs in lockstep; neither lets one member step independently.
+With an adaptive step-size controller (anything but `diffrax.ConstantStepSize` or
+`diffrax.StepTo`) one solve over the whole batch would take the error norm over the whole
+batch, so one stiff member would set the steps of all and its step-count failure would fail
+them all; [`simulate_batch`][] then runs `jax.vmap` of the single-arm solve instead, in which
+every member keeps its own step size, step count and solver status (a member that is done
+idles while the others go on), and gives the numbers of its own run.
 
 **Divergence.** A run whose state becomes non-finite or leaves `|q|, |qd| <= max_state` is
 frozen where it left (its derivative is set to zero through a double `where`, so no NaN
-reaches the other members of a batch or the gradients) and flagged in `Trajectory.diverged`.
+reaches the other members of a batch or the gradients) and flagged in `Trajectory.diverged`;
+so is a run whose applied torque is non-finite at a saved time (a NaN target, a NaN gain).
+A concrete non-finite `q0` or `qd0` is refused with a `ValueError`; under `jit`/`vmap` such a
+run is flagged diverged from `t = 0`.
 
 **Gradients** flow through `simulate` with respect to the plant parameters, the controller's
 gains and the initial state, by diffrax's default adjoint (recursive checkpointing), which is
@@ -247,11 +253,29 @@ def _steps(t1, dt, save_every) -> tuple[int, int, float, float]:
     return n_steps, n_saves, t1, dt
 
 
-def _state(x: ArrayLike, name: str) -> Array:
+def _state(x: ArrayLike, name: str, func: str = "simulate", shape: tuple[int, ...] = (2,)) -> Array:
     x = jnp.asarray(x)
-    if x.shape != (2,):
-        raise ValueError(f"simulate: {name} must have shape (2,) for one arm; got shape {x.shape}")
+    if x.shape != shape:
+        one = " for one arm" if func == "simulate" else ""
+        raise ValueError(f"{func}: {name} must have shape {shape}{one}; got shape {x.shape}")
+    v = concrete_or_none(x)
+    if v is not None and not np.all(np.isfinite(v)):
+        raise ValueError(f"{func}: {name} must be finite; got {name}={v.tolist()}")
     return x if jnp.issubdtype(x.dtype, jnp.floating) else x.astype(jnp.result_type(float))
+
+
+def _check_tau_max(tau_max, func: str = "simulate") -> None:
+    """`tau_max`: `None`, a positive scalar or a positive `(2,)` (one bound per joint)."""
+    if tau_max is None:
+        return
+    shape = jnp.shape(tau_max)
+    if shape not in ((), (2,)):
+        raise ValueError(
+            f"{func}: tau_max must be a scalar or have shape (2,) (one bound per joint); got shape {shape}"
+        )
+    tm = concrete_or_none(tau_max)
+    if tm is not None and not np.all(np.asarray(tm) > 0):
+        raise ValueError(f"{func}: tau_max must be positive; got {np.asarray(tm).tolist()}")
 
 
 def _saturate(tau: Array, tau_max) -> Array:
@@ -408,20 +432,25 @@ def _solve_continuous(
     return ts, ys, jnp.all(oks)
 
 
-def _check_plant(plant) -> None:
-    """One arm: `ArmParams` without batch axes, or a base-parameter vector `(7,)`."""
+def _check_plant(plant):
+    """One arm: `ArmParams` without batch axes, or a base-parameter vector `(7,)` (an integer
+    vector is cast to the default float type); returns the plant."""
     if isinstance(plant, ArmParams):
         if plant.batch_shape != ():
             raise ValueError(
                 f"simulate: plant is a batch with shape {plant.batch_shape}; use simulate_batch or jax.vmap"
             )
+        return plant
     elif isinstance(plant, (jax.Array, np.ndarray)):
         # the motion depends on the arm only through its base parameters, so an identified
         # model `a` (7,) can be simulated directly
-        if plant.shape != (7,) or not jnp.issubdtype(plant.dtype, jnp.floating):
+        real = jnp.issubdtype(plant.dtype, jnp.floating) or jnp.issubdtype(plant.dtype, jnp.integer)
+        if plant.shape != (7,) or not real:
             raise ValueError(
-                f"simulate: plant as a base-parameter vector must be a float array of shape (7,); got {plant.shape}"
+                "simulate: plant as a base-parameter vector must be a real array of shape (7,); "
+                f"got {plant.dtype} array of shape {plant.shape}"
             )
+        return plant if jnp.issubdtype(plant.dtype, jnp.floating) else jnp.asarray(plant, jnp.result_type(float))
     else:
         raise ValueError(
             f"simulate: plant must be ArmParams or a base-parameter vector (7,), got {type(plant).__name__}"
@@ -469,7 +498,7 @@ def simulate(
     `save_every > 1`, `"zoh"` for a sampled-data run saved every step. Never raises for a
     diverging run: check `traj.diverged`.
     """
-    _check_plant(plant)
+    plant = _check_plant(plant)
     return _simulate(
         plant,
         controller,
@@ -563,10 +592,7 @@ def _simulate(
     adjoint = diffrax.RecursiveCheckpointAdjoint() if adjoint is None else adjoint
     if sensor is not None and not isinstance(sensor, Sensor):
         raise ValueError(f"simulate: sensor must be a Sensor or None; got {type(sensor).__name__}")
-    if tau_max is not None:
-        tm = concrete_or_none(tau_max)
-        if tm is not None and not np.all(np.asarray(tm) > 0):
-            raise ValueError(f"simulate: tau_max must be positive; got {np.asarray(tm).tolist()}")
+    _check_tau_max(tau_max)
 
     if batch is None:
         ax_p = ax_c = ax_q = ax_qd = None
@@ -574,14 +600,33 @@ def _simulate(
         q0, qd0 = _state(q0, "q0"), _state(qd0, "qd0")
     else:
         (ax_p, ax_c, ax_q, ax_qd), B = batch
-        q0, qd0 = jnp.asarray(q0), jnp.asarray(qd0)
-        for name, x, ax in (("q0", q0, ax_q), ("qd0", qd0, ax_qd)):
-            want = (B, 2) if ax is not None else (2,)
-            if x.shape != want:
-                raise ValueError(f"simulate_batch: {name} must have shape {want}; got {x.shape}")
-        if not jnp.issubdtype(q0.dtype, jnp.floating):
-            q0 = q0.astype(jnp.result_type(float))
-        qd0 = qd0.astype(q0.dtype)
+        q0 = _state(q0, "q0", "simulate_batch", (B, 2) if ax_q is not None else (2,))
+        qd0 = _state(qd0, "qd0", "simulate_batch", (B, 2) if ax_qd is not None else (2,)).astype(q0.dtype)
+        if sensor is None and not isinstance(stepsize_controller, (diffrax.ConstantStepSize, diffrax.StepTo)):
+            # adaptive steps: every member its own solve (module docstring, "Batches")
+            def one(p, c, a, b):
+                return _simulate(
+                    p,
+                    c,
+                    a,
+                    b,
+                    None,
+                    t1=t1,
+                    dt=dt,
+                    save_every=save_every,
+                    solver=solver,
+                    stepsize_controller=stepsize_controller,
+                    tau_max=tau_max,
+                    sensor=None,
+                    max_state=max_state,
+                    max_steps=max_steps,
+                    adjoint=adjoint,
+                    t_start=t_start,
+                    z0=z0,
+                )
+
+            traj = jax.vmap(one, in_axes=(ax_p, ax_c, ax_q, ax_qd), axis_size=B)(plant, controller, q0, qd0)
+            return eqx.tree_at(lambda tr: tr.t, traj, traj.t[0])  # the time axis is shared
 
     def init(c, a, b):
         return (a, b, c.init_state(a, b))
@@ -641,10 +686,12 @@ def _simulate(
             adjoint,
         )
 
-    def diverged_of(yy):
-        return ~jax.vmap(lambda y: _finite_and_bounded(y, max_state))(yy).all()
+    def diverged_of(yy, tt):
+        # a non-finite applied torque (a NaN target or gain) also counts: the run means nothing
+        ok = jax.vmap(lambda y: _finite_and_bounded(y, max_state))(yy) & jnp.all(jnp.isfinite(tt), axis=-1)
+        return ~ok.all()
 
-    diverged = diverged_of(ys) if batch is None else jax.vmap(diverged_of)(ys)
+    diverged = diverged_of(ys, tau) if batch is None else jax.vmap(diverged_of)(ys, tau)
     q, qd, z = ys
     # what tau[k] is: the continuous controller's torque at t_k, or the torque held over the
     # step from t_k (a held interval only when every step is saved)

@@ -29,7 +29,7 @@ from .params import PHYSICAL_FIELDS, ArmParams
 from .robustness import METRICS, initial_state, trajectory_metrics
 from .simulation import Sensor, _steps, simulate
 
-_FLAGS = ("diverged", "solver_ok", "success")
+_FLAGS = ("diverged", "solver_ok", "success", "t_diverged")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -40,8 +40,10 @@ class SweepResult:
     - `axes`: axis name -> its grid values, in axis order (one or two entries).
     - `metric`: the name of the metric in `values`.
     - `values`: that metric on the grid, shape `(len(axis 0),)` or `(len(axis 0), len(axis 1))`.
-    - `metrics`: every metric and flag on the grid ([`METRICS`][], `diverged`, `solver_ok`,
-      `success`), each of the grid's shape.
+    - `metrics`: every metric and flag on the grid ([`METRICS`][], `diverged`, `t_diverged`
+      (s), `solver_ok`, `success`), each of the grid's shape. A grid point whose run diverged
+      or whose solver failed has NaN metrics (never the zero error of its first sample) and
+      `success` false; [`SweepResult.summary`][] counts them.
     - `relative`: the axes whose values are factors on the nominal value.
     - `config`: the run's settings.
     """
@@ -54,6 +56,21 @@ class SweepResult:
     config: dict[str, Any]
 
     @property
+    def summary(self) -> dict[str, int]:
+        """Counts over the grid: `n` points, `n_success`, `n_diverged`, `n_solver_failed` and
+        `n_failed` (diverged or failed in the solver, the points with NaN metrics)."""
+        diverged = np.asarray(self.metrics["diverged"], bool)
+        solver_ok = np.asarray(self.metrics.get("solver_ok", np.ones_like(diverged)), bool)
+        success = np.asarray(self.metrics.get("success", ~diverged & solver_ok), bool)
+        return dict(
+            n=int(diverged.size),
+            n_success=int(success.sum()),
+            n_diverged=int(diverged.sum()),
+            n_solver_failed=int((~solver_ok).sum()),
+            n_failed=int((diverged | ~solver_ok).sum()),
+        )
+
+    @property
     def names(self) -> tuple[str, ...]:
         return tuple(self.axes)
 
@@ -62,13 +79,14 @@ class SweepResult:
         return self.values.shape
 
     def as_dict(self) -> dict[str, Any]:
-        """JSON-ready (non-finite numbers become `None`)."""
+        """JSON-ready (non-finite numbers, such as the metrics of a diverged point, become `None`)."""
         return _jsonable(
             dict(
                 axes={k: v for k, v in self.axes.items()},
                 metric=self.metric,
                 values=self.values,
                 metrics=self.metrics,
+                summary=self.summary,
                 relative=list(self.relative),
                 config=self.config,
             )
@@ -193,15 +211,16 @@ def sweep(
       docstring for the names). `{"m2": [2, 3, 4], "Kp": [25, 100, 400]}` is a 3 x 3 grid.
     - `t1`, `dt`, `save_every`, `tau_max`, `sensor`, `max_state`, `solver`: as for
       [`simulate`][]; `q0, qd0` default to the controller's joint reference at `t = 0`.
-    - `metric`: the metric in `result.values`, one of [`METRICS`][] or a flag
-      (`"diverged"`, `"success"`); all are in `result.metrics`.
+    - `metric`: the metric in `result.values`, one of [`METRICS`][], a flag (`"diverged"`,
+      `"success"`, `"solver_ok"`) or `"t_diverged"`; all are in `result.metrics`.
     - `relative`: `True` (every axis) or the names of the axes whose values multiply the
       nominal value instead of replacing it.
     - `tolerance`: `success` is `final_error < tolerance` in a run that did not diverge.
 
     Plant values are checked (a value that makes the arm unphysical raises `ValueError`);
     controller values are not, so a sweep may go past a gain's stable range on purpose: such
-    points are flagged `diverged` and leave the others untouched.
+    points are flagged `diverged` (with the time `t_diverged`), their metrics are NaN, and
+    they leave the others untouched.
 
     **Returns:** a [`SweepResult`][].
     """
@@ -258,7 +277,8 @@ def sweep(
         solver=solver,
     )
     metrics = {k: np.asarray(v).reshape(shape) for k, v in out.items()}
-    metrics["success"] = ~metrics["diverged"] & metrics["solver_ok"] & (metrics["final_error"] < tolerance)
+    final = np.nan_to_num(metrics["final_error"], nan=np.inf)
+    metrics["success"] = ~metrics["diverged"] & metrics["solver_ok"] & (final < tolerance)
     config = dict(
         t1=float(t1),
         dt=float(dt),
@@ -288,6 +308,7 @@ _LABELS = {
     "diverged": "diverged",
     "success": "success",
     "solver_ok": "solver ok",
+    "t_diverged": "time of divergence (s)",
 }
 
 

@@ -430,9 +430,10 @@ def test_monte_carlo_diverged_member_is_flagged_and_others_intact():
     r, r0 = res["ct"], ref_run["ct"]
     assert r.samples["diverged"].tolist() == [i == bad for i in range(n)]
     assert not r0.samples["diverged"].any()
-    for k in METRICS:
-        assert np.all(np.isfinite(r.samples[k])), k
     others = np.arange(n) != bad
+    for k in METRICS:  # a diverged run did not track: NaN, never the error of its first samples
+        assert np.all(np.isfinite(r.samples[k][others])) and np.isnan(r.samples[k][bad]), k
+    assert np.isfinite(r.samples["t_diverged"][bad]) and np.all(np.isnan(r.samples["t_diverged"][others]))
     _assert_samples_equal({k: v[others] for k, v in r.samples.items()}, {k: v[others] for k, v in r0.samples.items()})
     soft, soft0 = res["ct_soft"].samples, ref_run["ct_soft"].samples
     assert soft["diverged"].tolist() == [i == bad for i in range(n)]

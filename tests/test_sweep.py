@@ -77,7 +77,8 @@ def test_sweep_1d_relative_gain_with_an_unstable_point(tmp_path):
     res = sweep(_controller(), sj.default_arm(), {"Kd": [0.5, 1.0, -40.0]}, relative=True, t1=T1, dt=DT, q0=Q0)
     assert res.shape == (3,) and res.relative == ("Kd",)
     assert res.metrics["diverged"].tolist() == [False, False, True]
-    assert np.all(np.isfinite(res.values))
+    assert np.all(np.isfinite(res.values[:2])) and np.isnan(res.values[2])  # the diverged run has no error
+    assert 0 < res.metrics["t_diverged"][2] <= T1 and res.summary["n_diverged"] == 1
     # critical damping settles closer than half of it (which overshoots)
     assert res.metrics["final_error"][1] < res.metrics["final_error"][0]
     assert not res.metrics["success"][2]
