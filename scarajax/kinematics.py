@@ -10,6 +10,7 @@ Every function is written for one arm and one configuration; batch with `jax.vma
 
 from __future__ import annotations
 
+import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Bool, Float
@@ -179,19 +180,48 @@ def _safe_arccos(c: Array) -> Array:
 
 
 def _check_elbow(elbow: ArrayLike, func: str) -> Array:
+    """`elbow` must be `+1` or `-1`: a `ValueError` naming it when its value is known (a Python
+    number even under `jit`), an `eqx.error_if` when it is traced (under `jit`/`vmap` of an
+    elbow array)."""
+    rule = "elbow must be +1 (theta2 >= 0) or -1 (theta2 <= 0)"
+    if isinstance(elbow, (str, bytes)) or jnp.shape(elbow) != ():
+        raise ValueError(f"{func}: {rule}, a scalar; got elbow={elbow!r}")
     e = concrete_or_none(elbow)
-    if e is not None and not (e.shape == () and float(e) in (1.0, -1.0)):
-        raise ValueError(f"{func}: elbow must be +1 (theta2 >= 0) or -1 (theta2 <= 0); got {elbow!r}")
-    return jnp.asarray(elbow)
+    if e is not None:
+        if not (np.issubdtype(e.dtype, np.number) and float(e) in (1.0, -1.0)):
+            raise ValueError(f"{func}: {rule}; got elbow={e.item()!r}")
+        return jnp.asarray(elbow)
+    e = jnp.asarray(elbow)
+    return eqx.error_if(e, (e != 1) & (e != -1), f"{func}: {rule} (a traced elbow was neither)")
+
+
+# The tip of the returned pose must be within this fraction of the arm's reach l1 + l2 of the
+# target for `ok`. The closed form loses accuracy where an arccos argument nears +-1 (the angle
+# error there is ~sqrt(eps)): measured at most 1.4 sqrt(eps) in float64 and 4 sqrt(eps) in
+# float32 over the whole workspace of arms with l2/l1 = 1/100 ... 100.
+_IK_SQRT_EPS_TOL = 16.0
+
+
+def _tip_matches(p: ArmParams, q: Array, xy: Array) -> Array:
+    """Whether the tip of `q` is on `xy` to `_IK_SQRT_EPS_TOL sqrt(eps) (l1 + l2)`."""
+    d = forward_kinematics(p, q) - xy
+    tol = _IK_SQRT_EPS_TOL * np.sqrt(jnp.finfo(xy.dtype).eps) * (p.l1 + p.l2)
+    return d[0] ** 2 + d[1] ** 2 <= tol**2  # squared: no sqrt to differentiate at zero
 
 
 def _raise_if_unreachable(p: ArmParams, xy: Array, ok: Array, func: str) -> None:
-    ok_c = concrete_or_none(ok)
-    if ok_c is not None and not bool(ok_c):
-        L = float(np.hypot(*np.asarray(xy)))
-        l1, l2 = float(p.l1), float(p.l2)
+    """`ValueError` for an unreachable target when every value is concrete. Under any
+    transformation of `xy` or `p` (`jit`, `vmap`, `grad`, `jacfwd`) nothing is raised: the
+    returned flag says it."""
+    values = [concrete_or_none(x) for x in (ok, xy, p.l1, p.l2)]
+    if any(v is None for v in values):
+        return
+    ok_c, xy_c, l1, l2 = values
+    if not bool(ok_c):
+        L = float(np.hypot(*xy_c))
+        l1, l2 = float(l1), float(l2)
         raise ValueError(
-            f"{func}: target xy={np.asarray(xy).tolist()} is unreachable: L={L!r} is outside "
+            f"{func}: target xy={xy_c.tolist()} is unreachable: L={L!r} is outside "
             f"[|l1-l2|, l1+l2] = [{abs(l1 - l2)!r}, {l1 + l2!r}]"
         )
 
@@ -210,9 +240,14 @@ def inverse_kinematics(
     - `elbow`: `+1` for the branch with `theta2 >= 0`, `-1` for `theta2 <= 0` (may be an array
       under `vmap`).
 
-    **Returns:** `(q, reachable)`. With concrete inputs an unreachable target raises
-    `ValueError`; under `jit`/`vmap` the flag is `False` and `q` is the finite, gradient-safe
-    closest configuration (the arm stretched or folded towards the target).
+    **Returns:** `(q, ok)`: `ok` is true when the target is reachable and the tip of `q` is on
+    it (to `16 sqrt(eps)` of the reach $l_1 + l_2$). With concrete inputs (no `jit`, `vmap`,
+    `grad` or `jacfwd` acting on `p` or `xy`) an unreachable target raises `ValueError`;
+    under any of them the flag is `False` and `q` is the finite, gradient-safe closest
+    configuration (the arm stretched or folded towards the target), with finite gradients.
+
+    **The origin.** With $l_1 = l_2$ the origin is reached by the folded arm $\theta_2 = \pm\pi$
+    at every $\theta_1$; the returned pose is $\theta_1 = 0$, $\theta_2 = $ `elbow` $\cdot\,\pi$.
     """
     _check(p, "inverse_kinematics")
     xy = as_vector(xy, 2, "xy", "inverse_kinematics")
@@ -222,14 +257,17 @@ def inverse_kinematics(
     r2 = xy[0] ** 2 + xy[1] ** 2
     nonzero = r2 > 0
     L = jnp.sqrt(jnp.where(nonzero, r2, jnp.ones_like(r2)))  # safe sqrt at the origin
-    c1 = (p.l1**2 + L**2 - p.l2**2) / (2 * p.l1 * L)
-    c2 = (p.l1**2 + p.l2**2 - L**2) / (2 * p.l1 * p.l2)
+    # at the origin theta1 is free (l1 = l2): c1 = 1 picks theta1 = phi = 0
+    c1 = jnp.where(nonzero, (p.l1**2 + r2 - p.l2**2) / (2 * p.l1 * L), 1.0)
+    c2 = (p.l1**2 + p.l2**2 - r2) / (2 * p.l1 * p.l2)
     x_s = jnp.where(nonzero, xy[0], jnp.ones_like(xy[0]))
     y_s = jnp.where(nonzero, xy[1], jnp.zeros_like(xy[1]))
     phi = jnp.where(nonzero, jnp.arctan2(y_s, x_s), 0.0)
     theta1 = phi - e * _safe_arccos(c1)
     theta2 = e * (jnp.pi - _safe_arccos(c2))
-    return jnp.stack([theta1, theta2]), ok
+    q = jnp.stack([theta1, theta2])
+    ok = ok & _tip_matches(p, q, xy) & ((e == 1) | (e == -1))
+    return q, ok
 
 
 def inverse_kinematics_circles(
@@ -239,7 +277,8 @@ def inverse_kinematics_circles(
     circle of radius $l_1$ about the origin and the circle of radius $l_2$ about the target.
 
     Same arguments, returns and errors as [`inverse_kinematics`][]; angles are wrapped to
-    $(-\pi, \pi]$.
+    $(-\pi, \pi]$. At the origin (with $l_1 = l_2$) the elbow is put at $\theta_1 = $
+    `-elbow` $\cdot\,\pi/2$.
     """
     _check(p, "inverse_kinematics_circles")
     xy = as_vector(xy, 2, "xy", "inverse_kinematics_circles")
@@ -264,4 +303,6 @@ def inverse_kinematics_circles(
     theta12 = jnp.arctan2(d[1], d[0])
     rel = theta12 - theta1
     theta2 = jnp.arctan2(jnp.sin(rel), jnp.cos(rel))
-    return jnp.stack([theta1, theta2]), ok
+    q = jnp.stack([theta1, theta2])
+    ok = ok & _tip_matches(p, q, xy) & ((e == 1) | (e == -1))
+    return q, ok

@@ -1,0 +1,245 @@
+"""Failure modes found by fuzzing the library: diverged runs reported as failures, batches that
+isolate a stiff member, inverse kinematics that says when it is wrong, clear errors for bad
+arguments, and draws that do not depend on the precision."""
+
+import json
+
+import diffrax
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import scarajax as sj
+from scarajax.robustness import METRICS, monte_carlo, summarize, trajectory_metrics
+from scarajax.sweep import sweep
+
+T1, DT = 0.1, 1e-3
+_MATCH_TOL = 1e-12  # a batch member against its own run: the same operations, batched or not
+
+
+def _ct(Kp=100.0, T=0.15):
+    nom = sj.default_arm()
+    ref = sj.Quintic(np.zeros(2), np.array([0.6, -0.4]), T)
+    return sj.ComputedTorque(ref, nom, Kp=jnp.full(2, Kp), Kd=jnp.full(2, 2 * jnp.sqrt(Kp)))
+
+
+# --------------------------------------------------------------------------------------------
+# 1. A diverged run is a failure, never a perfect run
+
+
+def test_sweep_diverged_points_are_nan_and_flagged():
+    """Kp = 1e12 at dt = 1 ms blows up in the first step: the zero error of the first sample
+    used to be reported as the run's error."""
+    res = sweep(_ct(), sj.default_arm(), {"Kp": [100.0, 1e12, 1e13]}, t1=T1, dt=DT)
+    assert res.metrics["diverged"].tolist() == [False, True, True]
+    assert np.isfinite(res.values[0]) and res.values[0] > 0
+    for k in METRICS:
+        assert np.all(np.isnan(res.metrics[k][1:])), k
+    assert np.isnan(res.metrics["t_diverged"][0])
+    np.testing.assert_allclose(res.metrics["t_diverged"][1:], DT)  # left the bound in the first step
+    assert not res.metrics["success"][1:].any()
+    assert res.summary["n_diverged"] == 2 and res.summary["n_failed"] == 2
+    d = json.loads(json.dumps(res.as_dict(), allow_nan=False))
+    assert d["values"][1:] == [None, None] and d["metrics"]["diverged"] == [False, True, True]
+    assert d["metrics"]["t_diverged"][0] is None and d["summary"]["n_diverged"] == 2
+
+
+@pytest.mark.slow
+def test_monte_carlo_diverged_sample_is_nan_flagged_and_counted():
+    nom = sj.default_arm()
+    tiny = nom.replace(m1=nom.m1 * 1e-3, m2=nom.m2 * 1e-3, I1=nom.I1 * 1e-3, I2=nom.I2 * 1e-3)
+    plants = sj.stack_params([nom, tiny, nom.replace(m2=3.3)])
+    kw = dict(t1=T1, dt=DT, progress=False, q0=np.zeros(2), qd0=np.zeros(2), plants=plants, tolerance=1.0)
+    r = monte_carlo(_ct(900.0), nom, None, 3, jax.random.key(0), **kw)
+    s = r.samples
+    assert s["diverged"].tolist() == [False, True, False]
+    for k in METRICS:
+        assert np.isnan(s[k][1]) and np.all(np.isfinite(s[k][[0, 2]])), k
+    assert np.isfinite(s["t_diverged"][1]) and np.isnan(s["t_diverged"][[0, 2]]).all()
+    summ = r.summary
+    assert summ["n_diverged"] == 1 and summ["n_failed"] == 1 and summ["metrics_n"] == 2
+    assert summ["n_success"] == 2 and summ["success_rate"] == pytest.approx(2 / 3)  # the diverged one failed
+    assert summ["metrics"]["rms_error"]["n"] == 2
+    np.testing.assert_allclose(summ["metrics"]["rms_error"]["mean"], np.mean(s["rms_error"][[0, 2]]))
+    d = json.loads(json.dumps(r.as_dict(samples=True), allow_nan=False))
+    assert d["samples"]["rms_error"][1] is None and d["samples"]["diverged"][1] is True
+
+
+def test_summary_never_averages_a_nan():
+    s = {k: np.array([0.1, np.nan, 0.3]) for k in METRICS}
+    s.update(diverged=np.array([False, False, True]), solver_ok=np.ones(3, bool))
+    summ = summarize(s, tolerance=1.0)
+    assert summ["metrics"]["rms_error"]["mean"] == pytest.approx(0.1) and summ["metrics"]["rms_error"]["n"] == 1
+    assert summ["n_success"] == 1 and summ["n_diverged"] == 1 and summ["n_failed"] == 1
+
+
+def test_simulate_refuses_a_nan_initial_state():
+    P, c = sj.default_arm(), _ct()
+    with pytest.raises(ValueError, match=r"simulate: q0 must be finite; got q0=\[nan, 0.0\]"):
+        sj.simulate(P, c, jnp.array([jnp.nan, 0.0]), jnp.zeros(2), t1=T1, dt=DT)
+    with pytest.raises(ValueError, match="simulate: qd0 must be finite"):
+        sj.simulate(P, c, jnp.zeros(2), jnp.array([0.0, jnp.inf]), t1=T1, dt=DT)
+    with pytest.raises(ValueError, match="simulate_batch: q0 must be finite"):
+        sj.simulate_batch(
+            sj.stack_params([P, P]),
+            c,
+            jnp.array([[0.0, 0.0], [jnp.nan, 0.0]]),
+            jnp.zeros(2),
+            in_axes=(0, None, 0, None),
+            t1=T1,
+            dt=DT,
+        )
+
+
+def test_nan_initial_state_or_target_under_jit_diverges_at_t0():
+    P = sj.default_arm()
+
+    @jax.jit
+    def run(q0, target):
+        c = sj.GravityPD(sj.SetPoint(target), P, Kp=100.0, Kd=20.0)
+        tr = sj.simulate(P, c, q0, jnp.zeros(2), t1=T1, dt=DT)
+        return tr.diverged, trajectory_metrics(tr, P)
+
+    good = jnp.array([0.3, 0.2])
+    for q0, target in ((jnp.array([jnp.nan, 0.0]), good), (jnp.zeros(2), jnp.array([jnp.nan, 0.2]))):
+        diverged, m = run(q0, target)
+        assert bool(diverged) and bool(m["diverged"])
+        assert float(m["t_diverged"]) == 0.0
+        for k in METRICS:
+            assert np.isnan(m[k]), k
+    diverged, m = run(jnp.zeros(2), good)
+    assert not bool(diverged) and float(m["rms_error"]) > 0 and np.isnan(m["t_diverged"])
+
+
+def test_metrics_gradient_is_nan_free_for_a_good_run():
+    """The NaN of a failed run is a constant of a `where`: a good run's gradient stays finite."""
+    tr = sj.simulate(sj.default_arm(), _ct(), jnp.full(2, 0.05), jnp.zeros(2), t1=0.02, dt=DT)
+
+    def rms(scale):
+        return trajectory_metrics(eqx.tree_at(lambda t: t.q, tr, tr.q * scale), sj.default_arm())["rms_error"]
+
+    g = jax.grad(rms)(1.0)
+    assert np.isfinite(g) and g != 0
+
+
+# --------------------------------------------------------------------------------------------
+# 2. One stiff member does not corrupt an adaptive-step batch
+
+
+def _stacked(controllers):
+    return jax.tree.map(lambda *x: jnp.stack(x), *controllers)
+
+
+# Two compilations of the same adaptive run (jitted or not, batched or not) differ by up to
+# ~2e-10 rad at rtol = 1e-8: the accept/reject decisions of the step-size controller carry the
+# last bits of the error estimate along (measured). A member against its own run uses this.
+_ADAPTIVE_TOL = 1e-9
+
+
+def test_adaptive_batch_isolates_a_stiff_member():
+    """One solve over the batch took the error norm over all members: the member with Kp = 1e12
+    set everyone's steps and failed them all (member 0 ended 0.55 rad from its own run)."""
+    P = sj.default_arm()
+    gains = (100.0, 1e12, 400.0)
+    batch = _stacked([_ct(k) for k in gains])
+    kw = dict(
+        t1=0.2,
+        dt=1e-3,
+        save_every=20,
+        solver=diffrax.Tsit5(),
+        stepsize_controller=diffrax.PIDController(rtol=1e-8, atol=1e-8),
+    )
+    q0 = jnp.full(2, 0.05)
+    tr = sj.simulate_batch(P, batch, q0, jnp.zeros(2), in_axes=(None, 0, None, None), **kw)
+    assert tr.t.shape == (11,) and tr.q.shape == (3, 11, 2)
+    # the stiff member is flagged (diverged or failed in the solver), the others are not
+    assert tr.ok.tolist() == [True, False, True]
+    assert tr.solver_ok.tolist()[::2] == [True, True] and tr.diverged.tolist()[::2] == [False, False]
+    mapped = jax.vmap(lambda c: sj.simulate(P, c, q0, jnp.zeros(2), **kw))(batch)
+    for i in (0, 2):
+        np.testing.assert_allclose(tr.q[i], mapped.q[i], rtol=0, atol=_MATCH_TOL)
+        np.testing.assert_allclose(tr.qd[i], mapped.qd[i], rtol=0, atol=_MATCH_TOL)
+    alone = sj.simulate(P, _ct(gains[0]), q0, jnp.zeros(2), **kw)
+    assert bool(alone.ok)
+    np.testing.assert_allclose(tr.q[0], alone.q, rtol=0, atol=_ADAPTIVE_TOL)
+    np.testing.assert_array_equal(tr.t, alone.t)
+
+
+# --------------------------------------------------------------------------------------------
+# 3. Inverse kinematics: ok means the tip is on the target
+
+
+_TIP_TOL = 1e-12  # m: the folded pose at the origin, float64
+# ok's tolerance, relative to the reach l1 + l2 (16 sqrt(eps), scarajax.kinematics): the arccos
+# form loses ~sqrt(eps) of the angle where its argument nears +-1, at the workspace boundaries
+_IK_TOL = 16 * np.sqrt(np.finfo(np.float64).eps)
+
+
+@pytest.mark.parametrize("ik", [sj.inverse_kinematics, sj.inverse_kinematics_circles])
+@pytest.mark.parametrize("elbow", [1, -1])
+def test_ik_equal_links_at_the_origin(ik, elbow):
+    p = sj.default_arm().replace(l2=0.4)
+    q, ok = ik(p, jnp.zeros(2), elbow)
+    assert bool(ok)
+    np.testing.assert_allclose(sj.forward_kinematics(p, q), [0.0, 0.0], atol=_TIP_TOL)
+    assert abs(abs(float(q[1])) - np.pi) < 1e-12  # folded
+    if ik is sj.inverse_kinematics:
+        np.testing.assert_allclose(q, [0.0, elbow * np.pi], atol=1e-15)  # the documented choice
+    _, ok_jit = jax.jit(lambda xy: ik(p, xy, elbow))(jnp.zeros(2))
+    assert bool(ok_jit)
+
+
+@pytest.mark.parametrize("ik", [sj.inverse_kinematics, sj.inverse_kinematics_circles])
+def test_ik_ok_only_when_the_tip_is_on_the_target(ik):
+    """Under vmap nothing raises: ok must then say whether the returned pose reaches the target."""
+    for l2 in (0.3, 0.4):
+        p = sj.default_arm().replace(l2=l2)
+        k1, k2 = jax.random.split(jax.random.key(0))
+        xy = jax.random.uniform(k1, (400, 2), minval=-0.8, maxval=0.8)
+        xy = jnp.concatenate([xy, jnp.array([[0.0, 0.0], [0.7, 0.0], [0.0, 0.1], [0.8, 0.0], [1e-9, 0.0]])])
+        for elbow in (1, -1):
+            q, ok = jax.vmap(lambda x, e=elbow, p=p: ik(p, x, e))(xy)
+            tip = jax.vmap(lambda q, p=p: sj.forward_kinematics(p, q))(q)
+            miss = np.linalg.norm(np.asarray(tip - xy), axis=-1)
+            ok = np.asarray(ok)
+            tol = _IK_TOL * (0.4 + l2)
+            assert np.all(miss[ok] <= tol), (l2, elbow, miss[ok].max())
+            assert np.all(miss[~ok] > tol), (l2, elbow)
+            reach = np.asarray(jax.vmap(lambda x, p=p: sj.reachable(p, x))(xy))
+            np.testing.assert_array_equal(ok, reach)
+
+
+@pytest.mark.parametrize("ik", [sj.inverse_kinematics, sj.inverse_kinematics_circles])
+def test_ik_elbow_is_checked_even_under_jit(ik):
+    p, xy = sj.default_arm(), jnp.array([0.3, 0.2])
+    name = ik.__name__
+    for bad in (0, 3, 0.5, -2):
+        with pytest.raises(ValueError, match=rf"{name}: elbow must be \+1 .* got elbow={bad!r}"):
+            ik(p, xy, bad)
+        with pytest.raises(ValueError, match=rf"{name}: elbow must be \+1 .* got elbow={bad!r}"):
+            eqx.filter_jit(ik)(p, xy, bad)  # a Python number stays static, so it is checked at trace time
+    with pytest.raises(ValueError, match="elbow must be .* a scalar"):
+        ik(p, xy, jnp.array([1, -1]))
+    with pytest.raises(Exception, match=rf"{name}: elbow must be \+1"):  # traced: eqx.error_if at run time
+        jax.block_until_ready(jax.jit(ik)(p, xy, 0))
+    q, ok = jax.vmap(lambda e: ik(p, xy, e))(jnp.array([1, -1]))  # a traced elbow of +-1 is fine
+    assert bool(ok.all()) and float(q[0, 1]) > 0 > float(q[1, 1])
+
+
+def test_ik_unreachable_under_grad_jacfwd_and_jit_returns_not_ok():
+    p, far = sj.default_arm(), jnp.array([3.0, 0.2])
+    with pytest.raises(ValueError, match=r"inverse_kinematics: target xy=\[3.0, 0.2\] is unreachable"):
+        sj.inverse_kinematics(p, far)
+
+    def theta(xy):
+        return sj.inverse_kinematics(p, xy)[0]
+
+    g = jax.grad(lambda xy: theta(xy)[0])(far)
+    J, ok_fwd = jax.jacfwd(lambda xy: sj.inverse_kinematics(p, xy), has_aux=True)(far)  # (q, ok): ok is aux
+    assert np.all(np.isfinite(g)) and np.all(np.isfinite(J)) and not bool(ok_fwd)
+    q, ok = jax.jit(sj.inverse_kinematics)(p, far)
+    assert not bool(ok) and np.all(np.isfinite(q))
+    # the stretched pose points at the target
+    np.testing.assert_allclose(q, [np.arctan2(0.2, 3.0), 0.0], atol=1e-12)
