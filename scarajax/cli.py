@@ -323,15 +323,6 @@ def _vector(text, name: str, n: int = 2) -> list[float]:
     return v
 
 
-def _positive(args, *names) -> None:
-    for name in names:
-        v = getattr(args, name)
-        if v is None:
-            continue
-        if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
-            raise ValueError(f"{_flag(name)} must be positive; got {v!r}")
-
-
 def _model_a(args):
     """The controller's model: `--model FILE.json` (an `identify --out` result, validated by
     `scarajax.files.read_model`) or the default arm's base parameters scaled by
@@ -892,6 +883,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(
         prog="scarajax",
         description="Differentiable JAX toolkit for the 2-DOF planar (SCARA-type) arm.",
+        epilog="exit status: 0 done; 1 the run diverged or its result is not finite (reported, metrics NaN); "
+        "2 invalid arguments or input files (one line naming the flag, file, key or line; nothing written)",
     )
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     sub.required = True

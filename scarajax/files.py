@@ -48,6 +48,10 @@ PathLike = str | os.PathLike
 # than 1 MHz, and below it the second differences of the angles overflow the acceleration limit.
 MIN_SAMPLE_STEP = 1e-6  # s
 
+# The largest base parameter a model file may give (kg m^2, N m s/rad, N m): ~1e6 times a large
+# industrial arm's, and small enough that the consistency check's products stay finite.
+MAX_ABS_BASE = 1e12
+
 _NUMBER = re.compile(r"[+-]?(?:(?:\d+\.?\d*|\.\d+)(?:[eE][+-]?\d+)?|inf|infinity|nan)", re.IGNORECASE | re.ASCII)
 
 
@@ -171,9 +175,10 @@ def read_model(path: PathLike, *, flag: str = "--model") -> np.ndarray:
     """The base parameters `a = [M12, m11, m22, D1, D2, g1, g2]` of a `scarajax identify --out`
     JSON (key `a`, an object of the seven names), as a float64 array of shape (7,).
 
-    Each value must be a finite number (not a string, `null`, `NaN` or a boolean), and `a`
-    physically consistent: `m22 > 0`, `m22 (m11 - m22) > M12^2`, `D1, D2 >= 0`. `ValueError`
-    naming the file, the key and the value otherwise."""
+    Each value must be a finite number (not a string, `null`, `NaN` or a boolean) of at most
+    `MAX_ABS_BASE` in magnitude, and `a` physically consistent: `m22 > 0`,
+    `m22 (m11 - m22) > M12^2`, `D1, D2 >= 0`. `ValueError` naming the file, the key and the
+    value otherwise."""
     from .params import BASE_PARAMETER_NAMES, check_base_parameters
 
     source = f"{flag} {os.fspath(path)}"
@@ -188,9 +193,15 @@ def read_model(path: PathLike, *, flag: str = "--model") -> np.ndarray:
     if unknown:
         raise ValueError(f"{source}: key 'a' has unknown name(s) {unknown}; names are {list(BASE_PARAMETER_NAMES)}")
     values = np.array([real(a[k], source, f"a.{k}") for k in BASE_PARAMETER_NAMES], dtype=np.float64)
+    for k, v in zip(BASE_PARAMETER_NAMES, values, strict=True):
+        if abs(v) > MAX_ABS_BASE:
+            raise ValueError(
+                f"{source}: key 'a.{k}' = {float(v)!r} is beyond |a| <= {MAX_ABS_BASE:g} "
+                "(scarajax.files.MAX_ABS_BASE); no real arm has such a base parameter"
+            )
     try:
         check_base_parameters(values)
-    except ValueError as err:
+    except (ValueError, OverflowError) as err:
         raise ValueError(f"{source}: key 'a': {err}") from None
     return values
 
@@ -478,12 +489,20 @@ def check_outputs(*, inputs: Mapping[str, PathLike | None], outputs: Mapping[str
     given_in = {k: v for k, v in inputs.items() if v is not None}
     given_out = {k: v for k, v in outputs.items() if v[0] is not None}
     made = {_real_path(p) for p, kind in given_out.values() if kind == "dir"}
-    for flag, (path, kind) in given_out.items():
+    for flag, (path, _) in given_out.items():
         for iflag, ipath in given_in.items():
             if _same(path, ipath):
                 raise ValueError(
                     f"{flag} {os.fspath(path)}: is the input {iflag} {os.fspath(ipath)}; refusing to overwrite an input"
                 )
+    items = list(given_out.items())
+    for i, (flag, (path, _)) in enumerate(items):
+        for flag2, (path2, _) in items[i + 1 :]:
+            if _same(path, path2):
+                raise ValueError(
+                    f"{flag} {os.fspath(path)} and {flag2} {os.fspath(path2)}: the same file; give two names"
+                )
+    for flag, (path, kind) in given_out.items():
         p = Path(path)
         if kind == "dir":
             if p.exists() and not p.is_dir():
@@ -499,13 +518,6 @@ def check_outputs(*, inputs: Mapping[str, PathLike | None], outputs: Mapping[str
                 f"{flag} {os.fspath(path)}: exists and is not {_KIND_NAMES.get(kind, kind)}; refusing to overwrite "
                 "it (remove it or choose another name)"
             )
-    items = list(given_out.items())
-    for i, (flag, (path, _)) in enumerate(items):
-        for flag2, (path2, _) in items[i + 1 :]:
-            if _same(path, path2):
-                raise ValueError(
-                    f"{flag} {os.fspath(path)} and {flag2} {os.fspath(path2)}: the same file; give two names"
-                )
 
 
 def _umask() -> int:
