@@ -1,7 +1,9 @@
 import json
 import subprocess
 import sys
+from pathlib import Path
 
+import numpy as np
 import pytest
 
 import scarajax as sj
@@ -36,8 +38,13 @@ def test_bad_arguments_exit_nonzero_without_traceback(tmp_path):
 
 
 def test_console_script_entry_point():
-    r = subprocess.run([sys.executable, "-m", "scarajax.cli", "--help"], capture_output=True, text=True)
-    assert r.returncode == 0 and "info" in r.stdout
+    # the script pip installed beside this interpreter, not `python -m scarajax.cli`
+    script = Path(sys.executable).with_name("scarajax")
+    assert script.exists(), f"the console script is not installed at {script}"
+    r = subprocess.run([str(script), "--help"], capture_output=True, text=True)
+    assert r.returncode == 0 and "Traceback" not in r.stderr
+    for cmd in ("demo", "info", "simulate", "identify", "tune", "montecarlo", "sweep"):
+        assert cmd in r.stdout, cmd
 
 
 def _write_log(path):
@@ -118,7 +125,13 @@ def test_sweep_and_config_file(tmp_path, capsys):
     assert main(["sweep", "--config", str(cfg), "--out", str(out), "--dt", "0.004"]) == 0
     data = json.loads((out / "sweep.json").read_text())
     assert (out / "sweep.png").stat().st_size > 0
-    assert json.dumps(data).count("final_error") >= 1
+    # the TOML's metric, grid and horizon were used, and the flag overrode its step
+    assert data["metric"] == "final_error"
+    assert np.asarray(data["values"], float).shape == (3, 2)
+    assert list(data["axes"]) == ["Kp", "m2"] and data["axes"]["m2"] == [2.0, 4.0]
+    assert data["config"]["t1"] == 0.3 and data["config"]["dt"] == 0.004
+    values = np.asarray(data["values"], float)
+    assert np.all(np.isfinite(values)) and np.array_equal(values, np.asarray(data["metrics"]["final_error"], float))
     bad = tmp_path / "bad.toml"
     bad.write_text("no_such_option = 1\n")
     assert main(["sweep", "--config", str(bad)]) == 2
