@@ -76,6 +76,7 @@ def test_mujoco_closed_loop_log_is_right_or_flagged(transient):
     assert ok, (z, r.warnings)
 
 
+@pytest.mark.slow  # long: kept in the slow set
 def test_locked_joint_and_rest_name_the_unexcited_directions():
     n = 2000
     t = np.arange(n) * 1e-3
@@ -117,6 +118,7 @@ def _short_log():
     return sj.measure(tr, jax.random.key(0), counts_per_rev=None, torque_noise=0.0)
 
 
+@pytest.mark.slow  # long: kept in the slow set
 def test_output_error_accepts_epoch_time_stamps():
     ds = _short_log()
     epoch = ds.replace(t=np.asarray(ds.t) + 1.7e9)
@@ -124,6 +126,7 @@ def test_output_error_accepts_epoch_time_stamps():
     assert np.max(np.abs(np.asarray(r.a) / A_TRUE - 1)) < 1e-3
 
 
+@pytest.mark.slow  # long: kept in the slow set
 def test_output_error_accepts_float32_logs():
     ds = _short_log()
     f32 = sj.Dataset(
@@ -162,6 +165,7 @@ def _exc_log(t1=4.0, **measure_kw):
     return sj.measure(tr, jax.random.key(1), **measure_kw)
 
 
+@pytest.mark.slow  # long: kept in the slow set
 def test_a_log_that_does_not_say_its_convention_is_flagged():
     ds = _exc_log(counts_per_rev=2**16, torque_noise=0.01)
     assert ds.torque_hold == "zoh"
@@ -171,6 +175,7 @@ def test_a_log_that_does_not_say_its_convention_is_flagged():
     assert not r.trusted and r.info["torque_hold_assumed"]
 
 
+@pytest.mark.slow  # long: kept in the slow set
 def test_an_unlogged_disturbance_is_located_in_time():
     ds = _exc_log(counts_per_rev=2**16, torque_noise=0.01)
     t = np.asarray(ds.t)

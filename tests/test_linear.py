@@ -144,6 +144,7 @@ def test_linearize_argument_errors():
         linearize(sj.random_arm(jax.random.key(0), (3,)), [0.1, 0.2])
 
 
+@pytest.mark.slow  # long: kept in the slow set
 def test_base_parameters_and_float32():
     p = sj.default_arm()
     q0 = jnp.array([0.3, -0.4])
@@ -266,6 +267,7 @@ def test_lqr_vs_scipy(compensated):
     print(f"worst LQR relative error vs scipy: {worst:.2e}")
 
 
+@pytest.mark.slow  # long: kept in the slow set
 def test_lqr_diagonal_weights_grad_and_vmap():
     lin = linearize(sj.default_arm(), jnp.array([0.2, 0.9]), gravity_compensated=True)
     F1, _ = lqr(lin, jnp.array([10.0, 10.0, 1.0, 1.0]), jnp.array([1.0, 1.0]))

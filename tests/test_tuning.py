@@ -39,7 +39,16 @@ def controllers(a, ref):
     }
 
 
-@pytest.mark.parametrize("name", ["GravityPD", "ComputedTorque", "SlidingMode", "Adaptive"])
+# ComputedTorque by default; the other laws in the slow set (each compiles its own tuning step)
+@pytest.mark.parametrize(
+    "name",
+    [
+        pytest.param("GravityPD", marks=pytest.mark.slow),
+        "ComputedTorque",
+        pytest.param("SlidingMode", marks=pytest.mark.slow),
+        pytest.param("Adaptive", marks=pytest.mark.slow),
+    ],
+)
 def test_tuning_lowers_the_loss_and_keeps_gains_positive(setup, name):
     p, a, ref = setup
     c = controllers(a, ref)[name]
@@ -82,6 +91,7 @@ def test_matrix_gain_parameterization_is_positive_definite():
         tuning._to_theta(np.array([[1.0, 2.0], [2.0, 1.0]]), "K")
 
 
+@pytest.mark.slow  # long: kept in the slow set
 def test_truncated_backpropagation(setup):
     p, a, ref = setup
     c = controllers(a, ref)["Adaptive"]  # a controller with a state handed between segments
@@ -113,6 +123,7 @@ def test_robust_reductions():
     assert float(tuning._reduce(x, "cvar", 0.8)) == pytest.approx(8.5)  # mean of the worst 2
 
 
+@pytest.mark.slow  # long: kept in the slow set
 def test_robust_tuning_over_a_batch_and_random_search(setup):
     p, a, ref = setup
     c = controllers(a, ref)["ComputedTorque"]
