@@ -99,6 +99,7 @@ import optax
 from jaxtyping import Array, ArrayLike, Float
 
 from ._checks import concrete_or_none
+from .dataset import Dataset
 from .diagnostics import EXCITED_SNR, excitation, hac_covariance, noise_floor, noise_response, residual_checks
 from .dynamics import forward_dynamics
 from .equation_error import Band, choose_band, regression_rows
@@ -110,6 +111,46 @@ TorqueHold = Literal["zoh", "sample"]
 _TORQUE_HOLDS = ("zoh", "sample")
 _VARIANCES = ("hac", "per_joint", "pooled")
 _RESIDUAL_MODELS = ("input_noise", "white")
+_MIN_SAMPLES = 4  # regression samples: 8 torque equations for the 7 base parameters, one to spare
+
+
+def _check_dataset(dataset, func: str) -> None:
+    """A `Dataset` with enough samples for the 7 base parameters, or a clear error."""
+    if not isinstance(dataset, Dataset):
+        raise TypeError(
+            f"{func}: dataset must be a scarajax Dataset (t, q, tau, optionally qd, qdd; "
+            f"Dataset.from_csv / Dataset.from_npz read a log); got {type(dataset).__name__}"
+        )
+    if dataset.n < _MIN_SAMPLES:
+        raise ValueError(
+            f"{func}: the log has {dataset.n} samples; identifying the 7 base parameters needs at least "
+            f"{_MIN_SAMPLES} regression samples (8 torque equations), and differentiation and filtering need more"
+        )
+
+
+def _check_steps(steps, func: str) -> None:
+    """`steps` is `None` (the default) or a positive integer: 0 iterations would return the
+    initial guess as if it were an estimate."""
+    if steps is None:
+        return
+    if isinstance(steps, bool) or not isinstance(steps, (int, np.integer)) or steps < 1:
+        raise ValueError(
+            f"{func}: steps must be a positive integer (optimizer iterations) or None; got steps={steps!r}"
+        )
+
+
+def _check_start(a0, name: str, func: str) -> Array:
+    """An initial estimate: a finite real vector of shape (7,), as a float array."""
+    a = jnp.asarray(a0)
+    if a.shape != (7,) or not (jnp.issubdtype(a.dtype, jnp.floating) or jnp.issubdtype(a.dtype, jnp.integer)):
+        raise ValueError(
+            f"{func}: {name} must be a real vector of the 7 base parameters {BASE_PARAMETER_NAMES}; "
+            f"got {a.dtype} array of shape {a.shape}"
+        )
+    v = concrete_or_none(a)
+    if v is not None and not np.all(np.isfinite(v)):
+        raise ValueError(f"{func}: {name} must be finite; got {name}={v.tolist()}")
+    return a if jnp.issubdtype(a.dtype, jnp.floating) else a.astype(jnp.result_type(float))
 
 
 class IdentificationResult(eqx.Module):
@@ -448,6 +489,11 @@ def _weak_excitation(a, std, A, y, identifiable) -> list[str]:
 def _equation_error(dataset, hold, assumed, band, weights, variance, on_unidentifiable):
     """Least squares with the log's noise floor, residual checks and the verdict."""
     A, y, m = _regression(dataset, band, hold)
+    if m < _MIN_SAMPLES:
+        raise ValueError(
+            f"identify: the regression keeps {m} of the log's {dataset.n} samples (differentiation and the "
+            f"filter's start-up drop the others); the 7 base parameters need at least {_MIN_SAMPLES}: log more samples"
+        )
     w = _weights_for(weights, A, y, m, 1e-7)
     floor = noise_floor(dataset)
     dY, dy = noise_response(dataset, band, hold, floor)
@@ -613,10 +659,11 @@ def identify(
       cutoff (Hz, or `None` for none); default: chosen from the log
       ([`scarajax.equation_error.choose_band`][]; `info["band"]` says what was used).
     - `physical`: keep the estimate physically consistent (gradient methods).
-    - `a0`: initial estimate for the gradient methods (default: the least-squares estimate).
+    - `a0`: initial estimate for the gradient methods, a finite vector `(7,)` (default: the
+      least-squares estimate for output error and for `physical=True`, else zero).
     - `optimizer`: an optax optimizer; default `optax.lbfgs()` for equation error and the
       structured Levenberg-Marquardt (module docstring) for output error. `steps`: its
-      iterations (default 300 for equation error, 10 for output error).
+      iterations, a positive integer (default 300 for equation error, 10 for output error).
     - `segment`: samples per shooting segment for output error; default `OE_SEGMENT_SECONDS`
       (0.2 s) worth, at least 20: open-loop simulation of the arm over much longer segments
       lets a slightly wrong model drift far (at 100 Hz, 200-sample segments gave D2 +33 %).
@@ -631,7 +678,11 @@ def identify(
     and is also issued as an `IdentificationWarning`.
     """
     methods = ("least_squares", "gradient", "output_error")
+    _check_dataset(dataset, "identify")
     _check_option(method, methods, "method", "identify")
+    _check_steps(steps, "identify")
+    if a0 is not None:
+        a0 = _check_start(a0, "a0", "identify")
     _check_option(variance, _VARIANCES, "variance", "identify")
     _check_option(residual_model, _RESIDUAL_MODELS, "residual_model", "identify")
     hold, assumed = resolve_torque_hold(torque_hold, dataset)
@@ -795,6 +846,7 @@ def fit_least_squares(
     concrete. `weights` and `torque_hold` as in [`identify`][] (`torque_hold` defaults to the
     log's own convention, else `"zoh"`); `return_std=True` also returns the (HAC) standard
     errors. No rank checks and no verdict: use [`identify`][] for those."""
+    _check_dataset(dataset, "fit_least_squares")
     hold, _ = resolve_torque_hold(torque_hold, dataset, "fit_least_squares")
     if band is None:
         if concrete_or_none(dataset.t) is None:
@@ -829,6 +881,9 @@ def fit_output_error(
     logs (e.g. noise seeds). `dt` is the (uniform) sample step; initial segment states come
     from Savitzky-Golay filtering of `q`. `return_std=True` also returns the (segment-clustered)
     standard errors. See [`identify`][] for the arguments and the full result."""
+    _check_dataset(dataset, "fit_output_error")
+    _check_steps(steps, "fit_output_error")
+    a_start = _check_start(a_start, "a_start", "fit_output_error")
     hold, _ = resolve_torque_hold(torque_hold, dataset, "fit_output_error")
     segment = default_segment(dt) if segment is None else segment
     _check_option(residual_model, _RESIDUAL_MODELS, "residual_model", "fit_output_error")

@@ -60,6 +60,26 @@ def _as_float_array(x: ArrayLike) -> Array:
     return x
 
 
+def _field(name: str):
+    """The converter of field `name`: a float array; a `TypeError` naming the field for a value
+    that is not a number (a string, `None`, an object)."""
+
+    def convert(x: ArrayLike) -> Array:
+        if isinstance(x, (str, bytes)) or x is None:
+            raise TypeError(f"ArmParams.{name} must be a number or a real array; got {type(x).__name__} {x!r}")
+        try:
+            a = jnp.asarray(x)
+        except TypeError:
+            raise TypeError(
+                f"ArmParams.{name} must be a number or a real array; got {type(x).__name__} {x!r}"
+            ) from None
+        if not (jnp.issubdtype(a.dtype, jnp.floating) or jnp.issubdtype(a.dtype, jnp.integer) or a.dtype == bool):
+            raise TypeError(f"ArmParams.{name} must be a number or a real array; got {a.dtype} array {x!r}")
+        return _as_float_array(a)
+
+    return convert
+
+
 class ArmParams(eqx.Module):
     r"""Physical parameters of the two-link planar arm (all fields are arrays).
 
@@ -68,20 +88,22 @@ class ArmParams(eqx.Module):
 
     With concrete values the constructor checks that lengths, masses and inertias are positive
     and that `d_i`, `D_i` and `g` are non-negative, and raises `ValueError` naming the field
-    and the offending value. Under `jit` use [`params_ok`][] instead, which returns a status.
+    and the offending value; a value that is not a number (a string such as `"0.4"`, `None`)
+    raises `TypeError` naming the field. Integers are cast to the default float type. Under
+    `jit` use [`params_ok`][] instead, which returns a status.
     """
 
-    l1: Float[Array, "*batch"] = eqx.field(converter=_as_float_array)
-    l2: Float[Array, "*batch"] = eqx.field(converter=_as_float_array)
-    d1: Float[Array, "*batch"] = eqx.field(converter=_as_float_array)
-    d2: Float[Array, "*batch"] = eqx.field(converter=_as_float_array)
-    m1: Float[Array, "*batch"] = eqx.field(converter=_as_float_array)
-    m2: Float[Array, "*batch"] = eqx.field(converter=_as_float_array)
-    I1: Float[Array, "*batch"] = eqx.field(converter=_as_float_array)
-    I2: Float[Array, "*batch"] = eqx.field(converter=_as_float_array)
-    D1: Float[Array, "*batch"] = eqx.field(converter=_as_float_array)
-    D2: Float[Array, "*batch"] = eqx.field(converter=_as_float_array)
-    g: Float[Array, "*batch"] = eqx.field(converter=_as_float_array)
+    l1: Float[Array, "*batch"] = eqx.field(converter=_field("l1"))
+    l2: Float[Array, "*batch"] = eqx.field(converter=_field("l2"))
+    d1: Float[Array, "*batch"] = eqx.field(converter=_field("d1"))
+    d2: Float[Array, "*batch"] = eqx.field(converter=_field("d2"))
+    m1: Float[Array, "*batch"] = eqx.field(converter=_field("m1"))
+    m2: Float[Array, "*batch"] = eqx.field(converter=_field("m2"))
+    I1: Float[Array, "*batch"] = eqx.field(converter=_field("I1"))
+    I2: Float[Array, "*batch"] = eqx.field(converter=_field("I2"))
+    D1: Float[Array, "*batch"] = eqx.field(converter=_field("D1"))
+    D2: Float[Array, "*batch"] = eqx.field(converter=_field("D2"))
+    g: Float[Array, "*batch"] = eqx.field(converter=_field("g"))
 
     def __check_init__(self):
         shapes = {name: jnp.shape(getattr(self, name)) for name in PHYSICAL_FIELDS}
