@@ -1,5 +1,5 @@
 """What the experiment scripts share: float64, the output folder, JSON, the command line,
-the arm drawing, tracking metrics and the controller `Bundle`.
+the periodic reference, the arm drawing, tracking metrics and the controller `Bundle`.
 
 Every script imports this module first (it switches on float64 and matplotlib's file-only
 backend before anything else is imported) and ends with `cli(main, ...)`.
@@ -64,6 +64,17 @@ def cli(main: Callable[..., dict], *options: tuple[tuple[str, ...], dict], argv:
     for flags, kwargs in options:
         ap.add_argument(*flags, **kwargs)
     return main(**vars(ap.parse_args(argv)))
+
+
+def periodic_reference() -> sj.FourierSeries:
+    r"""The README's periodic joint reference: two harmonics of $\omega = 2$ rad/s (period
+    $\pi$ s) about $q_0 = (0.3, 0.8)$ rad."""
+    return sj.FourierSeries(
+        q0=jnp.array([0.3, 0.8]),
+        a=jnp.array([[0.4, 0.1], [0.3, -0.2]]),
+        b=jnp.array([[0.0, 0.1], [0.2, 0.0]]),
+        omega=2.0,
+    )
 
 
 # --------------------------------------------------------------------------------------------

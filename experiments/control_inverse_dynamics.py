@@ -20,7 +20,7 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
-from _common import Bundle, cli, draw_arm, error_norm, out_dir, tracking_metrics, write_json  # noqa: E402
+from _common import Bundle, cli, draw_arm, error_norm, out_dir, periodic_reference, tracking_metrics, write_json  # noqa: E402
 
 import scarajax as sj  # noqa: E402
 
@@ -29,15 +29,6 @@ E0 = np.array([0.05, -0.05])  # initial position error (rad); the velocity start
 CONTROLLERS = ("FF", "FF+PD", "FB+PD", "CT")
 MODELS = {"exact model": 1.0, "20% model error (0.8 a)": 0.8}
 LATE_S = np.pi / 2  # the "late" window: the last half period of the reference (s)
-
-
-def reference() -> sj.FourierSeries:
-    return sj.FourierSeries(
-        q0=jnp.array([0.3, 0.8]),
-        a=jnp.array([[0.4, 0.1], [0.3, -0.2]]),
-        b=jnp.array([[0.0, 0.1], [0.2, 0.0]]),
-        omega=2.0,
-    )
 
 
 @jax.jit
@@ -61,7 +52,7 @@ def main(quick: bool = False, out: str | None = None) -> dict:
     path = out_dir("control_inverse_dynamics", out)
     t1, dt, save_every = (3.0, 1e-3, 5) if quick else (2 * np.pi, 1e-3, 2)
 
-    ref = reference()
+    ref = periodic_reference()
     r0 = ref(0.0)
     q0, qd0 = r0.q + jnp.asarray(E0), r0.qd
     Kp_ct, Kd_ct = sj.ComputedTorque.critically_damped(OMEGA_CT)

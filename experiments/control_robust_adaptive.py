@@ -21,7 +21,17 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
-from _common import Bundle, cli, draw_arm, error_norm, lyapunov_check, out_dir, tracking_metrics, write_json  # noqa: E402
+from _common import (
+    Bundle,
+    cli,
+    draw_arm,
+    error_norm,
+    lyapunov_check,
+    out_dir,
+    periodic_reference,
+    tracking_metrics,
+    write_json,
+)  # noqa: E402
 
 import scarajax as sj  # noqa: E402
 from scarajax.control import adaptive_V, adaptive_Vdot  # noqa: E402
@@ -34,15 +44,6 @@ AD_KD = np.array([20.0, 5.0])
 AD_GAMMA = np.array([0.5, 2.0, 0.5, 5.0, 5.0, 200.0, 50.0])
 ST_OMEGA, ST_P0, ST_LAMBDA_F = 10.0, 100.0, 20.0
 LATE_S = 2.0  # the "late" window: the last 2 s of a run
-
-
-def reference() -> sj.FourierSeries:
-    return sj.FourierSeries(
-        q0=jnp.array([0.3, 0.8]),
-        a=jnp.array([[0.4, 0.1], [0.3, -0.2]]),
-        b=jnp.array([[0.0, 0.1], [0.2, 0.0]]),
-        omega=2.0,
-    )
 
 
 def _time_within(t, ratio, tol=0.01) -> float:
@@ -59,7 +60,7 @@ def main(quick: bool = False, out: str | None = None) -> dict:
     a_np = np.asarray(a)
     path = out_dir("control_robust_adaptive", out)
     t1, dt = (3.0, 1e-3) if quick else (10.0, 1e-3)
-    ref = reference()
+    ref = periodic_reference()
     r0 = ref(0.0)
     q0, qd0 = r0.q + jnp.asarray(E0), r0.qd
 

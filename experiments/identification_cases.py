@@ -39,7 +39,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import jax  # noqa: E402
 import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
-from _common import cli, out_dir, write_json  # noqa: E402
+from _common import cli, out_dir, periodic_reference, write_json  # noqa: E402
 
 import scarajax as sj  # noqa: E402
 import scarajax.cli  # noqa: E402
@@ -108,7 +108,7 @@ def _readme_chain(tmp: Path):
 
 def _scarajax_100hz():
     p = sj.default_arm()
-    ref = sj.FourierSeries(q0=[0.3, 0.8], a=[[0.4, 0.1], [0.3, -0.2]], b=[[0.0, 0.1], [0.2, 0.0]], omega=2.0)
+    ref = periodic_reference()
     Kp, Kd = sj.ComputedTorque.critically_damped(10.0)
     ctrl = sj.ComputedTorque(ref, sj.base_parameters(p), Kp=Kp, Kd=Kd)
     tr = sj.simulate(p, ctrl, ref(0.0).q, ref(0.0).qd, t1=4.0, dt=1e-3, save_every=10)
