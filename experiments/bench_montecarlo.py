@@ -194,7 +194,8 @@ def main(quick: bool = False, out: str | None = None, mjx: bool | None = None, m
         chunk_size=res.resources["chunk_size"],
         n_chunks=res.config["n_chunks"],
     )
-    same = all(np.array_equal(first.samples[k], res.samples[k]) for k in res.samples)
+    # (t_diverged is NaN for the runs that did not diverge)
+    same = all(np.array_equal(first.samples[k], res.samples[k], equal_nan=True) for k in res.samples)
 
     # the same closed loop without the Monte Carlo machinery: vmap(simulate) of one chunk
     if not quick:
