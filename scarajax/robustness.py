@@ -14,7 +14,11 @@ and their results agree to rounding. A parameter with relative uncertainty $r$ i
 
 $$p = \bar p\,(1 + r u),\qquad u \sim \mathcal U(-1, 1)\ \text{or}\ \mathcal N(0, 1),$$
 
-and a factor $1 + r u$ that would make the arm unphysical (a length, mass or inertia below
+with $u$ drawn in float32 and cast to the nominal arm's precision, so that one key draws the same
+plants (to float32 rounding) with `jax_enable_x64` on or off (24 random bits per factor, far
+finer than any parameter uncertainty). The sampled-data sensor's noise, drawn inside the
+simulation in the working precision, is not shared between precisions. A factor $1 + r u$
+that would make the arm unphysical (a length, mass or inertia below
 `min_factor` of nominal, a centre-of-mass distance or friction $< 0$) is redrawn, field by
 field, or clipped (see [`Uncertainty`][]); how many draws needed either is reported.
 
@@ -236,9 +240,11 @@ def _draw(nominal: ArmParams, u: Uncertainty, bases: PRNGKeyArray, i: Int[Array,
     k_par, k_noise = jax.vmap(jax.random.fold_in, in_axes=(0, None))(bases, i)
     n_f = len(UNCERTAIN_FIELDS)
     tries = 1 + (u.max_resample if u.invalid == "resample" else 0)
-    lo = jnp.nextafter(jnp.asarray(-1.0, dtype), jnp.asarray(0.0, dtype))  # open interval, as jax.random.normal
+    # drawn in float32 whatever the working precision (`jax.random` turns 32 random bits into a
+    # float32 and 64 into a float64: the same key would draw other plants with x64 on), then cast
+    lo = jnp.nextafter(jnp.float32(-1.0), jnp.float32(0.0))  # open interval, as jax.random.normal
     # drawn flat and reshaped: a vmapped draw of a 2-d shape compiled ~20x slower on CPU
-    unit = jax.random.uniform(k_par, (tries * (n_f + 1),), dtype, lo, 1.0).reshape(tries, n_f + 1)
+    unit = jax.random.uniform(k_par, (tries * (n_f + 1),), jnp.float32, lo, 1.0).astype(dtype).reshape(tries, n_f + 1)
     z = unit[:, :n_f]
     if u.distribution == "normal":
         z = np.sqrt(2.0).astype(dtype) * jax.lax.erf_inv(z)
@@ -304,7 +310,9 @@ def sample_plants(
 
     Sample `i` depends only on `(key, i)`, so `sample_plants(..., n=10)` equals the two halves
     `sample_plants(..., n=5)` and `sample_plants(..., n=5, start=5)` concatenated, and
-    [`monte_carlo`][] draws the same plants whatever its chunks and devices.
+    [`monte_carlo`][] draws the same plants whatever its chunks and devices. The draws are
+    made in float32 and cast, so a float32 and a float64 nominal arm (or x64 off and on) get
+    the same plants to float32 rounding.
 
     **Arguments:**
     - `nominal`: the nominal arm (one arm).

@@ -537,6 +537,11 @@ def simulate_batch(
 
     A sensor's noise is drawn independently for each batch member (its key is folded with the
     member's index).
+
+    With an adaptive `stepsize_controller` (not `ConstantStepSize` or `StepTo`) in continuous
+    mode, the batch runs as `jax.vmap` of the single-arm solve: every member keeps its own
+    step size and solver status, so a stiff member is flagged (`solver_ok` false or
+    `diverged`) without changing the others, which equal `jax.vmap(simulate)`.
     """
     if len(in_axes) != 4:
         raise ValueError(f"simulate_batch: in_axes must have 4 entries (plant, controller, q0, qd0); got {in_axes!r}")

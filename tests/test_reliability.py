@@ -3,6 +3,9 @@ isolate a stiff member, inverse kinematics that says when it is wrong, clear err
 arguments, and draws that do not depend on the precision."""
 
 import json
+import os
+import subprocess
+import sys
 
 import diffrax
 import equinox as eqx
@@ -243,3 +246,113 @@ def test_ik_unreachable_under_grad_jacfwd_and_jit_returns_not_ok():
     assert not bool(ok) and np.all(np.isfinite(q))
     # the stretched pose points at the target
     np.testing.assert_allclose(q, [np.arctan2(0.2, 3.0), 0.0], atol=1e-12)
+
+
+# --------------------------------------------------------------------------------------------
+# 4. Clear errors instead of tracebacks
+
+
+@pytest.fixture(scope="module")
+def short_log():
+    """A 0.3 s computed-torque run at 100 Hz with its exact velocity and acceleration."""
+    P = sj.default_arm()
+    ref = sj.Quintic(np.zeros(2), np.array([0.6, -0.4]), 0.3)
+    c = sj.ComputedTorque(ref, P, Kp=jnp.full(2, 100.0), Kd=jnp.full(2, 20.0))
+    tr = sj.simulate(P, c, np.zeros(2), np.zeros(2), t1=0.3, dt=1e-2)
+    qdd = jax.vmap(lambda q, qd, tau: sj.forward_dynamics(P, q, qd, tau))(tr.q, tr.qd, tr.tau)
+    return sj.Dataset(t=tr.t, q=tr.q, tau=tr.tau, qd=tr.qd, qdd=qdd, torque_hold="sample")
+
+
+@pytest.mark.parametrize("method", ["gradient", "output_error"])
+@pytest.mark.parametrize("steps", [-1, 0, 2.5, True])
+def test_identify_refuses_bad_steps(short_log, method, steps):
+    with pytest.raises(ValueError, match=rf"identify: steps must be a positive integer .* got steps={steps!r}"):
+        sj.identify(short_log, method, steps=steps)
+
+
+def test_identify_refuses_bad_a0_and_non_datasets(short_log):
+    with pytest.raises(
+        ValueError, match=r"identify: a0 must be a real vector of the 7 base parameters .* shape \(3,\)"
+    ):
+        sj.identify(short_log, "gradient", a0=np.ones(3))
+    with pytest.raises(ValueError, match=r"identify: a0 must be finite; got a0=\[nan"):
+        sj.identify(short_log, "gradient", a0=np.full(7, np.nan))
+    with pytest.raises(ValueError, match="a_start must be finite"):
+        sj.fit_output_error(short_log, np.full(7, np.inf), dt=1e-2)
+    with pytest.raises(TypeError, match="identify: dataset must be a scarajax Dataset .* got dict"):
+        sj.identify(dict(t=short_log.t, q=short_log.q, tau=short_log.tau))
+
+
+def test_identify_refuses_a_log_too_short(short_log):
+    three = sj.Dataset(
+        t=short_log.t[:3], q=short_log.q[:3], tau=short_log.tau[:3], qd=short_log.qd[:3], qdd=short_log.qdd[:3]
+    )
+    for kw in ({}, dict(cutoff=None), dict(cutoff=None, variance="pooled")):
+        with pytest.raises(ValueError, match="identify: the log has 3 samples; .* needs at least 4"):
+            sj.identify(three, torque_hold="sample", **kw)
+
+
+def test_simulate_argument_errors():
+    P, z = sj.default_arm(), np.zeros(2)
+    with pytest.raises(
+        ValueError, match=r"simulate: tau_max must be a scalar or have shape \(2,\) .* got shape \(3,\)"
+    ):
+        sj.simulate(P, _ct(), z, z, t1=0.01, dt=DT, tau_max=np.ones(3))
+    with pytest.raises(ValueError, match=r"got float64 array of shape \(6,\)"):
+        sj.simulate(jnp.ones(6), None, z, z, t1=0.01, dt=DT)
+    a = sj.base_parameters(P)
+    ints = jnp.round(a * 10).astype(jnp.int32)  # an integer plant vector is cast, as integer q0 is
+    np.testing.assert_array_equal(
+        sj.simulate(ints, None, z, z, t1=0.01, dt=DT).q, sj.simulate(ints.astype(float), None, z, z, t1=0.01, dt=DT).q
+    )
+
+
+@pytest.mark.parametrize("bad", ["0.4", None, 1 + 2j, object()])
+def test_arm_params_refuses_non_numbers(bad):
+    with pytest.raises(TypeError, match=r"ArmParams.l1 must be a number or a real array; got"):
+        sj.default_arm().replace(l1=bad)
+    fields = sj.default_arm().as_dict()
+    fields["m2"] = bad
+    with pytest.raises(TypeError, match=r"ArmParams.m2 must be a number"):
+        sj.ArmParams(**fields)
+
+
+# --------------------------------------------------------------------------------------------
+# 5. One key, the same plants in float32 and float64
+
+_DRAW_SCRIPT = """
+import sys
+import jax, numpy as np
+import scarajax as sj
+from scarajax.robustness import Uncertainty, sample_plants
+assert not jax.config.jax_enable_x64
+out = {}
+for dist in ("uniform", "normal"):
+    u = Uncertainty.all(0.3, distribution=dist, payload_max=0.5)
+    plants, info = sample_plants(sj.default_arm(), u, jax.random.key(7), 64, return_info=True)
+    assert plants.m2.dtype == np.float32
+    for f, v in plants.as_dict().items():
+        out[dist + "_" + f] = v
+    out[dist + "_payload"] = np.asarray(info["payload"])
+np.savez(sys.argv[1], **out)
+"""
+# float32 rounding of the nominal value times the factor, and of erf_inv in the normal draws
+_DRAW_RTOL = 1e-5
+
+
+def test_same_key_same_plants_with_x64_on_and_off(tmp_path):
+    from scarajax.robustness import Uncertainty, sample_plants
+
+    out = tmp_path / "f32.npz"
+    env = dict(os.environ, JAX_ENABLE_X64="0", JAX_PLATFORMS="cpu")
+    done = subprocess.run([sys.executable, "-c", _DRAW_SCRIPT, str(out)], env=env, capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr[-3000:]
+    f32 = dict(np.load(out))
+    for dist in ("uniform", "normal"):
+        u = Uncertainty.all(0.3, distribution=dist, payload_max=0.5)
+        plants, info = sample_plants(sj.default_arm(), u, jax.random.key(7), 64, return_info=True)
+        assert plants.m2.dtype == np.float64
+        for f, v in plants.as_dict().items():
+            np.testing.assert_allclose(v, f32[dist + "_" + f], rtol=_DRAW_RTOL, atol=1e-7, err_msg=f"{dist} {f}")
+        np.testing.assert_allclose(info["payload"], f32[dist + "_payload"], rtol=_DRAW_RTOL, atol=1e-7)
+        assert np.std(np.asarray(plants.m1)) > 0.05  # the draws do vary
