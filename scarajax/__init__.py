@@ -10,6 +10,7 @@ from .control import InverseDynamicsFFPD as InverseDynamicsFFPD
 from .control import ResolvedAcceleration as ResolvedAcceleration
 from .control import SelfTuning as SelfTuning
 from .control import SlidingMode as SlidingMode
+from .control import Target as Target
 from .control.linear import LinearModel as LinearModel
 from .control.linear import StateFeedback as StateFeedback
 from .control.linear import linearize as linearize
@@ -99,13 +100,17 @@ from .sequential import identify_sequential as identify_sequential
 from .sequential import sequential_tests as sequential_tests
 from .sequential import static_gravity as static_gravity
 from .simulation import RK4 as RK4
+from .simulation import Horizon as Horizon
 from .simulation import Sensor as Sensor
 from .simulation import Trajectory as Trajectory
+from .simulation import check_plant as check_plant
+from .simulation import horizon as horizon
 from .simulation import simulate as simulate
 from .simulation import simulate_batch as simulate_batch
 from .sweep import SweepResult as SweepResult
 from .sweep import plot_heatmap as plot_heatmap
 from .sweep import sweep as sweep
+from .tracking import tracking_error as tracking_error
 from .trajectories import FourierSeries as FourierSeries
 from .trajectories import JointFromTask as JointFromTask
 from .trajectories import JointReference as JointReference
@@ -119,6 +124,7 @@ from .trajectories import TaskReference as TaskReference
 from .trajectories import TaskSample as TaskSample
 from .trajectories import sinusoid as sinusoid
 from .tuning import TuneResult as TuneResult
+from .tuning import batch_loss as batch_loss
 from .tuning import gradient_norm_vs_horizon as gradient_norm_vs_horizon
 from .tuning import random_search as random_search
 from .tuning import tune as tune

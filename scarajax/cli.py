@@ -550,8 +550,8 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
         solver_ok=bool(tr.solver_ok),
         failure=failure,
     )
-    if c is not None and ("q_d" in tr.info or "e" in tr.info):
-        m = {k: float(v) for k, v in trajectory_metrics(tr, p).items() if k not in ("diverged", "solver_ok")}
+    if c is not None and tr.e is not None:
+        m = {k: float(v) for k, v in trajectory_metrics(tr).items() if k not in ("diverged", "solver_ok")}
         # a failed run has no tracking error: NaN here, null in the JSON, never a number that looks fine
         result["metrics"] = {k: math.nan for k in m} if failure else m
     print(f"final q = {result['final_q']}, qd = {result['final_qd']}, diverged: {result['diverged']}")
@@ -610,8 +610,8 @@ def _plot_run(tr, path, title) -> None:
 
     fig, ax = plt.subplots(2, 1, figsize=(7, 5), sharex=True)
     ax[0].plot(np.asarray(tr.t), np.asarray(tr.q), label=["q1", "q2"])
-    if "q_d" in tr.info:
-        ax[0].plot(np.asarray(tr.t), np.asarray(tr.info["q_d"]), "k:", lw=0.8, label=["q_d", None])
+    if tr.target.q is not None:
+        ax[0].plot(np.asarray(tr.t), np.asarray(tr.target.q), "k:", lw=0.8, label=["q_d", None])
     ax[0].set_ylabel("q (rad)")
     ax[0].legend()
     ax[1].plot(np.asarray(tr.t), np.asarray(tr.tau), label=["tau1", "tau2"])

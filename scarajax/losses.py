@@ -9,9 +9,10 @@ loss = TrackingError() + 1e-4 * Effort() + 10.0 * Overshoot()
 ```
 
 Integrals over time use the trapezoidal rule on the saved samples (`traj.t`), so they are
-independent of `save_every` to the accuracy of the sampling. The tracking error is the
-controller's own diagnostic `info["e"]` ($e = q - q_d$ for every joint-space controller;
-the task-space error `info["e_p"]` for resolved acceleration control).
+independent of `save_every` to the accuracy of the sampling. The tracking error is the one
+definition of [`scarajax.tracking`][] ($e = q - q_d$ for a joint target, the tip error
+$p(q) - p_d$ for a task target), from the true state by default; `measured=True` takes it
+from the angles the controller measured instead (they differ with a sensor).
 
 - [`TrackingError`][]: the integrated squared error $\int_0^T \lVert e \rVert^2 dt$ (rad^2 s).
 - [`Effort`][]: $\int_0^T \lVert \tau \rVert^2 dt$ (N^2 m^2 s).
@@ -36,16 +37,14 @@ import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Float
 
 from .simulation import Trajectory
+from .tracking import tracking_error
 
 
-def _error(traj: Trajectory, who: str) -> Array:
-    for key in ("e", "e_p"):
-        if key in traj.info:
-            return traj.info[key]
-    raise ValueError(
-        f"{who}: the controller records no tracking error (info has {sorted(traj.info)}); "
-        "use a tracking controller or write a loss on traj.q"
-    )
+def _error(traj: Trajectory, who: str, measured: bool) -> Array:
+    try:
+        return tracking_error(traj, measured=measured)
+    except ValueError as err:
+        raise ValueError(f"{who}: {err}") from None
 
 
 def _single(traj: Trajectory, who: str) -> None:
@@ -100,11 +99,13 @@ class Scaled(Loss):
 
 @final
 class TrackingError(Loss):
-    r"""$\int_0^T \lVert e(t) \rVert^2 dt$, from the controller's diagnostic `info["e"]`."""
+    r"""$\int_0^T \lVert e(t) \rVert^2 dt$ of the tracking error (true, or `measured`)."""
+
+    measured: bool = eqx.field(static=True, default=False)
 
     def __call__(self, traj):
         _single(traj, "TrackingError")
-        e = _error(traj, "TrackingError")
+        e = _error(traj, "TrackingError", self.measured)
         return _integral(jnp.sum(e**2, axis=-1), traj.t)
 
 
@@ -119,11 +120,14 @@ class Effort(Loss):
 
 @final
 class FinalError(Loss):
-    r"""$\lVert e(T) \rVert^2$, the squared tracking error at the last saved sample."""
+    r"""$\lVert e(T) \rVert^2$, the squared tracking error (true, or `measured`) at the last
+    saved sample."""
+
+    measured: bool = eqx.field(static=True, default=False)
 
     def __call__(self, traj):
         _single(traj, "FinalError")
-        return jnp.sum(_error(traj, "FinalError")[-1] ** 2)
+        return jnp.sum(_error(traj, "FinalError", self.measured)[-1] ** 2)
 
 
 @final
@@ -143,10 +147,10 @@ class Overshoot(Loss):
 
     def __call__(self, traj):
         _single(traj, "Overshoot")
-        if "q_d" not in traj.info:
-            raise ValueError(f"Overshoot: the controller records no reference q_d (info has {sorted(traj.info)})")
+        if traj.target.q is None:
+            raise ValueError("Overshoot: the run's controller has no joint target (its target(t).q is None)")
         eps = self.epsilon.astype(traj.q.dtype)
-        target = traj.info["q_d"][-1]
+        target = traj.target.q[-1]
         travel = target - traj.q[0]
         s = jnp.where(jnp.abs(travel) > eps, jnp.sign(travel), 0.0)
         x = s * (traj.q - target)  # (n, 2)
@@ -164,10 +168,11 @@ class SettlingTime(Loss):
 
     band: Float[Array, ""] = eqx.field(converter=jnp.asarray, default=1e-2)
     width: Float[Array, ""] | None = eqx.field(default=None)
+    measured: bool = eqx.field(static=True, default=False)
 
     def __call__(self, traj):
         _single(traj, "SettlingTime")
-        e = _error(traj, "SettlingTime")
+        e = _error(traj, "SettlingTime", self.measured)
         dtype = traj.q.dtype
         b = self.band.astype(dtype)
         w = b / 10 if self.width is None else jnp.asarray(self.width, dtype)

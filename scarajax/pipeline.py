@@ -46,6 +46,7 @@ from .losses import Effort, Overshoot, TrackingError
 from .params import BASE_PARAMETER_NAMES, base_parameters, default_arm, is_physically_consistent
 from .robustness import Uncertainty, monte_carlo, with_payload
 from .simulation import simulate
+from .tracking import tracking_error
 from .trajectories import Quintic
 from .tuning import batch_loss, tune
 
@@ -450,7 +451,7 @@ def _figures(out, traj, ds, ident, tr, ct0, ct1, p, sim_kw, q_start, mc) -> list
     move_on_bad = eqx.filter_jit(lambda c: simulate(bad, c, q_start, jnp.zeros(2), **sim_kw))  # one compile
     for c, style, label in ((ct0, "--", "untuned"), (ct1, "-", "tuned")):
         run = move_on_bad(c)
-        e = np.asarray(run.q - run.info["q_d"])
+        e = np.asarray(tracking_error(run))
         ax[1].plot(np.asarray(run.t), e, style, label=[f"e1 {label}", f"e2 {label}"])
     ax[1].set_xlabel("t (s)")
     ax[1].set_ylabel("q - q_d (rad)")

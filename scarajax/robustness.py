@@ -63,9 +63,9 @@ from jaxtyping import Array, ArrayLike, Bool, Float, Int, PRNGKeyArray
 from ._checks import concrete_or_none
 from .control.base import Controller
 from .files import jsonable as _jsonable
-from .kinematics import forward_kinematics
 from .params import ArmParams
-from .simulation import Sensor, Trajectory, simulate
+from .simulation import Sensor, Trajectory, horizon, simulate
+from .tracking import tracking_error
 from .trajectories import JointReference
 
 UNCERTAIN_FIELDS: tuple[str, ...] = ("l1", "l2", "d1", "d2", "m1", "m2", "I1", "I2", "D1", "D2")
@@ -343,32 +343,12 @@ def sample_plants(
 # Per-run metrics
 
 
-def tracking_error(traj: Trajectory, plant: ArmParams) -> Float[Array, "n k"]:
-    r"""The true tracking error along one run, from the controller's diagnostics.
-
-    `q - q_d` when the controller reports its joint target `q_d`, the tip error
-    $p(q) - p_d$ (with the true plant's kinematics) when it reports a task target `p_d`,
-    otherwise its own error `e`. From the true state, not the measured one, so sensor noise
-    does not count as tracking error. Raises `ValueError` if the controller reports none.
-    """
-    info = traj.info
-    if "q_d" in info:
-        return traj.q - info["q_d"]
-    if "p_d" in info:
-        return jax.vmap(lambda q: forward_kinematics(plant, q))(traj.q) - info["p_d"]
-    if "e" in info:
-        return info["e"]
-    raise ValueError(
-        "tracking_error: the controller reports no tracking target in its diagnostics (needs 'q_d', 'p_d' or 'e'); "
-        f"got keys {sorted(info)}"
-    )
-
-
-def trajectory_metrics(traj: Trajectory, plant: ArmParams, *, max_state: float = 1e4) -> dict[str, Array]:
+def trajectory_metrics(traj: Trajectory, *, max_state: float = 1e4, measured: bool = False) -> dict[str, Array]:
     r"""Reduce one simulated run to the numbers of [`METRICS`][] plus `diverged`, `solver_ok`
     and `t_diverged`.
 
-    With $e_k$ the norm of the tracking error (see [`tracking_error`][]) at the saved times:
+    With $e_k$ the norm of the tracking error ([`tracking_error`][scarajax.tracking.tracking_error],
+    from the true state, or from the measured angles with `measured=True`) at the saved times:
     `rms_error` $= \sqrt{\mathrm{mean}_k\, e_k^2}$, `max_error` $= \max_k e_k$, `final_error`
     the last $e_k$, `peak_torque` $= \max_{k,j} |\tau_{kj}|$ (the applied, saturated torque).
 
@@ -385,7 +365,7 @@ def trajectory_metrics(traj: Trajectory, plant: ArmParams, *, max_state: float =
     valid = valid & (jnp.max(jnp.abs(q), -1) <= max_state) & (jnp.max(jnp.abs(qd), -1) <= max_state)
     for leaf in jax.tree.leaves(traj.z):
         valid = valid & jnp.all(jnp.isfinite(leaf), axis=tuple(range(1, jnp.ndim(leaf))))
-    e = tracking_error(traj, plant)
+    e = tracking_error(traj, measured=measured)
     valid = valid & jnp.all(jnp.isfinite(e), -1)  # a NaN target is no zero error
     e = jnp.where(valid[:, None], e, 0.0)
     e2 = jnp.sum(e**2, -1)
@@ -507,7 +487,7 @@ def _chunk_impl(groups, nominal, uncertainty, bases, indices, plants, tau_max, s
                 sensor=sensor,
                 max_state=static.max_state,
             )
-            return trajectory_metrics(traj, p, max_state=static.max_state)
+            return trajectory_metrics(traj, max_state=static.max_state)
 
         return jax.vmap(one)(plants, noise_keys)
 
@@ -786,10 +766,7 @@ def monte_carlo(
             shape = getattr(plants, "batch_shape", type(plants).__name__)
             raise ValueError(f"{func}: plants must be an ArmParams batch of shape (n,) = ({n},); got {shape}")
     starts = {name: initial_state(c, q0, qd0, func, None if single else name) for name, c in controllers.items()}
-    # the simulation checks the horizon; do it now so a bad t1/dt fails before any compilation
-    from .simulation import _steps
-
-    _steps(t1, dt, save_every)
+    horizon(t1, dt, save_every, func)  # before any compilation
 
     mesh = _mesh(devices, mesh)
     axes = tuple(mesh.axis_names)
@@ -906,7 +883,6 @@ __all__ = [
     "quantile_name",
     "sample_plants",
     "summarize",
-    "tracking_error",
     "trajectory_metrics",
     "with_payload",
 ]

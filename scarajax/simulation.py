@@ -47,7 +47,7 @@ unstable.
 from __future__ import annotations
 
 from collections.abc import Callable
-from typing import Any, ClassVar, Literal
+from typing import Any, ClassVar, Literal, NamedTuple
 
 import diffrax
 import equinox as eqx
@@ -57,9 +57,10 @@ import numpy as np
 from jaxtyping import Array, ArrayLike, Bool, Float, PyTree
 
 from ._checks import concrete_or_none
-from .control.base import Controller
+from .control.base import Controller, Target
 from .dynamics import forward_dynamics
 from .params import ArmParams
+from .tracking import error_of
 
 # --------------------------------------------------------------------------------------------
 # The classical 4th-order Runge-Kutta method as a diffrax explicit RK solver.
@@ -209,6 +210,12 @@ class Trajectory(eqx.Module):
     [`simulate`][] saving every step records it; `None` if unknown. A sampled-data run saved
     every `save_every > 1` steps is `"sample"`: its torque at `t_k` was held for one step
     only, not over the saved interval.
+
+    `target` is what the controller tracked at the saved times ([`Target`][], its fields with
+    leading axis `n`); `e` the tracking error there from the true state and `e_measured` from
+    the angles the controller measured (the same without a sensor), both `(n, 2)` and defined
+    once in [`scarajax.tracking`][]; all three are empty (`Target()`, `None`) for a controller
+    that tracks nothing.
     """
 
     t: Float[Array, " n"]
@@ -220,6 +227,9 @@ class Trajectory(eqx.Module):
     diverged: Bool[Array, "*batch"]
     solver_ok: Bool[Array, "*batch"]
     torque_hold: TorqueHold | None = eqx.field(static=True, default="sample")
+    target: Target = Target()
+    e: Float[Array, "*batch n 2"] | None = None
+    e_measured: Float[Array, "*batch n 2"] | None = None
 
     def __check_init__(self):
         check_torque_hold(self.torque_hold, "Trajectory")
@@ -235,22 +245,35 @@ class _ZeroTorque(Controller):
         return jnp.zeros_like(q), z
 
 
-def _steps(t1, dt, save_every) -> tuple[int, int, float, float]:
+class Horizon(NamedTuple):
+    """The step grid of a run: `n_steps` steps of `dt` (s) up to `t1` (s), `n_saves` saved
+    intervals (`n_saves + 1` saved samples)."""
+
+    n_steps: int
+    n_saves: int
+    t1: float
+    dt: float
+
+
+def horizon(t1: float, dt: float, save_every: int = 1, func: str = "simulate") -> Horizon:
+    """The step grid of a run over `[0, t1]` with step `dt`, saving every `save_every` steps,
+    or a `ValueError` naming `func` and the argument. `t1` and `dt` must be Python numbers
+    (they fix the number of steps); the run has `floor(t1/dt)` steps."""
     for name, v in (("t1", t1), ("dt", dt)):
-        if isinstance(v, jax.core.Tracer) or not np.ndim(v) == 0:
-            raise ValueError(f"simulate: {name} must be a Python number (it fixes the number of steps); got {v!r}")
+        if isinstance(v, jax.core.Tracer) or isinstance(v, bool) or not np.ndim(v) == 0:
+            raise ValueError(f"{func}: {name} must be a Python number (it fixes the number of steps); got {v!r}")
     t1, dt = float(t1), float(dt)
     if not (np.isfinite(dt) and dt > 0):
-        raise ValueError(f"simulate: dt must be positive; got dt={dt!r}")
+        raise ValueError(f"{func}: dt must be positive; got dt={dt!r}")
     if not (np.isfinite(t1) and t1 >= dt):
-        raise ValueError(f"simulate: t1 must be at least dt; got t1={t1!r}, dt={dt!r}")
-    if not (isinstance(save_every, (int, np.integer)) and save_every >= 1):
-        raise ValueError(f"simulate: save_every must be a positive integer; got {save_every!r}")
+        raise ValueError(f"{func}: t1 must be at least dt; got t1={t1!r}, dt={dt!r}")
+    if isinstance(save_every, bool) or not (isinstance(save_every, (int, np.integer)) and save_every >= 1):
+        raise ValueError(f"{func}: save_every must be a positive integer; got {save_every!r}")
     n_steps = int(np.floor(t1 / dt + 1e-9))
     n_saves = n_steps // int(save_every)
     if n_saves < 1:
-        raise ValueError(f"simulate: save_every={save_every} exceeds the {n_steps} steps of the run")
-    return n_steps, n_saves, t1, dt
+        raise ValueError(f"{func}: save_every={save_every} exceeds the {n_steps} steps of the run")
+    return Horizon(n_steps, n_saves, t1, dt)
 
 
 def _state(x: ArrayLike, name: str, func: str = "simulate", shape: tuple[int, ...] = (2,)) -> Array:
@@ -432,14 +455,13 @@ def _solve_continuous(
     return ts, ys, jnp.all(oks)
 
 
-def _check_plant(plant):
+def check_plant(plant, func: str = "simulate"):
     """One arm: `ArmParams` without batch axes, or a base-parameter vector `(7,)` (an integer
-    vector is cast to the default float type); returns the plant."""
+    vector is cast to the default float type); returns the plant, or a `ValueError` naming
+    `func`."""
     if isinstance(plant, ArmParams):
         if plant.batch_shape != ():
-            raise ValueError(
-                f"simulate: plant is a batch with shape {plant.batch_shape}; use simulate_batch or jax.vmap"
-            )
+            raise ValueError(f"{func}: plant is a batch with shape {plant.batch_shape}; use simulate_batch or jax.vmap")
         return plant
     elif isinstance(plant, (jax.Array, np.ndarray)):
         # the motion depends on the arm only through its base parameters, so an identified
@@ -447,14 +469,12 @@ def _check_plant(plant):
         real = jnp.issubdtype(plant.dtype, jnp.floating) or jnp.issubdtype(plant.dtype, jnp.integer)
         if plant.shape != (7,) or not real:
             raise ValueError(
-                "simulate: plant as a base-parameter vector must be a real array of shape (7,); "
+                f"{func}: plant as a base-parameter vector must be a real array of shape (7,); "
                 f"got {plant.dtype} array of shape {plant.shape}"
             )
         return plant if jnp.issubdtype(plant.dtype, jnp.floating) else jnp.asarray(plant, jnp.result_type(float))
     else:
-        raise ValueError(
-            f"simulate: plant must be ArmParams or a base-parameter vector (7,), got {type(plant).__name__}"
-        )
+        raise ValueError(f"{func}: plant must be ArmParams or a base-parameter vector (7,), got {type(plant).__name__}")
 
 
 def simulate(
@@ -473,8 +493,10 @@ def simulate(
     max_state: float = 1e4,
     max_steps: int | None = None,
     adjoint: diffrax.AbstractAdjoint | None = None,
+    t0: float | Float[Array, ""] = 0.0,
+    z0: PyTree | None = None,
 ) -> Trajectory:
-    r"""Simulate one arm in closed loop from `(q0, qd0)` over `[0, t1]`.
+    r"""Simulate one arm in closed loop from `(q0, qd0)` over `[t0, t0 + t1]`.
 
     **Arguments:**
     - `plant`: the true arm (`ArmParams`, one arm), or a base-parameter vector
@@ -493,12 +515,16 @@ def simulate(
     - `max_state`: bound on `|q|` and `|qd|` beyond which the run is flagged as diverged.
     - `max_steps`, `adjoint`: passed to diffrax (defaults: enough steps for the fixed-step
       grid; recursive checkpointing).
+    - `t0`, `z0`: resume a run: the start time (s; may be traced, e.g. in a `lax.scan` over
+      segments) and the controller's state there (default `controller.init_state(q0, qd0)`).
+      A run from `t0 != 0` is supported in continuous mode (no `sensor`), whose sample
+      indices start at 0.
 
     **Returns:** a [`Trajectory`][], with `torque_hold="sample"` in continuous mode and with
     `save_every > 1`, `"zoh"` for a sampled-data run saved every step. Never raises for a
     diverging run: check `traj.diverged`.
     """
-    plant = _check_plant(plant)
+    plant = check_plant(plant)
     return _simulate(
         plant,
         controller,
@@ -515,6 +541,8 @@ def simulate(
         max_state=max_state,
         max_steps=max_steps,
         adjoint=adjoint,
+        t0=t0,
+        z0=z0,
     )
 
 
@@ -580,13 +608,12 @@ def _simulate(
     max_state=1e4,
     max_steps=None,
     adjoint=None,
-    t_start=0.0,
+    t0=0.0,
     z0=None,
 ) -> Trajectory:
-    # `t_start` (may be traced) shifts the time axis: the run covers [t_start, t_start + t1];
-    # `z0` replaces the controller's initial state. Both serve truncated backpropagation in
-    # `scarajax.tuning`, which chains runs segment by segment (continuous mode only).
-    n_steps, n_saves, t1, dt = _steps(t1, dt, save_every)
+    # `t0` (may be traced) shifts the time axis: the run covers [t0, t0 + t1]; `z0` replaces
+    # the controller's initial state (see `simulate`).
+    n_steps, n_saves, t1, dt = horizon(t1, dt, save_every)
     controller = _ZeroTorque() if controller is None else controller
     if not isinstance(controller, Controller):
         raise ValueError(f"simulate: controller must be a scarajax Controller or None; got {type(controller).__name__}")
@@ -626,7 +653,7 @@ def _simulate(
                     max_state=max_state,
                     max_steps=max_steps,
                     adjoint=adjoint,
-                    t_start=t_start,
+                    t0=t0,
                     z0=z0,
                 )
 
@@ -659,7 +686,7 @@ def _simulate(
             vf = lambda t, y, args: vmapped(t, y, plant, controller)  # noqa: E731
         cols0 = layout.split(y0, lead)
         ts, ys, solver_ok = _solve_continuous(
-            vf, cols0, n_steps, n_saves, save_every, dt, solver, stepsize_controller, max_steps, adjoint, t_start
+            vf, cols0, n_steps, n_saves, save_every, dt, solver, stepsize_controller, max_steps, adjoint, t0
         )
         ys = layout.merge(ys, (n_saves + 1, *lead))
 
@@ -673,8 +700,8 @@ def _simulate(
             tau, info = jax.vmap(post, in_axes=(ax_p, ax_c, 0))(plant, controller, ys)
             solver_ok = jnp.broadcast_to(solver_ok, (B,))
     else:
-        if t_start is not None and not (isinstance(t_start, (int, float)) and t_start == 0):
-            raise ValueError("simulate: a run started at t_start != 0 is supported in continuous mode only (no sensor)")
+        if not (isinstance(t0, (int, float)) and t0 == 0):
+            raise ValueError("simulate: a run started at t0 != 0 is supported in continuous mode only (no sensor)")
         ts, ys, tau, info, solver_ok = _solve_sampled(
             plant,
             controller,
@@ -701,8 +728,38 @@ def _simulate(
     # what tau[k] is: the continuous controller's torque at t_k, or the torque held over the
     # step from t_k (a held interval only when every step is saved)
     hold = "sample" if sensor is None or save_every > 1 else "zoh"
+
+    def tracked(p, c, qq, idx):
+        # the target and the tracking error at the saved times (scarajax.tracking), from the
+        # true state and from what the controller measured: in sampled mode the angle at step
+        # k = i * save_every is measured as at its control sample (noise is a function of the
+        # member index and k), so this is exactly what the controller saw
+        target = jax.vmap(c.target)(ts)
+        e = jax.vmap(lambda tg, x: error_of(p, tg, x))(target, qq)
+        if sensor is None or e is None:
+            return target, e, e
+        s = eqx.tree_at(lambda s: s.key, sensor, jax.random.fold_in(sensor.key, idx))
+        ks = jnp.arange(qq.shape[0]) * save_every
+        q_m = jax.vmap(s.measure_angle)(qq, ks + 1)
+        return target, e, jax.vmap(lambda tg, x: error_of(p, tg, x))(target, q_m)
+
+    if batch is None:
+        target, e, e_m = tracked(plant, controller, q, 0)
+    else:
+        target, e, e_m = jax.vmap(tracked, in_axes=(ax_p, ax_c, 0, 0))(plant, controller, q, jnp.arange(B))
     return Trajectory(
-        t=ts, q=q, qd=qd, tau=tau, z=z, info=info, diverged=diverged, solver_ok=solver_ok, torque_hold=hold
+        t=ts,
+        q=q,
+        qd=qd,
+        tau=tau,
+        z=z,
+        info=info,
+        diverged=diverged,
+        solver_ok=solver_ok,
+        torque_hold=hold,
+        target=target,
+        e=e,
+        e_measured=e_m,
     )
 
 

@@ -27,7 +27,7 @@ from .control.base import Controller
 from .files import jsonable as _jsonable
 from .params import PHYSICAL_FIELDS, ArmParams
 from .robustness import METRICS, initial_state, trajectory_metrics
-from .simulation import Sensor, _steps, simulate
+from .simulation import Sensor, horizon, simulate
 
 _FLAGS = ("diverged", "solver_ok", "success", "t_diverged")
 
@@ -177,7 +177,7 @@ def _grid_batch(axes, plant, controller, q0, qd0, points, *, t1, dt, save_every,
             max_state=max_state,
             solver=solver,
         )
-        return trajectory_metrics(traj, p, max_state=max_state)
+        return trajectory_metrics(traj, max_state=max_state)
 
     return jax.vmap(one)(points)
 
@@ -255,7 +255,7 @@ def sweep(
         if axis.target == "plant":
             _check_plant_values(axis, plant, v)
         values.append(v)
-    _steps(t1, dt, save_every)
+    horizon(t1, dt, save_every, "sweep")
     q0, qd0 = initial_state(controller, q0, qd0, "sweep")
     mesh = np.meshgrid(*values, indexing="ij")
     shape = mesh[0].shape

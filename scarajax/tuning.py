@@ -63,7 +63,7 @@ from .control import (
     SlidingMode,
 )
 from .params import ArmParams
-from .simulation import Trajectory, _check_plant, _simulate, _steps, simulate
+from .simulation import Trajectory, check_plant, horizon, simulate
 
 # The gains tuned by default, per controller class (the servo gains; models and references
 # are not gains). Any other array field can be named with `gains=`.
@@ -185,6 +185,9 @@ def _stitch(segs: Trajectory) -> Trajectory:
         info=jax.tree.map(cat, segs.info),
         diverged=jnp.any(segs.diverged),
         solver_ok=jnp.all(segs.solver_ok),
+        target=jax.tree.map(cat, segs.target),
+        e=None if segs.e is None else cat(segs.e),
+        e_measured=None if segs.e_measured is None else cat(segs.e_measured),
     )
 
 
@@ -205,8 +208,8 @@ def rollout(
     with `truncate`)."""
     if truncate is None:
         return simulate(plant, controller, q0, qd0, t1=t1, dt=dt, **kwargs)
-    _check_plant(plant)
-    n_steps, _, t1, dt = _steps(t1, dt, kwargs.get("save_every", 1))
+    plant = check_plant(plant, "tune")
+    n_steps, _, t1, dt = horizon(t1, dt, kwargs.get("save_every", 1), "tune")
     save_every = kwargs.get("save_every", 1)
     if kwargs.get("sensor") is not None:
         raise ValueError("tune: truncate is supported in continuous mode only (no sensor)")
@@ -223,7 +226,7 @@ def rollout(
 
     def segment(carry, k):
         q, qd, z = jax.lax.stop_gradient(carry)
-        tr = _simulate(plant, controller, q, qd, None, t1=span, dt=dt, t_start=k * span, z0=z, **kwargs)
+        tr = simulate(plant, controller, q, qd, t1=span, dt=dt, t0=k * span, z0=z, **kwargs)
         end = (tr.q[-1], tr.qd[-1], jax.tree.map(lambda a: a[-1], tr.z))
         return end, tr
 
@@ -383,7 +386,7 @@ def tune(
         raise ValueError(f"tune: optimizer must be an optax GradientTransformation; got {type(optimizer).__name__}")
     plant, B = _batch_of(plant)
     qd0 = jnp.zeros_like(jnp.asarray(q0, dtype=jnp.result_type(float))) if qd0 is None else qd0
-    _steps(t1, dt, kwargs.get("save_every", 1))  # validate the horizon before compiling
+    horizon(t1, dt, kwargs.get("save_every", 1), "tune")  # validate the horizon before compiling
 
     theta0 = {n: _to_theta(getattr(controller, n), n).astype(getattr(controller, n).dtype) for n in gains}
     tx = optimizer if clip_norm is None else optax.chain(optax.clip_by_global_norm(clip_norm), optimizer)

@@ -22,9 +22,12 @@ def traj_of(q, q_d, tau=None):
         qd=jnp.zeros((n, 2)),
         tau=jnp.asarray(tau),
         z=jnp.zeros((n, 0)),
-        info=dict(q_d=jnp.asarray(q_d), e=jnp.asarray(q - q_d)),
+        info={},
         diverged=jnp.asarray(False),
         solver_ok=jnp.asarray(True),
+        target=sj.Target(q=jnp.asarray(q_d)),
+        e=jnp.asarray(q - q_d),
+        e_measured=jnp.asarray(q - q_d),
     )
 
 
@@ -95,9 +98,35 @@ def test_bad_input():
     with pytest.raises(ValueError, match="one run"):
         losses.TrackingError()(batch)
     passive = sj.Trajectory(tr.t, tr.q, tr.qd, tr.tau, tr.z, {}, tr.diverged, tr.solver_ok)
-    with pytest.raises(ValueError, match="no tracking error"):
+    with pytest.raises(ValueError, match="TrackingError: .*tracks no target"):
         losses.TrackingError()(passive)
-    with pytest.raises(ValueError, match="q_d"):
+    with pytest.raises(ValueError, match="Overshoot: .*no joint target"):
         losses.Overshoot()(passive)
     with pytest.raises(ValueError, match="Trajectory"):
         losses.Effort()(np.zeros(3))
+
+
+def test_true_and_measured_errors_are_an_explicit_choice():
+    """With a sensor the losses and the metrics read the same error: the true one by default,
+    the measured one on request; without a sensor they are the same."""
+    from scarajax.robustness import trajectory_metrics
+
+    p = sj.default_arm()
+    c = sj.ComputedTorque(sj.SetPoint(jnp.array([0.5, 0.1])), p, Kp=[100.0, 100.0], Kd=[20.0, 20.0])
+    sensor = sj.Sensor(counts_per_rev=1000.0, noise_std=2e-3, key=jax.random.key(3))
+    tr = sj.simulate(p, c, jnp.zeros(2), jnp.zeros(2), t1=0.4, dt=1e-3, sensor=sensor)
+    true_e = np.asarray(tr.q - tr.target.q)
+    np.testing.assert_allclose(tr.e, true_e, rtol=0, atol=1e-15)
+    # the measured error is what the controller itself saw at each control sample
+    np.testing.assert_allclose(tr.e_measured[:-1], tr.info["e"][:-1], rtol=0, atol=1e-15)
+    assert float(np.max(np.abs(tr.e_measured - tr.e))) > 1e-3  # the sensor's noise and quantization
+    ise_true, ise_meas = losses.TrackingError()(tr), losses.TrackingError(measured=True)(tr)
+    assert float(ise_true) == pytest.approx(float(np.trapezoid(np.sum(true_e**2, -1), tr.t)), rel=1e-12)
+    assert abs(float(ise_meas) - float(ise_true)) > 1e-6
+    rms = float(trajectory_metrics(tr)["rms_error"])
+    assert rms == pytest.approx(float(np.sqrt(np.mean(np.sum(true_e**2, -1)))), rel=1e-12)
+    rms_m = float(trajectory_metrics(tr, measured=True)["rms_error"])
+    e_m = np.asarray(tr.e_measured)
+    assert rms_m == pytest.approx(float(np.sqrt(np.mean(np.sum(e_m**2, -1)))), rel=1e-12) and rms_m != rms
+    ideal = sj.simulate(p, c, jnp.zeros(2), jnp.zeros(2), t1=0.4, dt=1e-3)
+    np.testing.assert_array_equal(ideal.e, ideal.e_measured)

@@ -103,7 +103,7 @@ def test_nan_initial_state_or_target_under_jit_diverges_at_t0():
     def run(q0, target):
         c = sj.GravityPD(sj.SetPoint(target), P, Kp=100.0, Kd=20.0)
         tr = sj.simulate(P, c, q0, jnp.zeros(2), t1=T1, dt=DT)
-        return tr.diverged, trajectory_metrics(tr, P)
+        return tr.diverged, trajectory_metrics(tr)
 
     good = jnp.array([0.3, 0.2])
     for q0, target in ((jnp.array([jnp.nan, 0.0]), good), (jnp.zeros(2), jnp.array([jnp.nan, 0.2]))):
@@ -121,7 +121,7 @@ def test_metrics_gradient_is_nan_free_for_a_good_run():
     tr = sj.simulate(sj.default_arm(), _ct(), jnp.full(2, 0.05), jnp.zeros(2), t1=0.02, dt=DT)
 
     def rms(scale):
-        return trajectory_metrics(eqx.tree_at(lambda t: t.q, tr, tr.q * scale), sj.default_arm())["rms_error"]
+        return trajectory_metrics(eqx.tree_at(lambda t: t.e, tr, tr.e * scale))["rms_error"]
 
     g = jax.grad(rms)(1.0)
     assert np.isfinite(g) and g != 0

@@ -309,3 +309,31 @@ def test_torque_hold_survives_tree_operations_and_default_construction():
     # and a Dataset built from a run carries the run's convention
     assert sj.Dataset.from_trajectory(tr).torque_hold == "zoh"
     assert sj.Dataset.from_trajectory(hand).torque_hold == "sample"
+
+
+def test_a_run_resumed_with_t0_and_z0_equals_the_whole_run():
+    """The public seam for composing rollouts: the second half started from the first half's
+    end state, time and controller state reproduces the whole run (adaptive law: z matters)."""
+    p = sj.default_arm()
+    ref = sj.FourierSeries(q0=jnp.array([0.3, 0.5]), a=jnp.array([[0.3], [0.2]]), b=jnp.zeros((2, 1)), omega=2.0)
+    c = sj.Adaptive(ref, sj.base_parameters(p) * 0.8, Lambda=5.0, K_D=20.0, Gamma=1.0)
+    whole = sj.simulate(p, c, ref(0.0).q, ref(0.0).qd, t1=0.4, dt=1e-3)
+    first = sj.simulate(p, c, ref(0.0).q, ref(0.0).qd, t1=0.2, dt=1e-3)
+    second = sj.simulate(p, c, first.q[-1], first.qd[-1], t1=0.2, dt=1e-3, t0=first.t[-1], z0=first.z[-1])
+    np.testing.assert_allclose(second.t, whole.t[200:], rtol=0, atol=1e-15)
+    np.testing.assert_allclose(second.q, whole.q[200:], rtol=0, atol=1e-13)
+    np.testing.assert_allclose(second.z, whole.z[200:], rtol=0, atol=1e-12)
+    np.testing.assert_allclose(second.e, whole.e[200:], rtol=0, atol=1e-13)
+    with pytest.raises(ValueError, match="t0 != 0"):
+        sj.simulate(p, c, ref(0.0).q, ref(0.0).qd, t1=0.2, dt=1e-3, t0=0.1, sensor=sj.Sensor())
+    with pytest.raises(ValueError, match="z0 must have the structure"):
+        sj.simulate(p, c, ref(0.0).q, ref(0.0).qd, t1=0.2, dt=1e-3, z0=(1.0, 2.0))
+
+
+def test_horizon_is_the_public_step_grid_check():
+    h = sj.horizon(1.0, 1e-3, 10)
+    assert (h.n_steps, h.n_saves, h.t1, h.dt) == (1000, 100, 1.0, 1e-3)
+    with pytest.raises(ValueError, match="tune: dt must be positive"):
+        sj.horizon(1.0, -1e-3, func="tune")
+    with pytest.raises(ValueError, match="save_every"):
+        sj.horizon(1.0, 1e-3, True)

@@ -4,6 +4,9 @@ from .adaptive import Adaptive as Adaptive
 from .adaptive import SelfTuning as SelfTuning
 from .adaptive import SelfTuningState as SelfTuningState
 from .base import Controller as Controller
+from .base import Target as Target
+from .joint import AbstractJointTracking as AbstractJointTracking
+from .joint import AbstractPD as AbstractPD
 from .joint import ComputedTorque as ComputedTorque
 from .joint import GravityPD as GravityPD
 from .joint import InverseDynamicsFBPD as InverseDynamicsFBPD

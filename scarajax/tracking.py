@@ -1,0 +1,55 @@
+r"""The tracking error: one definition, used by the losses, the Monte Carlo and sweep metrics
+and the command line.
+
+A controller says what it tracks through [`Controller.target`][scarajax.control.base.Controller.target]:
+a joint target $q_d(t)$ or a tip target $p_d(t)$. The error is
+
+$$e(t) = q(t) - q_d(t) \quad\text{(rad)} \qquad\text{or}\qquad e(t) = p(q(t)) - p_d(t) \quad\text{(m)},$$
+
+with $p$ the forward kinematics of the *true* plant. The simulator records it at the saved
+times twice (`Trajectory.e` and `Trajectory.e_measured`): from the true state, and from the
+angles the controller measured (with a [`Sensor`][scarajax.simulation.Sensor]; without one
+both are the same). Which one a loss or a metric uses is an explicit choice (`measured=`);
+the default is the true error, so sensor noise does not count as tracking error.
+"""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+from jaxtyping import Array, Float
+
+from .control.base import Target
+from .kinematics import forward_kinematics
+from .params import ArmParams
+
+
+def error_of(plant: ArmParams | Float[Array, "7"], target: Target, q: Float[Array, "2"]) -> Float[Array, "2"] | None:
+    r"""$e = q - q_d$ for a joint target, $p(q) - p_d$ (kinematics of `plant`) for a tip target,
+    `None` when the controller tracks nothing.
+
+    A tip target needs the plant's link lengths: with a base-parameter plant `(7,)`, which has
+    none, the error is NaN (so a loss or metric on it is visibly undefined, never zero).
+    """
+    if target.q is not None:
+        return q - target.q
+    if target.p is not None:
+        if isinstance(plant, ArmParams):
+            return forward_kinematics(plant, q) - target.p
+        return jnp.full_like(target.p, jnp.nan)
+    return None
+
+
+def tracking_error(traj, *, measured: bool = False) -> Float[Array, "*batch n 2"]:
+    """The tracking error along a run, `(n, 2)` (with the batch axes of a batched run): from
+    the true state (default) or, with `measured=True`, from the measured angles.
+
+    Raises `ValueError` for a run of a controller that tracks nothing (its `target` is
+    `Target()`).
+    """
+    e = traj.e_measured if measured else traj.e
+    if e is None:
+        raise ValueError(
+            "tracking_error: the run's controller tracks no target (its target(t) is Target()); "
+            "use a tracking controller or write the loss on traj.q"
+        )
+    return e
