@@ -6,7 +6,7 @@ The case: the default arm with 20 % uniform uncertainty on each of l1 l2 d1 d2 m
 computed torque with the nominal model (critically damped at 20 rad/s) tracking a quintic move
 of 1.5 s, over t1 = 2 s at dt = 1 ms (2000 RK4 steps per sample), float64.
 
-- (a) `scarajax.robustness.monte_carlo`, n = 10^4 in chunks of 1024: samples per second of the
+- (a) `scarajax.monte_carlo`, n = 10^4 in chunks of 1024: samples per second of the
   second, cached call (the compilation is timed apart), with XLA's memory analysis of the chunk;
   and, for the overhead of the draws and metrics, `jax.vmap(simulate)` of one chunk of plants.
 - (b) memory: n = 10^5 in a fresh process: its peak RSS (`VmHWM`; `ru_maxrss` too, which in a

@@ -73,7 +73,12 @@ from .losses import Overshoot as Overshoot
 from .losses import SettlingTime as SettlingTime
 from .losses import TrackingError as TrackingError
 from .measurement import measure as measure
+from .metrics import METRICS as METRICS
+from .metrics import summarize as summarize
+from .metrics import trajectory_metrics as trajectory_metrics
 from .mjcf import to_mjcf as to_mjcf
+from .montecarlo import MonteCarloResult as MonteCarloResult
+from .montecarlo import monte_carlo as monte_carlo
 from .newton_euler import newton_euler as newton_euler
 from .params import BASE_PARAMETER_NAMES as BASE_PARAMETER_NAMES
 from .params import PHYSICAL_FIELDS as PHYSICAL_FIELDS
@@ -90,12 +95,6 @@ from .params import validate_params as validate_params
 from .pipeline import run_demo as run_demo
 from .reaction_forces import inverse_dynamics_reaction_forces as inverse_dynamics_reaction_forces
 from .regressor import regressor as regressor
-from .robustness import MonteCarloResult as MonteCarloResult
-from .robustness import Uncertainty as Uncertainty
-from .robustness import monte_carlo as monte_carlo
-from .robustness import sample_plants as sample_plants
-from .robustness import trajectory_metrics as trajectory_metrics
-from .robustness import with_payload as with_payload
 from .sequential import identify_sequential as identify_sequential
 from .sequential import sequential_tests as sequential_tests
 from .sequential import static_gravity as static_gravity
@@ -128,5 +127,9 @@ from .tuning import batch_loss as batch_loss
 from .tuning import gradient_norm_vs_horizon as gradient_norm_vs_horizon
 from .tuning import random_search as random_search
 from .tuning import tune as tune
+from .uncertainty import Uncertainty as Uncertainty
+from .uncertainty import models_around as models_around
+from .uncertainty import sample_plants as sample_plants
+from .uncertainty import with_payload as with_payload
 
 __version__ = "0.1.0"

@@ -42,3 +42,21 @@ def as_float(x: ArrayLike) -> Array:
     the default float (float64 with x64 enabled, else float32)."""
     x = jnp.asarray(x)
     return x if jnp.issubdtype(x.dtype, jnp.floating) else x.astype(jnp.result_type(float))
+
+
+def check_key(key, func: str) -> None:
+    """`ValueError` naming `func` unless `key` is one PRNG key (new-style or a raw `uint32[2]`)."""
+    if isinstance(key, jax.Array) and jax.dtypes.issubdtype(key.dtype, jax.dtypes.prng_key):
+        if key.shape != ():
+            raise ValueError(f"{func}: key must be a single PRNG key; got a key array of shape {key.shape}")
+        return
+    shape, dtype = jnp.shape(key), jnp.result_type(key)
+    if shape != (2,) or dtype != jnp.uint32:
+        raise ValueError(f"{func}: key must be a PRNG key (jax.random.key(seed)); got shape {shape}, dtype {dtype}")
+
+
+def check_count(x, name: str, func: str, *, minimum: int = 1) -> int:
+    """`x` as an `int`, or a `ValueError` naming the argument unless it is an integer >= `minimum`."""
+    if isinstance(x, bool) or not isinstance(x, (int, np.integer)) or x < minimum:
+        raise ValueError(f"{func}: {name} must be an integer >= {minimum}; got {name}={x!r}")
+    return int(x)

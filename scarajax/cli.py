@@ -490,8 +490,8 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     import jax.numpy as jnp
     import numpy as np
 
+    from .metrics import trajectory_metrics
     from .params import default_arm
-    from .robustness import trajectory_metrics
     from .simulation import Sensor, simulate
 
     if args.log is not None and not str(args.log).lower().endswith((".csv", ".npz")):
@@ -634,8 +634,8 @@ def _cmd_tune(args: argparse.Namespace) -> int:
     import optax
 
     from .losses import Effort, Overshoot, TrackingError
-    from .pipeline import models_around
     from .tuning import tune
+    from .uncertainty import models_around
 
     if args.controller not in TUNABLE:
         raise ValueError(f"--controller must be one of {TUNABLE} for tune; got {args.controller!r}")
@@ -700,8 +700,9 @@ def _cmd_montecarlo(args: argparse.Namespace) -> int:
     import jax.numpy as jnp
     import numpy as np
 
+    from .montecarlo import monte_carlo
     from .params import default_arm
-    from .robustness import Uncertainty, monte_carlo
+    from .uncertainty import Uncertainty
 
     if args.controller == "none":
         raise ValueError("--controller none has no tracking error to measure; pick a controller")

@@ -35,7 +35,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
-from jaxtyping import Array, Float
+from jaxtyping import Array
 
 from .control import ComputedTorque
 from .excitation import excitation_experiment as _excitation
@@ -43,12 +43,13 @@ from .excitation import regressor_condition
 from .files import jsonable as _jsonable
 from .identification import identify
 from .losses import Effort, Overshoot, TrackingError
-from .params import BASE_PARAMETER_NAMES, base_parameters, default_arm, is_physically_consistent
-from .robustness import Uncertainty, monte_carlo, with_payload
+from .montecarlo import monte_carlo
+from .params import BASE_PARAMETER_NAMES, base_parameters, default_arm
 from .simulation import simulate
 from .tracking import tracking_error
 from .trajectories import Quintic
 from .tuning import batch_loss, tune
+from .uncertainty import Uncertainty, models_around, with_payload
 
 # Settings of the two sizes of the demo. Quick: about a minute on a 2-core CPU.
 SETTINGS: dict[str, dict[str, Any]] = {
@@ -282,21 +283,6 @@ def run_demo(out: str | Path, *, quick: bool = False, seed: int = 0, quiet: bool
         f"done in {timing['total_s']:.1f} s: {out / 'report.md'}, {out / 'results.json'}, {len(figures)} figures", quiet
     )
     return results
-
-
-def models_around(a: Array, spread: float, n: int, key: Array) -> Float[Array, "n 7"]:
-    """`n` physically consistent base-parameter vectors `a (1 + spread u)`, `u ~ U(-1, 1)` per
-    entry (draws that are not consistent are discarded and drawn again)."""
-    out, k = [], 0
-    while len(out) < n:
-        u = jax.random.uniform(jax.random.fold_in(key, k), (4 * n, 7), minval=-1.0, maxval=1.0)
-        cand = np.asarray(a) * (1 + spread * np.asarray(u))
-        ok = np.asarray(jax.vmap(is_physically_consistent)(jnp.asarray(cand)))
-        out.extend(cand[ok])
-        k += 1
-        if k > 100:
-            raise ValueError(f"models_around: no consistent draws within +-{spread} of {np.asarray(a).tolist()}")
-    return jnp.asarray(np.stack(out[:n]))
 
 
 # --- the report ------------------------------------------------------------------------------------

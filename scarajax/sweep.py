@@ -6,7 +6,7 @@ or a field of the controller (`"Kp"`, `"Kd"`, `"Lambda"`, `"K"`, a dotted path s
 the field (a scalar is broadcast to the field's shape, so `Kp = 50` is `Kp = [50, 50]`), or,
 with `relative`, multiplies it. All grid points run as one vmapped batch through
 [`simulate`][] and are reduced to the per-run metrics of
-[`scarajax.robustness.trajectory_metrics`][].
+[`scarajax.metrics.trajectory_metrics`][].
 """
 
 from __future__ import annotations
@@ -25,9 +25,10 @@ from jaxtyping import ArrayLike, Float
 
 from .control.base import Controller
 from .files import jsonable as _jsonable
+from .metrics import METRICS, trajectory_metrics
 from .params import PHYSICAL_FIELDS, ArmParams
-from .robustness import METRICS, initial_state, trajectory_metrics
 from .simulation import Sensor, horizon, simulate
+from .tracking import initial_state
 
 _FLAGS = ("diverged", "solver_ok", "success", "t_diverged")
 

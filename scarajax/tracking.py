@@ -18,9 +18,11 @@ from __future__ import annotations
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
-from .control.base import Target
+from ._checks import as_float
+from .control.base import Controller, Target
 from .kinematics import forward_kinematics
 from .params import ArmParams
+from .trajectories import JointReference
 
 
 def error_of(plant: ArmParams | Float[Array, "7"], target: Target, q: Float[Array, "2"]) -> Float[Array, "2"] | None:
@@ -53,3 +55,21 @@ def tracking_error(traj, *, measured: bool = False) -> Float[Array, "*batch n 2"
             "use a tracking controller or write the loss on traj.q"
         )
     return e
+
+
+def initial_state(controller: Controller, q0, qd0, func: str, name: str | None = None) -> tuple[Array, Array]:
+    """`(q0, qd0)` as given, or else the controller's joint reference at `t = 0`."""
+    if q0 is None:
+        ref = getattr(controller, "reference", None)
+        if not isinstance(ref, JointReference):
+            which = "" if name is None else f" for controller {name!r}"
+            raise ValueError(f"{func}: q0 must be given{which} ({type(controller).__name__} has no joint reference)")
+        r = ref(0.0)
+        q0 = r.q
+        qd0 = r.qd if qd0 is None else qd0
+    q0 = as_float(q0)
+    qd0 = jnp.zeros_like(q0) if qd0 is None else as_float(qd0)
+    for nm, x in (("q0", q0), ("qd0", qd0)):
+        if x.shape != (2,):
+            raise ValueError(f"{func}: {nm} must have shape (2,) (one initial state for every sample); got {x.shape}")
+    return q0, qd0.astype(q0.dtype)

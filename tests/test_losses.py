@@ -109,7 +109,7 @@ def test_bad_input():
 def test_true_and_measured_errors_are_an_explicit_choice():
     """With a sensor the losses and the metrics read the same error: the true one by default,
     the measured one on request; without a sensor they are the same."""
-    from scarajax.robustness import trajectory_metrics
+    from scarajax.metrics import trajectory_metrics
 
     p = sj.default_arm()
     c = sj.ComputedTorque(sj.SetPoint(jnp.array([0.5, 0.1])), p, Kp=[100.0, 100.0], Kd=[20.0, 20.0])

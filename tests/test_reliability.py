@@ -15,7 +15,8 @@ import numpy as np
 import pytest
 
 import scarajax as sj
-from scarajax.robustness import METRICS, monte_carlo, summarize, trajectory_metrics
+from scarajax.metrics import METRICS, summarize, trajectory_metrics
+from scarajax.montecarlo import monte_carlo
 from scarajax.sweep import sweep
 
 T1, DT = 0.1, 1e-3
@@ -324,7 +325,7 @@ _DRAW_SCRIPT = """
 import sys
 import jax, numpy as np
 import scarajax as sj
-from scarajax.robustness import Uncertainty, sample_plants
+from scarajax.uncertainty import Uncertainty, sample_plants
 assert not jax.config.jax_enable_x64
 out = {}
 for dist in ("uniform", "normal"):
@@ -341,7 +342,7 @@ _DRAW_RTOL = 1e-5
 
 
 def test_same_key_same_plants_with_x64_on_and_off(tmp_path):
-    from scarajax.robustness import Uncertainty, sample_plants
+    from scarajax.uncertainty import Uncertainty, sample_plants
 
     out = tmp_path / "f32.npz"
     env = dict(os.environ, JAX_ENABLE_X64="0", JAX_PLATFORMS="cpu")

@@ -20,17 +20,10 @@ import numpy as np
 import pytest
 
 import scarajax as sj
-from scarajax import robustness
-from scarajax.robustness import (
-    METRICS,
-    UNCERTAIN_FIELDS,
-    MonteCarloResult,
-    Uncertainty,
-    monte_carlo,
-    sample_plants,
-    summarize,
-    with_payload,
-)
+from scarajax import montecarlo
+from scarajax.metrics import METRICS, summarize
+from scarajax.montecarlo import MonteCarloResult, monte_carlo
+from scarajax.uncertainty import UNCERTAIN_FIELDS, Uncertainty, sample_plants, with_payload
 
 # MuJoCo's mass matrix and bias forces are formed by a different recursion: they agree with the
 # closed form to rounding, relative to the size of the entries.
@@ -265,9 +258,9 @@ def mc_chunked(sharded_run):
         traces.append(1)
         return impl(*args)
 
-    impl = robustness._chunk_impl
+    impl = montecarlo._chunk_impl
     with pytest.MonkeyPatch.context() as mp:
-        mp.setattr(robustness, "_chunk_impl", eqx.debug.assert_max_traces(counted, max_traces=1))
+        mp.setattr(montecarlo, "_chunk_impl", eqx.debug.assert_max_traces(counted, max_traces=1))
         res = monte_carlo(ct, nom, unc, N, key, chunk_size=CHUNK, **kw)
     return res, len(traces)
 

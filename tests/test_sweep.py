@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 import scarajax as sj
-from scarajax.robustness import METRICS
+from scarajax.metrics import METRICS
 from scarajax.sweep import SweepResult, plot_heatmap, sweep
 
 # A grid point against a separate `simulate` of the same plant and controller: the same
