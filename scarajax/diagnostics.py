@@ -282,3 +282,8 @@ __all__ = [
     "noise_response",
     "residual_checks",
 ]
+
+
+def floor_variance(var: Array) -> Array:
+    """Keep per-joint variances positive (noise-free logs) without changing real ones."""
+    return var + 1e-12 * jnp.max(var) + jnp.finfo(var.dtype).tiny

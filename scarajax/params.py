@@ -329,3 +329,32 @@ def check_base_parameters(a: Float[ArrayLike, "7"], *, require_friction: bool = 
             for nm in ("D1", "D2"):
                 if not vals[nm] >= 0:
                     raise ValueError(f"base parameters inconsistent{where}: {nm}={vals[nm]!r} < 0")
+
+
+def consistent_from_theta(theta: Float[Array, "7"]) -> Float[Array, "7"]:
+    r"""Map unconstrained $\theta$ to a physically consistent $a$:
+
+    $$M_{12} = \theta_0,\quad m_{22} = \mathrm{sp}(\theta_2),\quad
+    m_{11} = m_{22} + (M_{12}^2 + \mathrm{sp}(\theta_1))/m_{22},\quad D = \mathrm{sp}(\theta_{3:5}),\quad
+    g = \theta_{5:7}$$
+
+    with $\mathrm{sp}$ the softplus: every $\theta$ gives $m_{22} > 0$ and
+    $m_{22}(m_{11} - m_{22}) > M_{12}^2$ (gradient fitting and output error optimize $\theta$)."""
+    M12 = theta[0]
+    m22 = jax.nn.softplus(theta[2])
+    m11 = m22 + (M12**2 + jax.nn.softplus(theta[1])) / m22
+    D = jax.nn.softplus(theta[3:5])
+    return jnp.concatenate([jnp.stack([M12, m11, m22]), D, theta[5:7]])
+
+
+def _softplus_inv(x):
+    x = jnp.maximum(x, 1e-12)
+    return x + jnp.log(-jnp.expm1(-x))
+
+
+def theta_from_consistent(a: Float[Array, "7"]) -> Float[Array, "7"]:
+    """Inverse of [`consistent_from_theta`][] (inputs are clipped into the consistent set)."""
+    M12, m11, m22 = a[0], a[1], a[2]
+    m22 = jnp.maximum(m22, 1e-9)
+    margin = jnp.maximum(m22 * (m11 - m22) - M12**2, 1e-9 * m22**2)
+    return jnp.concatenate([jnp.stack([M12, _softplus_inv(margin), _softplus_inv(m22)]), _softplus_inv(a[3:5]), a[5:7]])

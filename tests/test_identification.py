@@ -9,7 +9,8 @@ import pytest
 import scarajax as sj
 from scarajax.equation_error import choose_band
 from scarajax.excitation import optimize_excitation, random_excitation, regressor_condition
-from scarajax.identification import consistent_from_theta, fit_least_squares, identify, theta_from_consistent
+from scarajax.identification import fit_least_squares, identify
+from scarajax.params import consistent_from_theta, theta_from_consistent
 from scarajax.references import mujoco_model
 
 P = sj.default_arm()
@@ -185,7 +186,7 @@ def test_output_error_with_noisy_torque_is_unbiased_and_its_std_holds():
     is free of the errors-in-variables bias that the same whitening without the correction
     shows, and its (segment-clustered) std matches the spread; the white model's Gauss-Newton
     std does not (its residual is the integrated torque noise, not white)."""
-    from scarajax.identification import _output_error
+    from scarajax.output_error import output_error_fit as _output_error
 
     tr, _ = _log(t1=4.0)
     keys = jax.random.split(jax.random.key(8), 16)
