@@ -100,6 +100,7 @@ from .sequential import sequential_tests as sequential_tests
 from .sequential import static_gravity as static_gravity
 from .simulation import RK4 as RK4
 from .simulation import Horizon as Horizon
+from .simulation import RunConfig as RunConfig
 from .simulation import Sensor as Sensor
 from .simulation import Trajectory as Trajectory
 from .simulation import check_plant as check_plant

@@ -43,7 +43,7 @@ from .control.base import Controller
 from .files import jsonable
 from .metrics import QUANTILES, summarize, trajectory_metrics
 from .params import ArmParams
-from .simulation import horizon, simulate
+from .simulation import RunConfig, as_run, simulate
 from .tracking import initial_state
 from .uncertainty import Uncertainty, check_nominal, draw_keys, draw_plant
 
@@ -89,14 +89,10 @@ def _mesh(devices, mesh) -> Mesh:
 
 
 class _Static(eqx.Module):
-    t1: float = eqx.field(static=True)
-    dt: float = eqx.field(static=True)
-    save_every: int = eqx.field(static=True)
-    max_state: float = eqx.field(static=True)
     replicated: NamedSharding = eqx.field(static=True)
 
 
-def _chunk_impl(groups, nominal, uncertainty, bases, indices, plants, tau_max, solver, static: _Static):
+def _chunk_impl(groups, nominal, uncertainty, bases, indices, plants, run: RunConfig, static: _Static):
     """Per-sample metrics of one chunk of draws (traced once per chunk shape).
 
     `groups`: `(names, controller, (q0, qd0))` per group of controllers of one structure; a
@@ -107,33 +103,21 @@ def _chunk_impl(groups, nominal, uncertainty, bases, indices, plants, tau_max, s
     plants = drawn if plants is None else plants
     out = {"_draw": dict(payload=info.payload, resampled=info.resampled, clipped=info.clipped)}
 
-    def run(c, q0, qd0):
+    def run_group(c, q0, qd0):
         def one(p, k_noise):
             sensor = uncertainty.sensor
             if sensor is not None:
                 sensor = eqx.tree_at(lambda s: s.key, sensor, k_noise)
-            traj = simulate(
-                p,
-                c,
-                q0,
-                qd0,
-                t1=static.t1,
-                dt=static.dt,
-                save_every=static.save_every,
-                solver=solver,
-                tau_max=tau_max,
-                sensor=sensor,
-                max_state=static.max_state,
-            )
-            return trajectory_metrics(traj, max_state=static.max_state)
+            traj = simulate(p, c, q0, qd0, dataclasses.replace(run, sensor=sensor))
+            return trajectory_metrics(traj, max_state=run.max_state)
 
         return jax.vmap(one)(plants, noise_keys)
 
     for names, c, (q0, qd0) in groups:
         if len(names) == 1:
-            out[names[0]] = run(c, q0, qd0)
+            out[names[0]] = run_group(c, q0, qd0)
             continue
-        res = jax.vmap(run)(c, q0, qd0)
+        res = jax.vmap(run_group)(c, q0, qd0)
         for j, name in enumerate(names):
             out[name] = jax.tree.map(lambda x, j=j: x[j], res)
     # replicate the (small) per-sample results: every process can then read all of them
@@ -244,23 +228,19 @@ def monte_carlo(
     uncertainty: Uncertainty | None,
     n: int,
     key: PRNGKeyArray,
+    run: RunConfig | None = None,
     *,
-    t1: float,
-    dt: float,
     q0: Float[ArrayLike, "2"] | None = None,
     qd0: Float[ArrayLike, "2"] | None = None,
     plants: ArmParams | None = None,
     chunk_size: int = 1024,
-    save_every: int = 1,
-    tau_max: Float[ArrayLike, "*2"] | None = None,
     tolerance: float = 1e-2,
     quantiles: Sequence[float] = QUANTILES,
-    max_state: float = 1e4,
-    solver=None,
     progress: bool = True,
     devices: Sequence[jax.Device] | None = None,
     mesh: Mesh | None = None,
     memory_analysis: bool = False,
+    **options,
 ) -> MonteCarloResult | dict[str, MonteCarloResult]:
     r"""Simulate `controller` on `n` plants drawn around `nominal` and summarize the outcome.
 
@@ -280,8 +260,10 @@ def monte_carlo(
       gain sets) are stacked and vmapped over, so they cost one compilation, not one each.
     - `nominal`: the nominal arm; `uncertainty`: an [`Uncertainty`][] (`None`: none).
     - `n`: number of samples (>= 1); `key`: PRNG key of the draws.
-    - `t1`, `dt`, `save_every`, `tau_max`, `max_state`, `solver`: as for [`simulate`][]. The
-      metrics are taken at the saved times (every `save_every` steps; default every step).
+    - `run`: a [`RunConfig`][scarajax.simulation.RunConfig], or its fields as keywords
+      (`t1=..., dt=...`), as for [`simulate`][]. The metrics are taken at the saved times
+      (every `save_every` steps; default every step). A `sensor` may come from here or from
+      `uncertainty.sensor` (not both); each sample gets its own noise key.
       Memory per chunk is about `chunk_size * t1 / (dt * save_every)` saved states (some
       100 bytes each in float64).
     - `q0, qd0`: the initial state, shape `(2,)`; default the controller's joint reference at
@@ -308,30 +290,29 @@ def monte_carlo(
     single = not isinstance(controller, Mapping)
     controllers = {"controller": controller} if single else dict(controller)
     uncertainty = Uncertainty() if uncertainty is None else uncertainty
+    run = as_run(run, options, func)
+    if run.sensor is not None and isinstance(uncertainty, Uncertainty):
+        if uncertainty.sensor is not None:
+            raise ValueError(f"{func}: give the sensor in run or in uncertainty, not both")
+        uncertainty = dataclasses.replace(uncertainty, sensor=run.sensor)
+    run = dataclasses.replace(run, sensor=None)  # the sensor travels in the uncertainty (per-sample keys)
+    t1, dt, save_every, tau_max = run.t1, run.dt, run.save_every, run.tau_max
     n, chunk_size, save_every, quantiles = _validate(
         controllers, nominal, uncertainty, n, key, chunk_size, save_every, tolerance, quantiles, plants
     )
     starts = {name: initial_state(c, q0, qd0, func, None if single else name) for name, c in controllers.items()}
-    horizon(t1, dt, save_every, func)  # before any compilation
 
     mesh = _mesh(devices, mesh)
     n_dev = mesh.size
     c = -(-min(chunk_size, n) // n_dev) * n_dev  # the chunk: padded to a multiple of the devices
-    static = _Static(
-        t1=float(t1),
-        dt=float(dt),
-        save_every=save_every,
-        max_state=float(max_state),
-        replicated=NamedSharding(mesh, PartitionSpec()),
-    )
+    static = _Static(replicated=NamedSharding(mesh, PartitionSpec()))
     out, timing, xla_memory = _run_chunks(
         _group(controllers, starts),
         nominal,
         uncertainty,
         key,
         plants,
-        tau_max,
-        solver,
+        run,
         static,
         mesh,
         n,
@@ -409,16 +390,14 @@ def _validate(controllers, nominal, uncertainty, n, key, chunk_size, save_every,
     return n, chunk_size, save_every, quantiles
 
 
-def _run_chunks(
-    groups, nominal, uncertainty, key, plants, tau_max, solver, static, mesh, n, c, *, progress, memory_analysis
-):
+def _run_chunks(groups, nominal, uncertainty, key, plants, run, static, mesh, n, c, *, progress, memory_analysis):
     """Run the `n` samples `c` at a time through the compiled chunk, fetching each chunk's
     results while the next one runs. Returns the per-sample arrays (group -> name -> `(n,)`),
     the timings and XLA's memory analysis of the chunk (or `None`)."""
     batch = NamedSharding(mesh, PartitionSpec(tuple(mesh.axis_names)))
     n_chunks = -(-n // c)
-    shared = _global((groups, nominal, uncertainty, draw_keys(key), tau_max, solver), static.replicated)
-    g_groups, g_nominal, g_unc, g_key, g_tau_max, g_solver = shared
+    shared = _global((groups, nominal, uncertainty, draw_keys(key), run), static.replicated)
+    g_groups, g_nominal, g_unc, g_key, g_run = shared
     host_plants = None if plants is None else jax.tree.map(np.asarray, plants)
 
     out: dict[str, dict[str, np.ndarray]] = {}
@@ -449,7 +428,7 @@ def _run_chunks(
     xla_memory = compile_s = None
     if memory_analysis:  # compiled ahead of the run, for XLA's account of the chunk's memory
         idx0, plants0 = inputs(0)
-        lowered = _run_chunk.lower(g_groups, g_nominal, g_unc, g_key, idx0, plants0, g_tau_max, g_solver, static)
+        lowered = _run_chunk.lower(g_groups, g_nominal, g_unc, g_key, idx0, plants0, g_run, static)
         xla_memory = _memory_stats(lowered.compile())
         compile_s = time.perf_counter() - t_start
         t_start = time.perf_counter()
@@ -457,7 +436,7 @@ def _run_chunks(
     pending = None
     for k in range(n_chunks):
         idx, chunk_plants = inputs(k)
-        res = _run_chunk(g_groups, g_nominal, g_unc, g_key, idx, chunk_plants, g_tau_max, g_solver, static)
+        res = _run_chunk(g_groups, g_nominal, g_unc, g_key, idx, chunk_plants, g_run, static)
         if pending is not None:  # fetch the previous chunk while this one runs
             collect(*pending)
             bar.update(pending[0] + 1, min((pending[0] + 1) * c, n))

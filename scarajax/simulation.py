@@ -301,6 +301,98 @@ def _check_tau_max(tau_max, func: str = "simulate") -> None:
         raise ValueError(f"{func}: tau_max must be positive; got {np.asarray(tm).tolist()}")
 
 
+class RunConfig(eqx.Module):
+    r"""How a rollout runs: one options object for every function that simulates
+    ([`simulate`][], [`simulate_batch`][], [`monte_carlo`][scarajax.montecarlo.monte_carlo],
+    [`sweep`][scarajax.sweep.sweep], [`tune`][scarajax.tuning.tune], [`random_search`][scarajax.tuning.random_search],
+    [`batch_loss`][scarajax.tuning.batch_loss]). Each also takes the same fields as keywords
+    (`t1=..., dt=...`), which build one `RunConfig`; give one form or the other.
+
+    **Fields:**
+    - `t1`: final time (s); `dt`: step (s), both Python numbers (they fix the number of
+      steps, `floor(t1/dt)`); `save_every`: keep every `save_every`-th step.
+    - `solver`: a diffrax solver, default [`RK4`][]; `stepsize_controller` default
+      `diffrax.ConstantStepSize()` (`dt` is then the step; with an adaptive controller such as
+      `diffrax.PIDController(rtol, atol)` it is the initial step).
+    - `tau_max`: symmetric torque saturation per joint (N m), scalar or `(2,)`, or `None`.
+    - `sensor`: a [`Sensor`][] switches to sampled-data control at rate `1/dt`.
+    - `max_state`: bound on `|q|` and `|qd|` beyond which a run is flagged as diverged.
+    - `max_steps`, `adjoint`: passed to diffrax (defaults: enough steps for the fixed-step
+      grid; recursive checkpointing).
+
+    The horizon, `tau_max` and the sensor are checked when it is built.
+    """
+
+    t1: float = eqx.field(static=True)
+    dt: float = eqx.field(static=True)
+    save_every: int = eqx.field(static=True, default=1)
+    solver: diffrax.AbstractSolver | None = None
+    stepsize_controller: diffrax.AbstractStepSizeController | None = None
+    tau_max: Float[ArrayLike, "*2"] | None = None
+    sensor: Sensor | None = None
+    max_state: float = eqx.field(static=True, default=1e4)
+    max_steps: int | None = eqx.field(static=True, default=None)
+    adjoint: diffrax.AbstractAdjoint | None = None
+
+    def __check_init__(self):
+        _check_run("RunConfig", **self.options())
+
+    @property
+    def horizon(self) -> Horizon:
+        """The step grid ([`horizon`][])."""
+        return horizon(self.t1, self.dt, self.save_every, "RunConfig")
+
+    def options(self) -> dict[str, Any]:
+        """The fields as keywords."""
+        return {f: getattr(self, f) for f in RUN_OPTIONS}
+
+
+RUN_OPTIONS: tuple[str, ...] = (
+    "t1",
+    "dt",
+    "save_every",
+    "solver",
+    "stepsize_controller",
+    "tau_max",
+    "sensor",
+    "max_state",
+    "max_steps",
+    "adjoint",
+)
+"""The fields of [`RunConfig`][], accepted as keywords by every function that simulates."""
+
+
+def _check_run(func: str, t1, dt, save_every=1, tau_max=None, sensor=None, max_state=1e4, **_) -> None:
+    horizon(t1, dt, save_every, func)
+    _check_tau_max(tau_max, func)
+    if sensor is not None and not isinstance(sensor, Sensor):
+        raise ValueError(f"{func}: sensor must be a Sensor or None; got {type(sensor).__name__}")
+    if isinstance(max_state, bool) or not (isinstance(max_state, (int, float)) and max_state > 0):
+        raise ValueError(f"{func}: max_state must be a positive number; got {max_state!r}")
+
+
+def as_run(run: RunConfig | None, options: dict[str, Any], func: str) -> RunConfig:
+    """The run options of `func`: `run` itself, or a `RunConfig` built from the keywords
+    `options` (checked with `func` named in the messages). Giving both, unknown keywords or
+    neither `run` nor `t1`, `dt` is a clear error."""
+    unknown = sorted(set(options) - set(RUN_OPTIONS))
+    if unknown:
+        raise TypeError(f"{func}: unexpected keyword argument(s) {unknown}; run options are {list(RUN_OPTIONS)}")
+    if run is not None:
+        if not isinstance(run, RunConfig):
+            raise ValueError(f"{func}: run must be a RunConfig; got {type(run).__name__}")
+        if options:
+            raise ValueError(
+                f"{func}: give the run options as run=RunConfig(...) or as keywords, not both; got {sorted(options)}"
+            )
+        return run
+    missing = [k for k in ("t1", "dt") if k not in options]
+    if missing:
+        raise TypeError(f"{func}: missing {' and '.join(missing)} (or run=RunConfig(t1=..., dt=...))")
+    _check_run(func, **options)  # first, so the messages name func
+    return RunConfig(**options)
+
+
 def _saturate(tau: Array, tau_max) -> Array:
     if tau_max is None:
         return tau
@@ -482,19 +574,11 @@ def simulate(
     controller: Controller | None,
     q0: Float[ArrayLike, "2"],
     qd0: Float[ArrayLike, "2"],
+    run: RunConfig | None = None,
     *,
-    t1: float,
-    dt: float,
-    save_every: int = 1,
-    solver: diffrax.AbstractSolver | None = None,
-    stepsize_controller: diffrax.AbstractStepSizeController | None = None,
-    tau_max: Float[ArrayLike, "*2"] | None = None,
-    sensor: Sensor | None = None,
-    max_state: float = 1e4,
-    max_steps: int | None = None,
-    adjoint: diffrax.AbstractAdjoint | None = None,
     t0: float | Float[Array, ""] = 0.0,
     z0: PyTree | None = None,
+    **options,
 ) -> Trajectory:
     r"""Simulate one arm in closed loop from `(q0, qd0)` over `[t0, t0 + t1]`.
 
@@ -504,17 +588,9 @@ def simulate(
       the motion depends on the arm only through $a$).
     - `controller`: any [`Controller`][]; `None` applies zero torque (a passive rollout).
     - `q0, qd0`: initial joint angles and velocities, shape `(2,)`.
-    - `t1`: final time (s); `dt`: step (s), both Python numbers. The run has
-      `floor(t1/dt)` steps.
-    - `save_every`: keep every `save_every`-th step (long batched runs fit in memory).
-    - `solver`: a diffrax solver, default [`RK4`][]; `stepsize_controller` default
-      `diffrax.ConstantStepSize()` (`dt` is then the step; with an adaptive controller such as
-      `diffrax.PIDController(rtol, atol)` it is the initial step).
-    - `tau_max`: symmetric torque saturation per joint (N m), or `None`.
-    - `sensor`: a [`Sensor`][] switches to sampled-data control at rate `1/dt`.
-    - `max_state`: bound on `|q|` and `|qd|` beyond which the run is flagged as diverged.
-    - `max_steps`, `adjoint`: passed to diffrax (defaults: enough steps for the fixed-step
-      grid; recursive checkpointing).
+    - `run`: a [`RunConfig`][] (horizon `t1`, step `dt`, saving, solver, torque saturation
+      `tau_max`, `sensor` for sampled-data control at rate `1/dt`, divergence bound
+      `max_state`), or its fields as keywords: `simulate(p, c, q0, qd0, t1=1.0, dt=1e-3)`.
     - `t0`, `z0`: resume a run: the start time (s; may be traced, e.g. in a `lax.scan` over
       segments) and the controller's state there (default `controller.init_state(q0, qd0)`).
       A run from `t0 != 0` is supported in continuous mode (no `sensor`), whose sample
@@ -525,25 +601,8 @@ def simulate(
     diverging run: check `traj.diverged`.
     """
     plant = check_plant(plant)
-    return _simulate(
-        plant,
-        controller,
-        q0,
-        qd0,
-        None,
-        t1=t1,
-        dt=dt,
-        save_every=save_every,
-        solver=solver,
-        stepsize_controller=stepsize_controller,
-        tau_max=tau_max,
-        sensor=sensor,
-        max_state=max_state,
-        max_steps=max_steps,
-        adjoint=adjoint,
-        t0=t0,
-        z0=z0,
-    )
+    run = as_run(run, options, "simulate")
+    return _simulate(plant, controller, q0, qd0, None, t0=t0, z0=z0, **run.options())
 
 
 def simulate_batch(
@@ -551,16 +610,17 @@ def simulate_batch(
     controller: Controller | None,
     q0: Float[ArrayLike, "*B 2"],
     qd0: Float[ArrayLike, "*B 2"],
+    run: RunConfig | None = None,
     *,
     in_axes: tuple[Any, Any, Any, Any] = (0, None, None, None),
-    **kwargs,
+    **options,
 ) -> Trajectory:
     """[`simulate`][] for a batch, as one diffrax solve whose state is the whole batch.
 
     `in_axes` says, as for `jax.vmap`, which of `(plant, controller, q0, qd0)` carry a leading
     batch axis (an int `0`) and which are shared (`None`); a controller's axis may also be a
     pytree of axes (e.g. batching only its gains, built with `eqx.filter_vmap`-style prefix
-    trees). Keyword arguments are those of `simulate`. The returned trajectory has a leading
+    trees). `run` (or its fields as keywords) as for `simulate`. The returned trajectory has a leading
     batch axis on every field except `t`.
 
     A sensor's noise is drawn independently for each batch member (its key is folded with the
@@ -588,7 +648,8 @@ def simulate_batch(
         jax.tree.map(collect, ax, x, is_leaf=lambda n: n is None)
     if len(sizes) != 1:
         raise ValueError(f"simulate_batch: batched arguments must share one batch size; got sizes {sorted(sizes)}")
-    return _simulate(plant, controller, q0, qd0, (in_axes, sizes.pop()), **kwargs)
+    run = as_run(run, options, "simulate_batch")
+    return _simulate(plant, controller, q0, qd0, (in_axes, sizes.pop()), **run.options())
 
 
 def _simulate(

@@ -27,7 +27,7 @@ from .control.base import Controller
 from .files import jsonable as _jsonable
 from .metrics import METRICS, trajectory_metrics
 from .params import PHYSICAL_FIELDS, ArmParams
-from .simulation import Sensor, horizon, simulate
+from .simulation import RunConfig, as_run, simulate
 from .tracking import initial_state
 
 _FLAGS = ("diverged", "solver_ok", "success", "t_diverged")
@@ -160,25 +160,12 @@ def _check_plant_values(axis: _Axis, plant: ArmParams, values: np.ndarray) -> No
         raise ValueError(f"sweep: grid[{axis.name!r}] makes the plant invalid: {err}") from None
 
 
-def _grid_batch(axes, plant, controller, q0, qd0, points, *, t1, dt, save_every, tau_max, sensor, max_state, solver):
+def _grid_batch(axes, plant, controller, q0, qd0, points, run: RunConfig):
     def one(v):
         p, c = plant, controller
         for j, axis in enumerate(axes):
             p, c = _set(axis, p, c, v[j])
-        traj = simulate(
-            p,
-            c,
-            q0,
-            qd0,
-            t1=t1,
-            dt=dt,
-            save_every=save_every,
-            tau_max=tau_max,
-            sensor=sensor,
-            max_state=max_state,
-            solver=solver,
-        )
-        return trajectory_metrics(traj, max_state=max_state)
+        return trajectory_metrics(simulate(p, c, q0, qd0, run), max_state=run.max_state)
 
     return jax.vmap(one)(points)
 
@@ -190,19 +177,14 @@ def sweep(
     controller: Controller,
     plant: ArmParams,
     grid: Mapping[str, Float[ArrayLike, " k"]],
+    run: RunConfig | None = None,
     *,
-    t1: float,
-    dt: float,
     q0: Float[ArrayLike, "2"] | None = None,
     qd0: Float[ArrayLike, "2"] | None = None,
     metric: str = "rms_error",
     relative: bool | Collection[str] = False,
     tolerance: float = 1e-2,
-    save_every: int = 1,
-    tau_max: Float[ArrayLike, "*2"] | None = None,
-    sensor: Sensor | None = None,
-    max_state: float = 1e4,
-    solver=None,
+    **options,
 ) -> SweepResult:
     r"""Run `controller` on `plant` at every point of a one- or two-parameter grid.
 
@@ -210,8 +192,9 @@ def sweep(
     - `controller`, `plant` (one arm): the nominal closed loop.
     - `grid`: an ordered dict name -> 1-D values, one or two entries (see the module
       docstring for the names). `{"m2": [2, 3, 4], "Kp": [25, 100, 400]}` is a 3 x 3 grid.
-    - `t1`, `dt`, `save_every`, `tau_max`, `sensor`, `max_state`, `solver`: as for
-      [`simulate`][]; `q0, qd0` default to the controller's joint reference at `t = 0`.
+    - `run`: a [`RunConfig`][scarajax.simulation.RunConfig] (or its fields as keywords:
+      `t1=..., dt=...`), as for [`simulate`][]; `q0, qd0` default to the controller's joint
+      reference at `t = 0`.
     - `metric`: the metric in `result.values`, one of [`METRICS`][], a flag (`"diverged"`,
       `"success"`, `"solver_ok"`) or `"t_diverged"`; all are in `result.metrics`.
     - `relative`: `True` (every axis) or the names of the axes whose values multiply the
@@ -256,40 +239,26 @@ def sweep(
         if axis.target == "plant":
             _check_plant_values(axis, plant, v)
         values.append(v)
-    horizon(t1, dt, save_every, "sweep")
+    run = as_run(run, options, "sweep")
     q0, qd0 = initial_state(controller, q0, qd0, "sweep")
     mesh = np.meshgrid(*values, indexing="ij")
     shape = mesh[0].shape
     points = jnp.asarray(np.stack([m.ravel() for m in mesh], axis=-1), plant.m2.dtype)  # (points, axes)
 
-    out = _grid_batch_jit(
-        axes,
-        plant,
-        controller,
-        q0,
-        qd0,
-        points,
-        t1=float(t1),
-        dt=float(dt),
-        save_every=int(save_every),
-        tau_max=tau_max,
-        sensor=sensor,
-        max_state=float(max_state),
-        solver=solver,
-    )
+    out = _grid_batch_jit(axes, plant, controller, q0, qd0, points, run)
     metrics = {k: np.asarray(v).reshape(shape) for k, v in out.items()}
     final = np.nan_to_num(metrics["final_error"], nan=np.inf)
     metrics["success"] = ~metrics["diverged"] & metrics["solver_ok"] & (final < tolerance)
     config = dict(
-        t1=float(t1),
-        dt=float(dt),
-        save_every=int(save_every),
+        t1=float(run.t1),
+        dt=float(run.dt),
+        save_every=int(run.save_every),
         q0=np.asarray(q0).tolist(),
         qd0=np.asarray(qd0).tolist(),
         tolerance=float(tolerance),
         controller=type(controller).__name__,
-        sensor=sensor is not None,
-        tau_max=None if tau_max is None else np.asarray(tau_max).tolist(),
+        sensor=run.sensor is not None,
+        tau_max=None if run.tau_max is None else np.asarray(run.tau_max).tolist(),
     )
     return SweepResult(
         axes={a.name: v for a, v in zip(axes, values, strict=True)},

@@ -40,6 +40,7 @@ evaluated in one batched run, the best kept.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from collections.abc import Callable, Sequence
@@ -63,7 +64,7 @@ from .control import (
     SlidingMode,
 )
 from .params import ArmParams
-from .simulation import Trajectory, check_plant, horizon, simulate
+from .simulation import RunConfig, Trajectory, as_run, check_plant, simulate
 
 # The gains tuned by default, per controller class (the servo gains; models and references
 # are not gains). Any other array field can be named with `gains=`.
@@ -196,22 +197,22 @@ def rollout(
     controller: Controller,
     q0: Float[ArrayLike, "2"],
     qd0: Float[ArrayLike, "2"],
+    run: RunConfig | None = None,
     *,
-    t1: float,
-    dt: float,
     truncate: int | None = None,
-    **kwargs,
+    **options,
 ) -> Trajectory:
     """One closed-loop run of one arm, as [`simulate`][], optionally in segments of `truncate`
     steps with the gradient stopped between them (truncated backpropagation; the forward run
-    is the same). `kwargs` go to `simulate` (`save_every`, `tau_max`, `solver`, ...; no sensor
-    with `truncate`)."""
+    is the same). `run` (a [`RunConfig`][scarajax.simulation.RunConfig], or its fields as
+    keywords) as for `simulate`; no sensor with `truncate`."""
+    run = as_run(run, options, "tune")
     if truncate is None:
-        return simulate(plant, controller, q0, qd0, t1=t1, dt=dt, **kwargs)
+        return simulate(plant, controller, q0, qd0, run)
     plant = check_plant(plant, "tune")
-    n_steps, _, t1, dt = horizon(t1, dt, kwargs.get("save_every", 1), "tune")
-    save_every = kwargs.get("save_every", 1)
-    if kwargs.get("sensor") is not None:
+    n_steps, _, _, dt = run.horizon
+    save_every = run.save_every
+    if run.sensor is not None:
         raise ValueError("tune: truncate is supported in continuous mode only (no sensor)")
     if not (isinstance(truncate, int | np.integer) and 1 <= truncate <= n_steps):
         raise ValueError(f"tune: truncate must be an integer number of steps in [1, {n_steps}]; got {truncate!r}")
@@ -226,7 +227,7 @@ def rollout(
 
     def segment(carry, k):
         q, qd, z = jax.lax.stop_gradient(carry)
-        tr = simulate(plant, controller, q, qd, t1=span, dt=dt, t0=k * span, z0=z, **kwargs)
+        tr = simulate(plant, controller, q, qd, dataclasses.replace(run, t1=span), t0=k * span, z0=z)
         end = (tr.q[-1], tr.qd[-1], jax.tree.map(lambda a: a[-1], tr.z))
         return end, tr
 
@@ -273,19 +274,20 @@ def batch_loss(
     loss: Callable[[Trajectory], Array],
     q0: ArrayLike,
     qd0: ArrayLike,
+    run: RunConfig | None = None,
     *,
-    t1: float,
-    dt: float,
     truncate: int | None = None,
-    **kwargs,
+    **options,
 ) -> Float[Array, "*B"]:
     """The loss of every plant of a batch (or of one plant) under `controller`: shape `(B,)`
-    or `()`. Differentiable w.r.t. the controller; `kwargs` go to `simulate`."""
+    or `()`. Differentiable w.r.t. the controller; `run` (or its fields as keywords) as for
+    `simulate`."""
+    run = as_run(run, options, "tune")
     plant, B = _batch_of(plant)
     q0, qd0, (ax_q, ax_qd) = _state_axes(q0, qd0, B)
 
     def one(p, x, v):
-        return loss(rollout(p, controller, x, v, t1=t1, dt=dt, truncate=truncate, **kwargs))
+        return loss(rollout(p, controller, x, v, run, truncate=truncate))
 
     if B is None:
         return one(plant, q0, qd0)
@@ -342,17 +344,16 @@ def tune(
     optimizer: optax.GradientTransformation,
     *,
     steps: int,
-    t1: float,
-    dt: float,
     q0: Float[ArrayLike, "*B 2"],
     qd0: Float[ArrayLike, "*B 2"] | None = None,
+    run: RunConfig | None = None,
     gains: Sequence[str] | None = None,
     risk: str = "mean",
     alpha: float = 0.9,
     truncate: int | None = None,
     clip_norm: float | None = None,
     progress: Callable[[int, float, float], None] | None = None,
-    **kwargs,
+    **options,
 ) -> TuneResult:
     r"""Tune a controller's gains by gradient descent through closed-loop rollouts.
 
@@ -363,15 +364,16 @@ def tune(
       or a batch `(B,)` of them for robust tuning.
     - `loss`: `Trajectory -> scalar` for one run (see `scarajax.losses`).
     - `optimizer`: any optax optimizer (e.g. `optax.adam(0.05)`); it acts on the log-gains.
-    - `steps`: optimizer steps; `t1`, `dt`: the horizon and the RK4 step (s); `q0`, `qd0`:
-      initial state `(2,)`, or `(B, 2)` per plant (`qd0` default zero).
+    - `steps`: optimizer steps; `q0`, `qd0`: initial state `(2,)`, or `(B, 2)` per plant
+      (`qd0` default zero).
+    - `run`: a [`RunConfig`][scarajax.simulation.RunConfig] (horizon `t1`, RK4 step `dt`,
+      saving, `tau_max`, `sensor`, ...), or its fields as keywords (`t1=1.0, dt=1e-3`).
     - `gains`: the field names to tune (default [`default_gains`][]).
     - `risk`: how the batch's losses are reduced: `"mean"`, `"max"`, or `"cvar"` (mean of the
       worst `1 - alpha` fraction).
     - `truncate`: truncated backpropagation in segments of this many steps (see the module).
     - `clip_norm`: clip the gradient to this global norm.
     - `progress`: called as `progress(step, loss, grad_norm)` after every step.
-    - `kwargs`: passed to `simulate` (`save_every`, `tau_max`, `sensor`, `solver`, ...).
 
     **Returns:** a [`TuneResult`][]; `result.controller` has the gains with the lowest loss
     seen (the last iterate is evaluated too).
@@ -386,7 +388,7 @@ def tune(
         raise ValueError(f"tune: optimizer must be an optax GradientTransformation; got {type(optimizer).__name__}")
     plant, B = _batch_of(plant)
     qd0 = jnp.zeros_like(jnp.asarray(q0, dtype=jnp.result_type(float))) if qd0 is None else qd0
-    horizon(t1, dt, kwargs.get("save_every", 1), "tune")  # validate the horizon before compiling
+    run = as_run(run, options, "tune")  # validated before compiling
 
     theta0 = {n: _to_theta(getattr(controller, n), n).astype(getattr(controller, n).dtype) for n in gains}
     tx = optimizer if clip_norm is None else optax.chain(optax.clip_by_global_norm(clip_norm), optimizer)
@@ -394,7 +396,7 @@ def tune(
 
     def objective(theta):
         c = with_gains(controller, {n: _from_theta(v) for n, v in theta.items()})
-        per = batch_loss(c, plant, loss, q0, qd0, t1=t1, dt=dt, truncate=truncate, **kwargs)
+        per = batch_loss(c, plant, loss, q0, qd0, run, truncate=truncate)
         return per if B is None else _reduce(per, risk, alpha)
 
     value_and_grad = jax.value_and_grad(objective)
@@ -459,7 +461,7 @@ def gradient_norm_vs_horizon(
     gains: Sequence[str] | None = None,
     truncate: int | None = None,
     verbose: bool = True,
-    **kwargs,
+    **options,
 ) -> dict[str, list[float]]:
     r"""The loss and the norm of its gradient w.r.t. the (log-)gains for each horizon `T`
     (one compilation per horizon). Printed as a table when `verbose`. A norm growing
@@ -477,7 +479,7 @@ def gradient_norm_vs_horizon(
 
         def objective(theta, T=T):
             c = with_gains(controller, {n: _from_theta(v) for n, v in theta.items()})
-            per = batch_loss(c, plant, loss, q0, qd0, t1=T, dt=dt, truncate=truncate, **kwargs)
+            per = batch_loss(c, plant, loss, q0, qd0, t1=T, dt=dt, truncate=truncate, **options)
             return jnp.mean(per)
 
         value, g = jax.jit(jax.value_and_grad(objective))(theta0)
@@ -503,19 +505,20 @@ def random_search(
     n: int,
     key: Array,
     *,
-    t1: float,
-    dt: float,
     q0: ArrayLike,
     qd0: ArrayLike | None = None,
+    run: RunConfig | None = None,
     batch_size: int = 64,
     risk: str = "mean",
     alpha: float = 0.9,
-    **kwargs,
+    **options,
 ) -> TuneResult:
     """The gradient-free baseline: `n` gain sets drawn log-uniformly in `box`
     (name -> `(low, high)`, applied to every element of a scalar or vector gain), each
     evaluated on the plant (or the batch, reduced by `risk`), `batch_size` candidates per
-    batched run. Returns the best, with the best-so-far loss after each batch."""
+    batched run. `run` (or its fields as keywords) as for [`tune`][]. Returns the best, with
+    the best-so-far loss after each batch."""
+    run = as_run(run, options, "random_search")
     if not box:
         raise ValueError("random_search: box must name at least one gain")
     names = _check_gain_names(controller, tuple(box))
@@ -544,7 +547,7 @@ def random_search(
 
     def candidate_loss(values):
         c = with_gains(controller, values)
-        per = batch_loss(c, plant, loss, q0, qd0, t1=t1, dt=dt, **kwargs)
+        per = batch_loss(c, plant, loss, q0, qd0, run)
         return per if B is None else _reduce(per, risk, alpha)
 
     @jax.jit

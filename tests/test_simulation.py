@@ -337,3 +337,32 @@ def test_horizon_is_the_public_step_grid_check():
         sj.horizon(1.0, -1e-3, func="tune")
     with pytest.raises(ValueError, match="save_every"):
         sj.horizon(1.0, 1e-3, True)
+
+
+def test_run_config_is_the_one_options_object():
+    """Every function that simulates takes a RunConfig or its fields as keywords, with the same
+    result; both at once, unknown options or a bad horizon are clear errors naming the caller."""
+    p = sj.default_arm()
+    c = sj.ComputedTorque(sj.SetPoint(jnp.array([0.4, -0.2])), p, Kp=[100.0, 100.0], Kd=[20.0, 20.0])
+    kw = dict(t1=0.2, dt=2e-3, save_every=5, tau_max=jnp.array([50.0, 20.0]))
+    run = sj.RunConfig(**kw)
+    a = sj.simulate(p, c, jnp.zeros(2), jnp.zeros(2), run)
+    b = sj.simulate(p, c, jnp.zeros(2), jnp.zeros(2), **kw)
+    np.testing.assert_array_equal(a.q, b.q)
+    s1 = sj.sweep(c, p, {"Kp": [50.0, 100.0]}, run, q0=jnp.zeros(2))
+    s2 = sj.sweep(c, p, {"Kp": [50.0, 100.0]}, q0=jnp.zeros(2), **kw)
+    np.testing.assert_array_equal(s1.values, s2.values)
+    loss = sj.TrackingError()
+    l1 = sj.batch_loss(c, p, loss, jnp.zeros(2), jnp.zeros(2), run)
+    l2 = sj.batch_loss(c, p, loss, jnp.zeros(2), jnp.zeros(2), **kw)
+    assert float(l1) == float(l2) > 0
+    with pytest.raises(ValueError, match="simulate: give the run options as run=RunConfig"):
+        sj.simulate(p, c, jnp.zeros(2), jnp.zeros(2), run, dt=1e-3)
+    with pytest.raises(TypeError, match="sweep: unexpected keyword argument.*'t_1'"):
+        sj.sweep(c, p, {"Kp": [50.0]}, t_1=0.2, dt=1e-3, q0=jnp.zeros(2))
+    with pytest.raises(TypeError, match="monte_carlo: missing dt"):
+        sj.monte_carlo(c, p, None, 4, jax.random.key(0), t1=0.2, progress=False)
+    with pytest.raises(ValueError, match="RunConfig: t1 must be at least dt"):
+        sj.RunConfig(t1=1e-4, dt=1e-3)
+    with pytest.raises(ValueError, match="tune: tau_max must be a scalar or have shape \\(2,\\)"):
+        sj.batch_loss(c, p, loss, jnp.zeros(2), jnp.zeros(2), t1=0.2, dt=1e-3, tau_max=jnp.ones(3))
