@@ -143,8 +143,8 @@ def draw_arm(
 
 
 def error_norm(tr: sj.Trajectory) -> np.ndarray:
-    """$|e(t)|$ along a run (rad), from the controller's recorded joint error `info["e"]`."""
-    return np.linalg.norm(np.asarray(tr.info["e"]), axis=-1)
+    """$|e(t)|$ along a run (rad), the recorded tracking error `traj.e` (scarajax.tracking)."""
+    return np.linalg.norm(np.asarray(tr.e), axis=-1)
 
 
 def tracking_metrics(tr: sj.Trajectory, *, late_s: float) -> dict:

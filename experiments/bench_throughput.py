@@ -211,7 +211,7 @@ def main(quick: bool = False, out: str | None = None, mjx: bool | None = None) -
     def closed_loop(c, axes):
         def run(P, c, q0, qd0):
             tr = sj.simulate_batch(P, c, q0, qd0, t1=t1, dt=DT, save_every=n_steps, in_axes=(0, axes, 0, 0))
-            return tr.q[:, -1], tr.info["e"][:, -1], tr.diverged
+            return tr.q[:, -1], tr.e[:, -1], tr.diverged
 
         return run
 
@@ -228,7 +228,7 @@ def main(quick: bool = False, out: str | None = None, mjx: bool | None = None) -
             tr = sj.simulate_batch(
                 P, c, q0, qd0, t1=t1, dt=DT, save_every=save, in_axes=(0, ct_axes, 0, 0), adjoint=adjoint
             )
-            return jnp.mean(jnp.sum((tr.q - tr.info["q_d"]) ** 2, axis=(-1, -2)))
+            return jnp.mean(jnp.sum(tr.e**2, axis=(-1, -2)))
 
         return loss
 

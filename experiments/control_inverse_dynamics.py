@@ -86,7 +86,7 @@ def main(quick: bool = False, out: str | None = None) -> dict:
     for model in MODELS:
         tr = runs[(model, "CT")]
         e_ode = np.asarray(ode_solution(Kp_ct, Kd_ct, E0, np.zeros(2), tr.t))
-        dev = np.abs(np.asarray(tr.info["e"]) - e_ode)
+        dev = np.abs(np.asarray(tr.e) - e_ode)
         ode[model] = dict(e_ode=e_ode, max_dev_rad=float(dev.max()), max_dev_rel=float(dev.max() / np.abs(E0).max()))
 
     # ---- figures
@@ -123,17 +123,17 @@ def main(quick: bool = False, out: str | None = None) -> dict:
     t = np.asarray(tr.t)
     e_ode = ode["exact model"]["e_ode"]
     for j in range(2):
-        axes[j].plot(t, np.asarray(tr.info["e"][:, j]), color="tab:blue", lw=3, alpha=0.5, label="simulated, exact")
+        axes[j].plot(t, np.asarray(tr.e[:, j]), color="tab:blue", lw=3, alpha=0.5, label="simulated, exact")
         axes[j].plot(t, e_ode[:, j], "k--", lw=1, label="analytic: e_dd + Kd e_d + Kp e = 0")
         tr_err = runs[("20% model error (0.8 a)", "CT")]
-        axes[j].plot(t, np.asarray(tr_err.info["e"][:, j]), color="tab:purple", lw=1, label="simulated, 0.8 a")
+        axes[j].plot(t, np.asarray(tr_err.e[:, j]), color="tab:purple", lw=1, label="simulated, 0.8 a")
         axes[j].set(title=f"computed torque: error of joint {j + 1}", xlabel="t [s]", ylabel=f"e{j + 1} [rad]")
         axes[j].set_xlim(0, 1.0)
         axes[j].grid(alpha=0.3)
         axes[j].legend(fontsize=8)
     for model, c in zip(MODELS, ("tab:blue", "tab:purple"), strict=True):
         tr_m = runs[(model, "CT")]
-        dev = np.abs(np.asarray(tr_m.info["e"]) - ode[model]["e_ode"]).max(axis=1)
+        dev = np.abs(np.asarray(tr_m.e) - ode[model]["e_ode"]).max(axis=1)
         axes[2].semilogy(t, np.maximum(dev, 1e-17), color=c, label=model)
     axes[2].set(title="|e_simulated - e_analytic| (max over joints)", xlabel="t [s]", ylabel="deviation [rad]")
     axes[2].grid(alpha=0.3, which="both")

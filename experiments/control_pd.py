@@ -67,7 +67,7 @@ def main(quick: bool = False, out: str | None = None) -> dict:
     for name, (a_hat, Kp) in cases.items():
         ctrl = sj.GravityPD(jnp.asarray(Q_D), a_hat, Kp=jnp.asarray(Kp), Kd=jnp.asarray(KD))
         tr, V, Vdot = jax.tree.map(np.asarray, run(ctrl))  # numpy from here: no eager jax ops
-        t, q, e = np.asarray(tr.t), np.asarray(tr.q), np.asarray(tr.info["e"])
+        t, q, e = np.asarray(tr.t), np.asarray(tr.q), np.asarray(tr.e)
         V, Vdot = np.asarray(V), np.asarray(Vdot)
         lyap, Vdot_num = lyapunov_check(t, V, Vdot)
         q_ss = np.asarray(_steady_state(p, a_hat, jnp.asarray(Kp), jnp.asarray(Q_D)))
@@ -94,7 +94,7 @@ def main(quick: bool = False, out: str | None = None) -> dict:
         t = np.asarray(tr.t)
         for j in range(2):
             axes[0, j].plot(t, np.asarray(tr.q[:, j]), color=colors[name], label=name)
-            axes[1, j].plot(t, np.asarray(tr.info["e"][:, j]), color=colors[name], label=name)
+            axes[1, j].plot(t, np.asarray(tr.e[:, j]), color=colors[name], label=name)
             axes[2, j].plot(t, np.asarray(tr.tau[:, j]), color=colors[name], label=name)
     for j in range(2):
         axes[0, j].axhline(Q_D[j], color="k", ls="--", lw=0.8, label="q_d")

@@ -216,7 +216,7 @@ def main(quick: bool = False, out: str | None = None) -> dict:
     for name, tr in named + [(f"random arm {i}", tr) for i, tr in enumerate(trajs_arms)]:
         if bool(tr.diverged) or not bool(tr.solver_ok):
             raise RuntimeError(f"the simulation of {name} diverged")
-    track_err = float(np.abs(np.asarray(traj.info["e"])).max())
+    track_err = float(np.abs(np.asarray(traj.e)).max())
 
     # --- 1. noise free, exact derivatives ----------------------------------------------------
     log("noise-free identification")
