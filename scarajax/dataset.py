@@ -59,7 +59,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
-from ._checks import concrete_or_none
+from ._checks import as_float, concrete_or_none
 from .files import decode_text, parse_number
 from .filtering import UNIFORM_RTOL, differentiate, uniform_spacing
 from .simulation import TORQUE_HOLDS, TorqueHold, Trajectory, check_torque_hold
@@ -101,13 +101,8 @@ def _limit_text(field: str) -> str:
     )
 
 
-def _as_float_array(x: ArrayLike) -> Array:
-    x = jnp.asarray(x)
-    return x if jnp.issubdtype(x.dtype, jnp.floating) else x.astype(jnp.result_type(float))
-
-
 def _optional_float_array(x: ArrayLike | None) -> Array | None:
-    return None if x is None else _as_float_array(x)
+    return None if x is None else as_float(x)
 
 
 def _check_shapes(shapes: dict[str, tuple[int, ...] | None], owner: str, noun: str) -> None:
@@ -180,9 +175,9 @@ class Dataset(eqx.Module):
     the first bad 0-based row and the column). Under `jit`/`vmap` only the shapes are checked.
     """
 
-    t: Float[Array, " n"] = eqx.field(converter=_as_float_array)
-    q: Float[Array, "n 2"] = eqx.field(converter=_as_float_array)
-    tau: Float[Array, "n 2"] = eqx.field(converter=_as_float_array)
+    t: Float[Array, " n"] = eqx.field(converter=as_float)
+    q: Float[Array, "n 2"] = eqx.field(converter=as_float)
+    tau: Float[Array, "n 2"] = eqx.field(converter=as_float)
     qd: Float[Array, "n 2"] | None = eqx.field(converter=_optional_float_array, default=None)
     qdd: Float[Array, "n 2"] | None = eqx.field(converter=_optional_float_array, default=None)
     torque_hold: TorqueHold | None = eqx.field(static=True, default=None)

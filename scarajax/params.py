@@ -28,7 +28,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Bool, Float
 
-from ._checks import concrete_or_none
+from ._checks import as_float, concrete_or_none
 
 PHYSICAL_FIELDS: tuple[str, ...] = (
     "l1",
@@ -53,13 +53,6 @@ _POSITIVE = ("l1", "l2", "m1", "m2", "I1", "I2")
 _NON_NEGATIVE = ("d1", "d2", "D1", "D2", "g")
 
 
-def _as_float_array(x: ArrayLike) -> Array:
-    x = jnp.asarray(x)
-    if not jnp.issubdtype(x.dtype, jnp.floating):
-        x = x.astype(jnp.result_type(float))
-    return x
-
-
 def _field(name: str):
     """The converter of field `name`: a float array; a `TypeError` naming the field for a value
     that is not a number (a string, `None`, an object)."""
@@ -75,7 +68,7 @@ def _field(name: str):
             ) from None
         if not (jnp.issubdtype(a.dtype, jnp.floating) or jnp.issubdtype(a.dtype, jnp.integer) or a.dtype == bool):
             raise TypeError(f"ArmParams.{name} must be a number or a real array; got {a.dtype} array {x!r}")
-        return _as_float_array(a)
+        return as_float(a)
 
     return convert
 

@@ -56,7 +56,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Bool, Float, PyTree
 
-from ._checks import concrete_or_none
+from ._checks import as_float, concrete_or_none
 from .control.base import Controller, Target
 from .dynamics import forward_dynamics
 from .params import ArmParams
@@ -284,7 +284,7 @@ def _state(x: ArrayLike, name: str, func: str = "simulate", shape: tuple[int, ..
     v = concrete_or_none(x)
     if v is not None and not np.all(np.isfinite(v)):
         raise ValueError(f"{func}: {name} must be finite; got {name}={v.tolist()}")
-    return x if jnp.issubdtype(x.dtype, jnp.floating) else x.astype(jnp.result_type(float))
+    return as_float(x)
 
 
 def _check_tau_max(tau_max, func: str = "simulate") -> None:
