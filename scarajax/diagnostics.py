@@ -146,7 +146,7 @@ def _ljung_box(x: np.ndarray, lags: int) -> float:
     return float(n * (n + 2) * np.sum(rho**2 / (n - np.arange(1, lags + 1))))
 
 
-def _chi2_sf(x: float, k: float) -> float:
+def _chi2_sf(x: float, k: float | int) -> float:
     return float(jax.scipy.special.gammaincc(k / 2.0, x / 2.0))
 
 

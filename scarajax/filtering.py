@@ -256,7 +256,7 @@ def _poly(roots: Array) -> Array:
 
 def butter_coefficients(
     cutoff_hz: ArrayLike, fs: ArrayLike, order: int = 2
-) -> tuple[Float[Array, " order+1"], Float[Array, " order+1"]]:
+) -> tuple[Float[Array, " m"], Float[Array, " m"]]:  # m = order + 1
     r"""Digital Butterworth low-pass `(b, a)` (`a[0] = 1`), as `scipy.signal.butter(order,
     cutoff_hz, fs=fs)`.
 

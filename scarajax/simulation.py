@@ -54,7 +54,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jaxtyping import Array, ArrayLike, Bool, Float, PyTree
+from jaxtyping import Array, ArrayLike, Bool, Float, Int, PyTree
 
 from ._checks import as_float, concrete_or_none
 from .control.base import Controller, Target
@@ -171,7 +171,7 @@ class Sensor(eqx.Module):
         if s is not None and not np.all(s >= 0):
             raise ValueError(f"Sensor: noise_std must be >= 0; got {s.tolist()}")
 
-    def measure_angle(self, q: Float[Array, "2"], k: Array) -> Float[Array, "2"]:
+    def measure_angle(self, q: Float[Array, "2"], k: int | Int[Array, ""]) -> Float[Array, "2"]:
         """Quantized, noisy angle at sample index `k >= 0` (the noise is a function of `k`)."""
         noise = jax.random.normal(jax.random.fold_in(self.key, k), q.shape, q.dtype)
         y = q + self.noise_std.astype(q.dtype) * noise
@@ -570,7 +570,7 @@ def check_plant(plant, func: str = "simulate"):
 
 
 def simulate(
-    plant: ArmParams,
+    plant: ArmParams | Float[Array, "7"],
     controller: Controller | None,
     q0: Float[ArrayLike, "2"],
     qd0: Float[ArrayLike, "2"],
@@ -606,7 +606,7 @@ def simulate(
 
 
 def simulate_batch(
-    plant: ArmParams,
+    plant: ArmParams | Float[Array, "*B 7"],
     controller: Controller | None,
     q0: Float[ArrayLike, "*B 2"],
     qd0: Float[ArrayLike, "*B 2"],

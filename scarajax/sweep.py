@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import dataclasses
 import os
-from collections.abc import Collection, Mapping
+from collections.abc import Collection, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -176,7 +176,7 @@ _grid_batch_jit = eqx.filter_jit(_grid_batch)
 def sweep(
     controller: Controller,
     plant: ArmParams,
-    grid: Mapping[str, Float[ArrayLike, " k"]],
+    grid: Mapping[str, Float[ArrayLike, " k"] | Sequence[float]],
     run: RunConfig | None = None,
     *,
     q0: Float[ArrayLike, "2"] | None = None,

@@ -35,7 +35,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jaxtyping import Array, ArrayLike, Bool, Float, Int, PRNGKeyArray
+from jaxtyping import Array, ArrayLike, Bool, Float, Int, Key, PRNGKeyArray
 
 from ._checks import as_float, check_count, check_key, concrete_or_none
 from .params import ArmParams, is_physically_consistent
@@ -181,12 +181,12 @@ class DrawInfo(eqx.Module):
     clipped: Bool[Array, ""]  # some field was clipped
 
 
-def draw_keys(key: PRNGKeyArray) -> PRNGKeyArray:
+def draw_keys(key: PRNGKeyArray) -> Key[Array, "2"]:
     """The two streams of the draws, `(parameters and payload, sensor noise)`, from the user's key."""
     return jax.random.split(key, 2)
 
 
-def draw_plant(nominal: ArmParams, u: Uncertainty, bases: PRNGKeyArray, i: Int[Array, ""]):
+def draw_plant(nominal: ArmParams, u: Uncertainty, bases: Key[Array, "2"], i: Int[Array, ""]):
     """Plant `i` of the draws: `(plant, noise_key, DrawInfo)`, a function of `(bases, i)` only.
 
     All the numbers of one draw come from one `uniform` call on one folded key: a
