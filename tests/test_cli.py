@@ -65,6 +65,7 @@ def _write_log(path):
     sj.measure(tr, jax.random.key(0), torque_noise=0.0).to_csv(path)
 
 
+@pytest.mark.slow  # long: kept in the slow set
 def test_identify_command(tmp_path, capsys):
     log, out = tmp_path / "log.csv", tmp_path / "est.json"
     _write_log(log)

@@ -59,6 +59,7 @@ def test_tracking_with_exact_model(name, ctrl, bound):
     assert float(jnp.abs(tr.info[key][0]).max()) > 1e-3  # it really started off the reference
 
 
+@pytest.mark.slow  # long: kept in the slow set
 def test_feedforward_tracks_from_the_reference_state_only():
     """FF is open loop: exact from the reference's initial state, but an initial error on the
     gravity-loaded arm is not corrected."""
@@ -108,6 +109,7 @@ def test_adaptive_lyapunov_and_convergence():
     assert float(jnp.abs(tr.info["e"][:50]).max()) > 5 * tail_error(tr)
 
 
+@pytest.mark.slow  # long: kept in the slow set
 def test_sliding_mode_is_robust_to_model_error():
     bl = sj.SlidingMode(REF, A * 0.8, Lambda=np.array([10.0, 10.0]), K=np.array([15.0, 5.0]), boundary_layer=0.1)
     tr = run(bl)
@@ -126,6 +128,7 @@ def test_sliding_mode_is_robust_to_model_error():
     assert chatter(sgn) > 20 * chatter(bl)
 
 
+@pytest.mark.slow  # long: kept in the slow set
 def test_self_tuning_identifies_the_model_online():
     ctrl = sj.SelfTuning(REF, A * 0.5, Kp=KP, Kd=KD, P0=100.0, filter_bandwidth=20.0)
     tr = jax.jit(lambda c: sj.simulate(P, c, Q0, QD0, t1=5.0, dt=1e-3, save_every=10))(ctrl)
@@ -148,6 +151,7 @@ def test_resolved_acceleration_damped_least_squares_near_the_boundary():
     assert float(jnp.abs(jnp.where(far[:, None], tr.info["e_p"], 0.0))[-100:].max()) < 5e-3
 
 
+@pytest.mark.slow  # long: kept in the slow set
 def test_joint_controller_accepts_task_reference_through_ik():
     line = sj.TaskLine(jnp.array([0.5, 0.1]), jnp.array([0.3, 0.4]), 2.0)
     ref = sj.JointFromTask(line, P, elbow=1.0)

@@ -772,6 +772,7 @@ def test_measure_rate(run):
         sj.measure(traj, jax.random.key(0), rate=2000.0)
 
 
+@pytest.mark.slow  # long: kept in the slow set
 def test_measure_vmapped_over_100_keys(run):
     traj, _ = run
     keys = jax.random.split(jax.random.key(7), 100)

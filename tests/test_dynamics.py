@@ -138,7 +138,9 @@ def test_base_parameter_input_matches_physical(batch):
 _GRAD_ORDER = {"closed_form": 2, "lagrange": 1, "newton_euler": 1, "reaction_forces": 2}
 
 
-@pytest.mark.parametrize("method", sj.METHODS)
+@pytest.mark.parametrize(
+    "method", [m if m == "closed_form" else pytest.param(m, marks=pytest.mark.slow) for m in sj.METHODS]
+)  # the closed form by default, the other routes (each compiles its own gradients) in the slow set
 def test_gradients_of_inverse_dynamics(method):
     p = sj.default_arm()
     q, qd, qdd = jnp.array([0.3, -0.9]), jnp.array([0.7, 1.5]), jnp.array([-2.0, 0.4])
@@ -148,6 +150,7 @@ def test_gradients_of_inverse_dynamics(method):
     check_grads(g, (p,), order=1, modes=["fwd", "rev"])
 
 
+@pytest.mark.slow  # long: kept in the slow set
 def test_gradients_of_forward_dynamics_and_regressor():
     p = sj.default_arm()
     q, qd, qdd = jnp.array([0.3, -0.9]), jnp.array([0.7, 1.5]), jnp.array([-2.0, 0.4])

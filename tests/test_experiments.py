@@ -146,6 +146,7 @@ def test_control_pd(tmp_path):
     assert not any(r["diverged"] for r in runs.values())
 
 
+@pytest.mark.slow  # long: kept in the slow set
 def test_sliding_phase_plane(tmp_path):
     result = _run("sliding_phase_plane", tmp_path)
     _figures_written(result, tmp_path, 3)
@@ -160,6 +161,7 @@ def test_sliding_phase_plane(tmp_path):
     assert all(g > 1 for g in result["fixed_gain_growth_over_3s"].values())  # unswitched: unstable
 
 
+@pytest.mark.slow  # long: kept in the slow set
 def test_control_task_space(tmp_path):
     result = _run("control_task_space", tmp_path)
     _figures_written(result, tmp_path, 3)
@@ -179,6 +181,7 @@ def test_control_task_space(tmp_path):
     assert not line["diverged"] and line["final_tip_error_m"] == pytest.approx(0.05, abs=2e-3)
 
 
+@pytest.mark.slow  # long: kept in the slow set
 def test_state_feedback(tmp_path):
     result = _run("state_feedback", tmp_path)
     _figures_written(result, tmp_path, 2)
@@ -193,6 +196,7 @@ def test_state_feedback(tmp_path):
         assert r["max_dev_from_linear_rad"] < 0.02, r  # a 0.2 rad step: the linear model predicts it
 
 
+@pytest.mark.slow  # long: kept in the slow set
 def test_control_inverse_dynamics(tmp_path):
     result = _run("control_inverse_dynamics", tmp_path)
     _figures_written(result, tmp_path, 4)

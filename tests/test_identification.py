@@ -58,6 +58,7 @@ def test_gradient_fitting_reaches_the_least_squares_answer(clean):
     np.testing.assert_allclose(ph.a, ls.a, rtol=1e-6)
 
 
+@pytest.mark.slow  # long: kept in the slow set
 def test_output_error_recovers_a_from_a_short_clean_log():
     _, ds = _log(t1=1.0)
     noisy_start = A_TRUE * jnp.array([1.2, 0.8, 1.15, 0.7, 1.3, 0.9, 1.1])
@@ -74,6 +75,7 @@ def test_least_squares_with_filtered_derivatives_from_measured_log(clean):
     np.testing.assert_allclose(fit_least_squares(ds), r.a, rtol=1e-10)
 
 
+@pytest.mark.slow  # long: kept in the slow set
 def test_vmapped_fit_over_noise_seeds(clean):
     tr, _ = clean
     keys = jax.random.split(jax.random.key(1), 4)
@@ -92,6 +94,7 @@ LAG_BIAS_SEEN = (0.05, 0.03)
 ALIGNED_TOL = 2e-4
 
 
+@pytest.mark.slow  # long: kept in the slow set
 def test_centred_torque_removes_the_half_sample_friction_bias():
     p = P.replace(m1=P.m1 * 6, m2=P.m2 * 6, I1=P.I1 * 6, I2=P.I2 * 6, D1=0.2, D2=0.2)
     a_true = np.asarray(sj.base_parameters(p))
@@ -116,6 +119,7 @@ N_SEEDS = 48
 STD_RATIO = (0.75, 1.35)
 
 
+@pytest.mark.slow  # long: kept in the slow set
 def test_standard_errors_match_the_spread_over_noise_seeds(clean):
     """1 % torque noise is 1 % of each joint's RMS torque, so joint 1's noise is about 5 times
     joint 2's: the noise-model standard errors of `identify` match the spread over seeds, and
@@ -219,6 +223,7 @@ def test_sequential_identification_recovers_a():
     assert bool(details["consistent"])
 
 
+@pytest.mark.slow  # long: kept in the slow set
 def test_sequential_identification_quick():
     from scarajax.sequential import identify_sequential, sequential_tests
 
@@ -227,6 +232,7 @@ def test_sequential_identification_quick():
     assert rel_err(a) < 0.02, a
 
 
+@pytest.mark.slow  # long: kept in the slow set
 def test_optimized_excitation_beats_random():
     r0 = random_excitation(jax.random.key(0), q_center=(-1.2, 0.5))
     t = jnp.linspace(0, 10, 200)
@@ -236,6 +242,7 @@ def test_optimized_excitation_beats_random():
     assert float(jnp.abs(s.qd).max()) < 3.3  # the velocity limit holds (soft penalty)
 
 
+@pytest.mark.slow  # long: kept in the slow set
 def test_log_from_mujoco_is_identified():
     """Torques applied in MuJoCo to the MJCF of the arm, angles recorded by MuJoCo: the
     independent engine's log identifies the base parameters."""

@@ -47,6 +47,7 @@ def test_readme_chain_identifies_within_half_a_percent(tmp_path, capsys):
     assert "verdict:" in out and "torque convention: sample" in out
 
 
+@pytest.mark.slow  # long: kept in the slow set
 def test_100hz_log_is_right_or_flagged():
     ref = sj.FourierSeries(
         q0=jnp.array([0.3, 0.8]),
@@ -66,6 +67,7 @@ def test_100hz_log_is_right_or_flagged():
     assert ok, z
 
 
+@pytest.mark.slow  # long: kept in the slow set
 @pytest.mark.parametrize("transient", [True, pytest.param(False, marks=pytest.mark.slow)])
 def test_mujoco_closed_loop_log_is_right_or_flagged(transient):
     p = sj.random_arm(jax.random.key(0))
@@ -188,6 +190,7 @@ def test_an_unlogged_disturbance_is_located_in_time():
     assert any("t = " in w and "noise floor" in w for w in r.warnings)
 
 
+@pytest.mark.slow  # long: kept in the slow set
 def test_saturated_torque_is_flagged():
     ds = _exc_log(counts_per_rev=2**16, torque_noise=0.0)
     tau = np.asarray(ds.tau).copy()

@@ -8,6 +8,8 @@ import pytest
 
 from scarajax.cli import main
 
+pytestmark = pytest.mark.slow  # the quick demo (about a minute): in the slow set
+
 
 @pytest.fixture(scope="module")
 def demo(tmp_path_factory):

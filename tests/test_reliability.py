@@ -117,6 +117,7 @@ def test_nan_initial_state_or_target_under_jit_diverges_at_t0():
     assert not bool(diverged) and float(m["rms_error"]) > 0 and np.isnan(m["t_diverged"])
 
 
+@pytest.mark.slow  # long: kept in the slow set
 def test_metrics_gradient_is_nan_free_for_a_good_run():
     """The NaN of a failed run is a constant of a `where`: a good run's gradient stays finite."""
     tr = sj.simulate(sj.default_arm(), _ct(), jnp.full(2, 0.05), jnp.zeros(2), t1=0.02, dt=DT)

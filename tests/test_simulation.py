@@ -62,6 +62,7 @@ def test_batch_equals_vmap_of_single_and_traces_once():
     np.testing.assert_allclose(a.tau, v.tau, atol=1e-12)
 
 
+@pytest.mark.slow  # long: kept in the slow set
 def test_batch_over_gains():
     a = sj.base_parameters(sj.default_arm())
     ctrls = [
@@ -148,6 +149,7 @@ def test_gradients_through_simulate_match_finite_differences():
         np.testing.assert_allclose(grads[2][i], fd_q, rtol=1e-5)
 
 
+@pytest.mark.slow  # long: kept in the slow set
 def test_adaptive_solver_and_saturation():
     p = sj.default_arm()
     ctrl = sj.GravityPD(
@@ -172,6 +174,7 @@ def test_adaptive_solver_and_saturation():
     assert float(jnp.abs(fixed.tau[:, 0]).max()) > 30.0  # the limit was active
 
 
+@pytest.mark.slow  # long: kept in the slow set
 def test_sensor_model_is_reproducible_and_realistic():
     p = sj.default_arm()
     ctrl = sj.GravityPD(np.array([0.5, 0.5]), sj.base_parameters(p), Kp=np.array([50.0, 20.0]), Kd=np.array([8.0, 3.0]))
@@ -234,6 +237,7 @@ def test_float32_simulation():
     np.testing.assert_allclose(tr.q, ref.q, atol=1e-4)
 
 
+@pytest.mark.slow  # long: kept in the slow set
 def test_saving_does_not_change_the_step_grid():
     # regression: with diffrax's ConstantStepSize an interval of n steps away from t = 0 could
     # get n + 1 unequal steps (float t1 - t0 a few ulps above n dt), so a run saved every 5
@@ -260,6 +264,7 @@ def _pd():
     )
 
 
+@pytest.mark.slow  # long: kept in the slow set
 def test_torque_hold_of_continuous_and_sampled_runs():
     """Continuous control logs the torque at the saved times ("sample"); sampled-data control
     holds it over each step ("zoh"), which is a held interval of the log only when every
