@@ -91,6 +91,20 @@ _LIMITS = {
 }
 
 
+# what a damaged archive raises from zipfile / zlib / numpy: a version or compression method the
+# reader does not know is NotImplementedError, an absurd size a MemoryError or OverflowError
+_NPZ_ERRORS = (
+    ValueError,
+    OSError,
+    EOFError,
+    zipfile.BadZipFile,
+    zlib.error,
+    NotImplementedError,
+    OverflowError,
+    MemoryError,
+)
+
+
 def _limit_text(field: str) -> str:
     limit, unit, const = _LIMITS[field]
     mantissa, exponent = f"{limit:e}".split("e")
@@ -390,8 +404,8 @@ class Dataset(eqx.Module):
             archive = np.load(path, allow_pickle=False)
         except FileNotFoundError:
             raise
-        except (OSError, ValueError, EOFError, zipfile.BadZipFile) as err:
-            raise ValueError(f"{name}: not a readable .npz archive ({err})") from err
+        except _NPZ_ERRORS as err:
+            raise ValueError(f"{name}: not a readable .npz archive ({type(err).__name__}: {err})") from err
         if not isinstance(archive, np.lib.npyio.NpzFile):
             raise ValueError(f"{name}: holds a single array, not an .npz archive with keys t, q, tau (use to_npz)")
         with archive:
@@ -405,7 +419,7 @@ class Dataset(eqx.Module):
                     continue
                 try:
                     v = archive[k]
-                except (ValueError, OSError, EOFError, zipfile.BadZipFile, zlib.error) as err:
+                except _NPZ_ERRORS as err:
                     raise ValueError(f"{name}: key '{k}' cannot be read (a corrupt archive? {err})") from err
                 if v.dtype.kind not in "iuf":
                     raise ValueError(f"{name}: key '{k}' must hold real numbers; got dtype {v.dtype}")
@@ -467,7 +481,7 @@ def _read_comments(f, name: str) -> tuple[str | None, str | None, int]:
 def _npz_torque_hold(archive, name: str) -> str:
     try:
         v = archive["torque_hold"]
-    except (ValueError, OSError, EOFError, zipfile.BadZipFile, zlib.error) as err:
+    except _NPZ_ERRORS as err:
         raise ValueError(
             f"{name}: key 'torque_hold' cannot be read ({err}); it must be a 0-d string array such as np.array('zoh')"
         ) from err

@@ -40,6 +40,7 @@ from jaxtyping import Array
 from .control import ComputedTorque
 from .excitation import excitation_experiment as _excitation
 from .excitation import regressor_condition
+from .files import atomic_path, write_atomic
 from .files import jsonable as _jsonable
 from .identification import identify
 from .losses import Effort, Overshoot, TrackingError
@@ -97,6 +98,12 @@ SUCCESS_TOLERANCE = 0.01  # rad: final error below this counts as success
 def _log(msg: str, quiet: bool) -> None:
     if not quiet:
         print(msg, file=sys.stderr, flush=True)
+
+
+def _save(fig, path: Path) -> None:
+    """A figure written atomically (a temporary file, then renamed), as every output."""
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=120)
 
 
 def _timed(fn: Callable, *args, **kwargs):
@@ -162,7 +169,8 @@ def run_demo(out: str | Path, *, quick: bool = False, seed: int = 0, quiet: bool
         q_range=[[float(x) for x in np.asarray(traj.q).min(0)], [float(x) for x in np.asarray(traj.q).max(0)]],
         tau_rms=[float(x) for x in np.sqrt(np.mean(np.asarray(traj.tau) ** 2, 0))],
     )
-    ds.to_csv(out / "excitation_log.csv")
+    with atomic_path(out / "excitation_log.csv") as tmp:
+        ds.to_csv(tmp)
 
     # 2. identification ----------------------------------------------------------------------------
     _log("[2/4] identification: least squares, then output error from the LS estimate", quiet)
@@ -277,8 +285,8 @@ def run_demo(out: str | Path, *, quick: bool = False, seed: int = 0, quiet: bool
     )
     figures = _figures(out, traj, ds, ident, tr, ct0, ct1, p, sim_kw, q_start, mc)
     results["figures"] = figures
-    (out / "results.json").write_text(json.dumps(_jsonable(results), indent=2))
-    (out / "report.md").write_text(report(results))
+    write_atomic(out / "results.json", json.dumps(_jsonable(results), indent=2))
+    write_atomic(out / "report.md", report(results))
     _log(
         f"done in {timing['total_s']:.1f} s: {out / 'report.md'}, {out / 'results.json'}, {len(figures)} figures", quiet
     )
@@ -399,7 +407,7 @@ def _figures(out, traj, ds, ident, tr, ct0, ct1, p, sim_kw, q_start, mc) -> list
     ax[1].set_xlabel("t (s)")
     fig.suptitle("excitation log (2^16-count encoders, 1 % torque noise)")
     fig.tight_layout()
-    fig.savefig(out / "excitation.png", dpi=120)
+    _save(fig, out / "excitation.png")
     plt.close(fig)
     names.append("excitation.png")
 
@@ -423,7 +431,7 @@ def _figures(out, traj, ds, ident, tr, ct0, ct1, p, sim_kw, q_start, mc) -> list
     ax.legend()
     ax.set_title("identified base parameters")
     fig.tight_layout()
-    fig.savefig(out / "identification.png", dpi=120)
+    _save(fig, out / "identification.png")
     plt.close(fig)
     names.append("identification.png")
 
@@ -444,7 +452,7 @@ def _figures(out, traj, ds, ident, tr, ct0, ct1, p, sim_kw, q_start, mc) -> list
     ax[1].legend(fontsize=7)
     ax[1].set_title(f"the move on an arm with +20 % link mass and a {PAYLOAD_MAX} kg payload")
     fig.tight_layout()
-    fig.savefig(out / "tuning.png", dpi=120)
+    _save(fig, out / "tuning.png")
     plt.close(fig)
     names.append("tuning.png")
 
@@ -461,7 +469,7 @@ def _figures(out, traj, ds, ident, tr, ct0, ct1, p, sim_kw, q_start, mc) -> list
     ax.set_title("Monte Carlo on perturbed true arms")
     ax.legend()
     fig.tight_layout()
-    fig.savefig(out / "monte_carlo.png", dpi=120)
+    _save(fig, out / "monte_carlo.png")
     plt.close(fig)
     names.append("monte_carlo.png")
     return names

@@ -602,7 +602,7 @@ def simulate(
     """
     plant = check_plant(plant)
     run = as_run(run, options, "simulate")
-    return _simulate(plant, controller, q0, qd0, None, t0=t0, z0=z0, **run.options())
+    return _simulate(plant, controller, q0, qd0, None, run, t0, z0)
 
 
 def simulate_batch(
@@ -649,32 +649,15 @@ def simulate_batch(
     if len(sizes) != 1:
         raise ValueError(f"simulate_batch: batched arguments must share one batch size; got sizes {sorted(sizes)}")
     run = as_run(run, options, "simulate_batch")
-    return _simulate(plant, controller, q0, qd0, (in_axes, sizes.pop()), **run.options())
+    return _simulate(plant, controller, q0, qd0, (in_axes, sizes.pop()), run)
 
 
-def _simulate(
-    plant,
-    controller,
-    q0,
-    qd0,
-    batch,
-    *,
-    t1,
-    dt,
-    save_every=1,
-    solver=None,
-    stepsize_controller=None,
-    tau_max=None,
-    sensor=None,
-    max_state=1e4,
-    max_steps=None,
-    adjoint=None,
-    t0=0.0,
-    z0=None,
-) -> Trajectory:
+def _simulate(plant, controller, q0, qd0, batch, run: RunConfig, t0=0.0, z0=None) -> Trajectory:
     # `t0` (may be traced) shifts the time axis: the run covers [t0, t0 + t1]; `z0` replaces
     # the controller's initial state (see `simulate`).
-    n_steps, n_saves, t1, dt = horizon(t1, dt, save_every)
+    n_steps, n_saves, t1, dt = run.horizon
+    save_every, solver, stepsize_controller, adjoint = run.save_every, run.solver, run.stepsize_controller, run.adjoint
+    tau_max, sensor, max_state, max_steps = run.tau_max, run.sensor, run.max_state, run.max_steps
     controller = _ZeroTorque() if controller is None else controller
     if not isinstance(controller, Controller):
         raise ValueError(f"simulate: controller must be a scarajax Controller or None; got {type(controller).__name__}")
@@ -698,25 +681,7 @@ def _simulate(
         if sensor is None and not isinstance(stepsize_controller, (diffrax.ConstantStepSize, diffrax.StepTo)):
             # adaptive steps: every member its own solve (module docstring, "Batches")
             def one(p, c, a, b):
-                return _simulate(
-                    p,
-                    c,
-                    a,
-                    b,
-                    None,
-                    t1=t1,
-                    dt=dt,
-                    save_every=save_every,
-                    solver=solver,
-                    stepsize_controller=stepsize_controller,
-                    tau_max=tau_max,
-                    sensor=None,
-                    max_state=max_state,
-                    max_steps=max_steps,
-                    adjoint=adjoint,
-                    t0=t0,
-                    z0=z0,
-                )
+                return _simulate(p, c, a, b, None, run, t0, z0)
 
             traj = jax.vmap(one, in_axes=(ax_p, ax_c, ax_q, ax_qd), axis_size=B)(plant, controller, q0, qd0)
             return eqx.tree_at(lambda tr: tr.t, traj, traj.t[0])  # the time axis is shared

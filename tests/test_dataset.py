@@ -893,3 +893,18 @@ def test_npz_parser_property(tmp_path, n, keys, fill, dtype, corrupt):
         assert str(p) in str(err), err
     else:
         assert d.n >= 2
+
+
+def test_npz_with_an_unknown_zip_version_is_a_clear_error(tmp_path):
+    """Found by the property test: a damaged central directory that claims zip version 16.5
+    made zipfile raise NotImplementedError, which escaped as a traceback."""
+    import struct
+
+    path = tmp_path / "log.npz"
+    np.savez(path, t=np.arange(3.0), q=np.zeros((3, 2)), tau=np.zeros((3, 2)))
+    data = bytearray(path.read_bytes())
+    at = data.find(b"PK\x01\x02")  # the first central-directory entry
+    data[at + 6 : at + 8] = struct.pack("<H", 165)  # "version needed to extract"
+    path.write_bytes(bytes(data))
+    with pytest.raises(ValueError, match=r"log\.npz: .*(not a readable|cannot be read).*version"):
+        sj.Dataset.from_npz(path)
