@@ -67,6 +67,7 @@ def test_output_error_recovers_a_from_a_short_clean_log():
     assert float(r.residual_rms.max()) < 1e-8
 
 
+@pytest.mark.slow  # long: kept in the slow set
 def test_least_squares_with_filtered_derivatives_from_measured_log(clean):
     tr, _ = clean
     ds = sj.measure(tr, jax.random.key(0), counts_per_rev=2**16, torque_noise=0.0)

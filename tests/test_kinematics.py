@@ -119,6 +119,7 @@ def test_ik_unreachable_raises_when_concrete():
         sj.inverse_kinematics(p, np.zeros(3))
 
 
+@pytest.mark.slow  # long: kept in the slow set
 def test_ik_under_jit_flags_unreachable_with_finite_values_and_gradients():
     p = sj.default_arm()
     targets = jnp.array([[0.5, 0.1], [1.0, 0.0], [0.0, 0.0], [0.02, 0.01], [0.7, 0.0]])

@@ -295,6 +295,7 @@ def test_torque_hold_of_continuous_and_sampled_runs():
     assert vm.torque_hold == "zoh"
 
 
+@pytest.mark.slow  # long: kept in the slow set
 def test_torque_hold_survives_tree_operations_and_default_construction():
     p, c = _pd()
     z = np.zeros(2)
