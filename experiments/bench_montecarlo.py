@@ -204,7 +204,7 @@ def main(quick: bool = False, out: str | None = None, mjx: bool | None = None, m
 
         def plain(P):
             tr = jax.vmap(lambda p: sj.simulate(p, ct, q0, jnp.zeros(2), t1=t1, dt=DT))(P)
-            return jax.vmap(sj.trajectory_metrics)(tr, P)
+            return jax.vmap(sj.trajectory_metrics)(tr)
 
         tmp: dict = {}
         run_jax("plain", plain, (P,), chunk * n_steps, repeats, tmp)

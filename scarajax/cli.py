@@ -728,6 +728,7 @@ def _cmd_montecarlo(args: argparse.Namespace) -> int:
         jax.random.key(args.seed),
         t1=args.t1,
         dt=args.dt,
+        save_every=args.save_every,
         q0=q0,
         chunk_size=min(args.chunk, args.n),
         tau_max=tau_max,
@@ -826,7 +827,17 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
     tau_max = None if args.tau_max is None else jnp.asarray(_vector(args.tau_max, "tau_max"))
     q0 = jnp.asarray(_vector(args.start, "start"))
     print(f"sweeping {' x '.join(f'{k} ({len(v)})' for k, v in grid.items())} as one batch ...", file=sys.stderr)
-    r = sweep(c, default_arm(), grid, t1=args.t1, dt=args.dt, q0=q0, metric=args.metric, tau_max=tau_max)
+    r = sweep(
+        c,
+        default_arm(),
+        grid,
+        t1=args.t1,
+        dt=args.dt,
+        save_every=args.save_every,
+        q0=q0,
+        metric=args.metric,
+        tau_max=tau_max,
+    )
     out.mkdir(parents=True, exist_ok=True)
     from .files import atomic_path
 

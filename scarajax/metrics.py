@@ -39,6 +39,9 @@ def trajectory_metrics(traj: Trajectory, *, max_state: float = 1e4, measured: bo
     non-finite or the state beyond `max_state`; NaN for a run that left no such saved state.
     Gradients stay NaN-free for the runs that did not fail.
     """
+    if not isinstance(traj, Trajectory) or traj.q.ndim != 2:
+        shape = getattr(getattr(traj, "q", None), "shape", type(traj).__name__)
+        raise ValueError(f"trajectory_metrics: expected one run (q of shape (n, 2)); got {shape}: use jax.vmap")
     q, qd, tau = traj.q, traj.qd, traj.tau
     valid = jnp.all(jnp.isfinite(q), -1) & jnp.all(jnp.isfinite(qd), -1) & jnp.all(jnp.isfinite(tau), -1)
     valid = valid & (jnp.max(jnp.abs(q), -1) <= max_state) & (jnp.max(jnp.abs(qd), -1) <= max_state)

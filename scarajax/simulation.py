@@ -318,7 +318,8 @@ class RunConfig(eqx.Module):
     - `sensor`: a [`Sensor`][] switches to sampled-data control at rate `1/dt`.
     - `max_state`: bound on `|q|` and `|qd|` beyond which a run is flagged as diverged.
     - `max_steps`, `adjoint`: passed to diffrax (defaults: enough steps for the fixed-step
-      grid; recursive checkpointing).
+      grid; recursive checkpointing). In sampled-data mode `max_steps` bounds each sample
+      interval's solve.
 
     The horizon, `tau_max` and the sensor are checked when it is built.
     """
@@ -593,8 +594,8 @@ def simulate(
       `max_state`), or its fields as keywords: `simulate(p, c, q0, qd0, t1=1.0, dt=1e-3)`.
     - `t0`, `z0`: resume a run: the start time (s; may be traced, e.g. in a `lax.scan` over
       segments) and the controller's state there (default `controller.init_state(q0, qd0)`).
-      A run from `t0 != 0` is supported in continuous mode (no `sensor`), whose sample
-      indices start at 0.
+      Resuming at `t0 != 0` is supported in continuous mode only; a sampled-data run (with a
+      `sensor`) always starts at `t0 = 0`.
 
     **Returns:** a [`Trajectory`][], with `torque_hold="sample"` in continuous mode and with
     `save_every > 1`, `"zoh"` for a sampled-data run saved every step. Never raises for a
@@ -668,7 +669,6 @@ def _simulate(plant, controller, q0, qd0, batch, run: RunConfig, t0=0.0, z0=None
     adjoint = diffrax.RecursiveCheckpointAdjoint() if adjoint is None else adjoint
     if sensor is not None and not isinstance(sensor, Sensor):
         raise ValueError(f"simulate: sensor must be a Sensor or None; got {type(sensor).__name__}")
-    _check_tau_max(tau_max)
 
     if batch is None:
         ax_p = ax_c = ax_q = ax_qd = None
@@ -696,6 +696,10 @@ def _simulate(plant, controller, q0, qd0, batch, run: RunConfig, t0=0.0, z0=None
     if z0 is not None:
         if jax.tree.structure(z0) != jax.tree.structure(y0[2]):
             raise ValueError("simulate: z0 must have the structure of the controller's init_state")
+        want = [jnp.shape(x) for x in jax.tree.leaves(y0[2])]
+        got = [jnp.shape(x) for x in jax.tree.leaves(z0)]
+        if want != got:
+            raise ValueError(f"simulate: z0 must have the shapes of the controller's init_state {want}; got {got}")
         y0 = (y0[0], y0[1], jax.tree.map(lambda a, b: jnp.asarray(b, a.dtype), y0[2], z0))
 
     if sensor is None:
@@ -726,8 +730,12 @@ def _simulate(plant, controller, q0, qd0, batch, run: RunConfig, t0=0.0, z0=None
             tau, info = jax.vmap(post, in_axes=(ax_p, ax_c, 0))(plant, controller, ys)
             solver_ok = jnp.broadcast_to(solver_ok, (B,))
     else:
-        if not (isinstance(t0, (int, float)) and t0 == 0):
-            raise ValueError("simulate: a run started at t0 != 0 is supported in continuous mode only (no sensor)")
+        t0_value = concrete_or_none(t0)
+        if t0_value is None or np.ndim(t0_value) != 0 or float(t0_value) != 0:
+            raise ValueError(
+                "simulate: a sampled-data run (with a sensor) starts at t0 = 0; resuming at another or a traced "
+                f"t0 is supported in continuous mode only; got t0={t0!r}"
+            )
         ts, ys, tau, info, solver_ok = _solve_sampled(
             plant,
             controller,
@@ -742,6 +750,7 @@ def _simulate(plant, controller, q0, qd0, batch, run: RunConfig, t0=0.0, z0=None
             tau_max,
             max_state,
             adjoint,
+            max_steps,
         )
 
     def diverged_of(yy, tt):
@@ -761,13 +770,14 @@ def _simulate(plant, controller, q0, qd0, batch, run: RunConfig, t0=0.0, z0=None
         # k = i * save_every is measured as at its control sample (noise is a function of the
         # member index and k), so this is exactly what the controller saw
         target = jax.vmap(c.target)(ts)
-        e = jax.vmap(lambda tg, x: error_of(p, tg, x))(target, qq)
+        kin = c.kinematics
+        e = jax.vmap(lambda tg, x: error_of(p, tg, x, kin))(target, qq)
         if sensor is None or e is None:
             return target, e, e
         s = eqx.tree_at(lambda s: s.key, sensor, jax.random.fold_in(sensor.key, idx))
         ks = jnp.arange(qq.shape[0]) * save_every
         q_m = jax.vmap(s.measure_angle)(qq, ks + 1)
-        return target, e, jax.vmap(lambda tg, x: error_of(p, tg, x))(target, q_m)
+        return target, e, jax.vmap(lambda tg, x: error_of(p, tg, x, kin))(target, q_m)
 
     if batch is None:
         target, e, e_m = tracked(plant, controller, q, 0)
@@ -803,9 +813,14 @@ def _solve_sampled(
     tau_max,
     max_state,
     adjoint,
+    max_steps=None,
 ):
     """Digital control with zero-order hold: scan over samples, diffrax over each interval."""
     dtype = jax.tree.leaves(y0)[0].dtype
+    if max_steps is not None:
+        max_steps_sampled = max_steps  # per sample interval
+    else:
+        max_steps_sampled = 4 if isinstance(stepsize_controller, diffrax.ConstantStepSize) else 4096
 
     def plant_field(t, x, args):
         # the plant state split in its four components, as in continuous mode (see _Layout)
@@ -834,7 +849,7 @@ def _solve_sampled(
             stepsize_controller=stepsize_controller,
             adjoint=adjoint,
             throw=False,
-            max_steps=4 if isinstance(stepsize_controller, diffrax.ConstantStepSize) else 4096,
+            max_steps=max_steps_sampled,
         )
         x1 = [v[-1] for v in sol.ys]
         q1, qd1 = jnp.stack(x1[:2]), jnp.stack(x1[2:])

@@ -6,7 +6,8 @@ a joint target $q_d(t)$ or a tip target $p_d(t)$. The error is
 
 $$e(t) = q(t) - q_d(t) \quad\text{(rad)} \qquad\text{or}\qquad e(t) = p(q(t)) - p_d(t) \quad\text{(m)},$$
 
-with $p$ the forward kinematics of the *true* plant. The simulator records it at the saved
+with $p$ the forward kinematics of the *true* plant (of the controller's own kinematic model
+when the plant is given by its base parameters, which carry no link lengths). The simulator records it at the saved
 times twice (`Trajectory.e` and `Trajectory.e_measured`): from the true state, and from the
 angles the controller measured (with a [`Sensor`][scarajax.simulation.Sensor]; without one
 both are the same). Which one a loss or a metric uses is an explicit choice (`measured=`);
@@ -25,18 +26,26 @@ from .params import ArmParams
 from .trajectories import JointReference
 
 
-def error_of(plant: ArmParams | Float[Array, "7"], target: Target, q: Float[Array, "2"]) -> Float[Array, "2"] | None:
-    r"""$e = q - q_d$ for a joint target, $p(q) - p_d$ (kinematics of `plant`) for a tip target,
-    `None` when the controller tracks nothing.
+def error_of(
+    plant: ArmParams | Float[Array, "7"],
+    target: Target,
+    q: Float[Array, "2"],
+    kinematics: ArmParams | None = None,
+) -> Float[Array, "2"] | None:
+    r"""$e = q - q_d$ for a joint target, $p(q) - p_d$ for a tip target, `None` when the
+    controller tracks nothing.
 
-    A tip target needs the plant's link lengths: with a base-parameter plant `(7,)`, which has
-    none, the error is NaN (so a loss or metric on it is visibly undefined, never zero).
+    The tip is computed with the plant's kinematics; a base-parameter plant `(7,)` has no link
+    lengths, so `kinematics` (the controller's own model, [`Controller.kinematics`][]) is used
+    instead, and without one the error is NaN (a loss or metric on it is visibly undefined,
+    never zero).
     """
     if target.q is not None:
         return q - target.q
     if target.p is not None:
-        if isinstance(plant, ArmParams):
-            return forward_kinematics(plant, q) - target.p
+        arm = plant if isinstance(plant, ArmParams) else kinematics
+        if arm is not None:
+            return forward_kinematics(arm, q) - target.p
         return jnp.full_like(target.p, jnp.nan)
     return None
 

@@ -206,7 +206,7 @@ def rollout(
     steps with the gradient stopped between them (truncated backpropagation; the forward run
     is the same). `run` (a [`RunConfig`][scarajax.simulation.RunConfig], or its fields as
     keywords) as for `simulate`; no sensor with `truncate`."""
-    run = as_run(run, options, "tune")
+    run = as_run(run, options, "rollout")
     if truncate is None:
         return simulate(plant, controller, q0, qd0, run)
     plant = check_plant(plant, "tune")
@@ -282,7 +282,7 @@ def batch_loss(
     """The loss of every plant of a batch (or of one plant) under `controller`: shape `(B,)`
     or `()`. Differentiable w.r.t. the controller; `run` (or its fields as keywords) as for
     `simulate`."""
-    run = as_run(run, options, "tune")
+    run = as_run(run, options, "batch_loss")
     plant, B = _batch_of(plant)
     q0, qd0, (ax_q, ax_qd) = _state_axes(q0, qd0, B)
 
@@ -455,22 +455,31 @@ def gradient_norm_vs_horizon(
     loss: Callable[[Trajectory], Array],
     horizons: Sequence[float],
     *,
-    dt: float,
     q0: ArrayLike,
     qd0: ArrayLike | None = None,
+    run: RunConfig | None = None,
     gains: Sequence[str] | None = None,
     truncate: int | None = None,
     verbose: bool = True,
     **options,
 ) -> dict[str, list[float]]:
     r"""The loss and the norm of its gradient w.r.t. the (log-)gains for each horizon `T`
-    (one compilation per horizon). Printed as a table when `verbose`. A norm growing
+    (one compilation per horizon); `run` (its `t1` replaced by each `T`) or its fields other
+    than `t1` as keywords (`dt=...`) as for [`tune`][]. Printed as a table when `verbose`. A norm growing
     exponentially with `T` calls for `truncate` or `clip_norm` in [`tune`][]; one collapsing
     to zero means the loss has stopped seeing the gains (a shorter horizon or another loss).
 
     **Returns:** `dict(horizon=[...], loss=[...], grad_norm=[...])`.
     """
     gains = _check_gain_names(controller, gains)
+    if "t1" in options:
+        raise ValueError("gradient_norm_vs_horizon: the horizons replace t1; give dt and the other run options")
+    func = "gradient_norm_vs_horizon"
+    if run is None:
+        runs = {T: as_run(None, dict(options, t1=T), func) for T in horizons}
+    else:
+        as_run(run, options, func)
+        runs = {T: dataclasses.replace(run, t1=T) for T in horizons}
     plant, B = _batch_of(plant)
     qd0 = jnp.zeros_like(jnp.asarray(q0, dtype=jnp.result_type(float))) if qd0 is None else qd0
     theta0 = {n: _to_theta(getattr(controller, n), n) for n in gains}
@@ -479,7 +488,7 @@ def gradient_norm_vs_horizon(
 
         def objective(theta, T=T):
             c = with_gains(controller, {n: _from_theta(v) for n, v in theta.items()})
-            per = batch_loss(c, plant, loss, q0, qd0, t1=T, dt=dt, truncate=truncate, **options)
+            per = batch_loss(c, plant, loss, q0, qd0, runs[T], truncate=truncate)
             return jnp.mean(per)
 
         value, g = jax.jit(jax.value_and_grad(objective))(theta0)

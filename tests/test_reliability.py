@@ -358,3 +358,54 @@ def test_same_key_same_plants_with_x64_on_and_off(tmp_path):
             np.testing.assert_allclose(v, f32[dist + "_" + f], rtol=_DRAW_RTOL, atol=1e-7, err_msg=f"{dist} {f}")
         np.testing.assert_allclose(info["payload"], f32[dist + "_payload"], rtol=_DRAW_RTOL, atol=1e-7)
         assert np.std(np.asarray(plants.m1)) > 0.05  # the draws do vary
+
+
+def test_tip_error_on_a_base_parameter_plant_uses_the_controllers_kinematics():
+    """A task-space controller run on an identified model (7,): the tip error is measured with
+    the controller's own kinematic model, equal to the run on the full arm (same motion)."""
+    p = sj.default_arm()
+    a = sj.base_parameters(p)
+    ref = sj.TaskFromJoint(sj.Quintic(q0=jnp.array([0.3, 0.8]), q1=jnp.array([0.6, 0.5]), T=0.2), p)
+    c = sj.ResolvedAcceleration(ref, p, a, Kp=100.0, Kd=20.0)
+    q0 = jnp.array([0.32, 0.78])
+    on_arm = sj.simulate(p, c, q0, jnp.zeros(2), t1=0.2, dt=1e-3, save_every=10)
+    on_model = sj.simulate(a, c, q0, jnp.zeros(2), t1=0.2, dt=1e-3, save_every=10)
+    assert np.all(np.isfinite(on_model.e)) and float(np.max(np.abs(on_model.e))) > 1e-4
+    np.testing.assert_allclose(on_model.e, on_arm.e, rtol=0, atol=1e-12)
+    m = trajectory_metrics(on_model)
+    assert not bool(m["diverged"]) and np.isfinite(m["rms_error"])
+
+
+def test_resume_and_metrics_argument_errors():
+    p = sj.default_arm()
+    c = _ct()
+    sensor = sj.Sensor(counts_per_rev=4096.0)
+    # a zero start time given as an array is a zero start time (sampled mode starts at 0)
+    tr = sj.simulate(p, c, jnp.zeros(2), jnp.zeros(2), t1=0.01, dt=1e-3, sensor=sensor, t0=jnp.asarray(0.0))
+    assert float(tr.t[0]) == 0.0
+    with pytest.raises(ValueError, match="sampled-data run .* starts at t0 = 0"):
+        sj.simulate(p, c, jnp.zeros(2), jnp.zeros(2), t1=0.01, dt=1e-3, sensor=sensor, t0=0.5)
+    ad = sj.Adaptive(sj.SetPoint(jnp.array([0.3, 0.2])), sj.base_parameters(p), Lambda=5.0, K_D=10.0, Gamma=1.0)
+    with pytest.raises(ValueError, match=r"z0 must have the shapes of the controller's init_state \[\(7,\)\]"):
+        sj.simulate(p, ad, jnp.zeros(2), jnp.zeros(2), t1=0.01, dt=1e-3, z0=jnp.zeros((3, 7)))
+    batch = sj.simulate_batch(sj.random_arm(jax.random.key(0), (2,)), c, jnp.zeros(2), jnp.zeros(2), t1=0.01, dt=1e-3)
+    with pytest.raises(ValueError, match="trajectory_metrics: expected one run .* use jax.vmap"):
+        trajectory_metrics(batch)
+
+
+def test_sampled_runs_honour_max_steps():
+    """max_steps bounds each sample interval's solve: a budget of one adaptive step fails the
+    solver (flagged), the default budget does not."""
+    import diffrax
+
+    p = sj.default_arm()
+    kw = dict(
+        t1=0.02,
+        dt=5e-3,
+        sensor=sj.Sensor(),
+        solver=diffrax.Tsit5(),
+        stepsize_controller=diffrax.PIDController(rtol=1e-12, atol=1e-14),
+    )
+    ok = sj.simulate(p, _ct(), jnp.full(2, 0.1), jnp.zeros(2), **kw)
+    starved = sj.simulate(p, _ct(), jnp.full(2, 0.1), jnp.zeros(2), max_steps=1, **kw)
+    assert bool(ok.solver_ok) and not bool(starved.solver_ok)

@@ -330,7 +330,7 @@ def test_a_run_resumed_with_t0_and_z0_equals_the_whole_run():
     np.testing.assert_allclose(second.q, whole.q[200:], rtol=0, atol=1e-13)
     np.testing.assert_allclose(second.z, whole.z[200:], rtol=0, atol=1e-12)
     np.testing.assert_allclose(second.e, whole.e[200:], rtol=0, atol=1e-13)
-    with pytest.raises(ValueError, match="t0 != 0"):
+    with pytest.raises(ValueError, match="sampled-data run .* starts at t0 = 0"):
         sj.simulate(p, c, ref(0.0).q, ref(0.0).qd, t1=0.2, dt=1e-3, t0=0.1, sensor=sj.Sensor())
     with pytest.raises(ValueError, match="z0 must have the structure"):
         sj.simulate(p, c, ref(0.0).q, ref(0.0).qd, t1=0.2, dt=1e-3, z0=(1.0, 2.0))
@@ -370,5 +370,5 @@ def test_run_config_is_the_one_options_object():
         sj.monte_carlo(c, p, None, 4, jax.random.key(0), t1=0.2, progress=False)
     with pytest.raises(ValueError, match="RunConfig: t1 must be at least dt"):
         sj.RunConfig(t1=1e-4, dt=1e-3)
-    with pytest.raises(ValueError, match="tune: tau_max must be a scalar or have shape \\(2,\\)"):
+    with pytest.raises(ValueError, match="batch_loss: tau_max must be a scalar or have shape \\(2,\\)"):
         sj.batch_loss(c, p, loss, jnp.zeros(2), jnp.zeros(2), t1=0.2, dt=1e-3, tau_max=jnp.ones(3))

@@ -58,6 +58,13 @@ class Controller(eqx.Module):
         """The target at time `t`; `Target()` (none) unless the controller tracks one."""
         return Target()
 
+    @property
+    def kinematics(self) -> ArmParams | None:
+        """The controller's own kinematic model (link lengths) for a tip target, `None` if it
+        has none: the tip error of a run on a base-parameter plant, which has no link lengths,
+        is measured with it."""
+        return None
+
     def diagnostics(self, t, q, qd, z) -> dict[str, Array]:
         """Quantities recorded along a run (none by default)."""
         return {}

@@ -103,6 +103,10 @@ class ResolvedAcceleration(Controller):
     def target(self, t) -> Target:
         return Target(p=self.reference(t).p)
 
+    @property
+    def kinematics(self) -> ArmParams:
+        return self.arm
+
     def diagnostics(self, t, q, qd, z):
         r, e, ed = self.task_errors(t, q, qd)
         pdd_a = r.pdd - apply(self.Kd, ed) - apply(self.Kp, e)
