@@ -195,10 +195,11 @@ def test_output_error_with_noisy_torque_is_unbiased_and_its_std_holds():
 
     tr, _ = _log(t1=4.0)
     keys = jax.random.split(jax.random.key(8), 16)
+    band = sj.choose_band(sj.measure(tr, keys[0], torque_noise=0.01))  # one band for every seed (under vmap)
 
     def one(k):
         ds = sj.measure(tr, k, torque_noise=0.01)
-        a_ls = fit_least_squares(ds, window=41)
+        a_ls = fit_least_squares(ds, band=band)
         kw = dict(dt=1e-3, window=41, order=3, optimizer=None, steps=8, segment=200, torque_hold="zoh", physical=False)
         oe = _output_error(ds, a_ls, residual_model="input_noise", **kw)
         white = _output_error(ds, a_ls, residual_model="white", **kw)
