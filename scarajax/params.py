@@ -312,10 +312,12 @@ def check_base_parameters(a: Float[ArrayLike, "7"], *, require_friction: bool = 
             raise ValueError(f"base parameters are not finite{where}: {vals}")
         if not vals["m22"] > 0:
             raise ValueError(f"base parameters inconsistent{where}: m22={vals['m22']!r} must be > 0")
-        det = vals["m22"] * (vals["m11"] - vals["m22"]) - vals["M12"] ** 2
-        if not det > 0:
+        with np.errstate(over="ignore", invalid="ignore"):  # a huge value is inconsistent, not an OverflowError
+            m = np.asarray(row, np.float64)
+            det = float(m[2] * (m[1] - m[2]) - m[0] ** 2)
+        if not (det > 0 and np.isfinite(det)):
             raise ValueError(
-                f"base parameters inconsistent{where}: m22*(m11-m22) - M12^2 = {det!r} must be > 0 "
+                f"base parameters inconsistent{where}: m22*(m11-m22) - M12^2 = {det!r} must be finite and > 0 "
                 "(M(q) is not positive definite for every q)"
             )
         if require_friction:

@@ -117,3 +117,10 @@ def test_float32_params():
     p = sj.default_arm(dtype=jnp.float32)
     assert sj.base_parameters(p).dtype == jnp.float32
     assert sj.default_arm().astype(jnp.float32).l1.dtype == jnp.float32
+
+
+def test_consistency_check_of_huge_values_is_an_error_not_an_overflow():
+    """Found by the property tests: M12 = 1e155 overflowed Python's float power (OverflowError)."""
+    a = np.array([1e155, 1.0, 0.5, 0.1, 0.1, 1.0, 1.0])
+    with pytest.raises(ValueError, match="must be finite and > 0"):
+        sj.check_base_parameters(a)
