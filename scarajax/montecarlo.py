@@ -297,8 +297,8 @@ def monte_carlo(
         uncertainty = dataclasses.replace(uncertainty, sensor=run.sensor)
     run = dataclasses.replace(run, sensor=None)  # the sensor travels in the uncertainty (per-sample keys)
     t1, dt, save_every, tau_max = run.t1, run.dt, run.save_every, run.tau_max
-    n, chunk_size, save_every, quantiles = _validate(
-        controllers, nominal, uncertainty, n, key, chunk_size, save_every, tolerance, quantiles, plants
+    n, chunk_size, quantiles = _validate(
+        controllers, nominal, uncertainty, n, key, chunk_size, tolerance, quantiles, plants
     )
     starts = {name: initial_state(c, q0, qd0, func, None if single else name) for name, c in controllers.items()}
 
@@ -358,9 +358,9 @@ def monte_carlo(
     return results["controller"] if single else results
 
 
-def _validate(controllers, nominal, uncertainty, n, key, chunk_size, save_every, tolerance, quantiles, plants):
-    """The arguments of `monte_carlo` checked before anything is compiled; returns the counts
-    as ints and the quantiles as floats."""
+def _validate(controllers, nominal, uncertainty, n, key, chunk_size, tolerance, quantiles, plants):
+    """The arguments of `monte_carlo` checked before anything is compiled (the run options are
+    checked by `RunConfig`); returns the counts as ints and the quantiles as floats."""
     func = "monte_carlo"
     if not controllers:
         raise ValueError(f"{func}: controller must be a Controller or a non-empty dict of them")
@@ -377,7 +377,6 @@ def _validate(controllers, nominal, uncertainty, n, key, chunk_size, save_every,
         raise ValueError(f"{func}: n must be below 2**31; got n={n}")
     check_key(key, func)
     chunk_size = check_count(chunk_size, "chunk_size", func)
-    save_every = check_count(save_every, "save_every", func)
     if not (isinstance(tolerance, (int, float, np.floating)) and tolerance > 0):
         raise ValueError(f"{func}: tolerance must be a positive number; got tolerance={tolerance!r}")
     quantiles = tuple(float(q) for q in quantiles)
@@ -387,7 +386,7 @@ def _validate(controllers, nominal, uncertainty, n, key, chunk_size, save_every,
         if not isinstance(plants, ArmParams) or plants.batch_shape != (n,):
             shape = getattr(plants, "batch_shape", type(plants).__name__)
             raise ValueError(f"{func}: plants must be an ArmParams batch of shape (n,) = ({n},); got {shape}")
-    return n, chunk_size, save_every, quantiles
+    return n, chunk_size, quantiles
 
 
 def _run_chunks(groups, nominal, uncertainty, key, plants, run, static, mesh, n, c, *, progress, memory_analysis):
