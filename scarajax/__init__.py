@@ -132,5 +132,6 @@ from .uncertainty import Uncertainty as Uncertainty
 from .uncertainty import models_around as models_around
 from .uncertainty import sample_plants as sample_plants
 from .uncertainty import with_payload as with_payload
+from .urdf import to_urdf as to_urdf
 
 __version__ = "0.1.0"

@@ -61,7 +61,7 @@ def _cmd_info(args: argparse.Namespace) -> int:
         is_physically_consistent,
     )
 
-    _guard(args, inputs={}, outputs={"--mjcf": (args.mjcf, "mjcf")})
+    _guard(args, inputs={}, outputs={"--mjcf": (args.mjcf, "mjcf"), "--urdf": (args.urdf, "urdf")})
     p = default_arm()
     if args.horizontal:
         p = p.replace(g=0.0)
@@ -102,6 +102,15 @@ def _cmd_info(args: argparse.Namespace) -> int:
 
         write_atomic(args.mjcf, to_mjcf(p))
         print(f"\nMJCF model written to {args.mjcf}", file=sys.stderr if args.json else sys.stdout)
+    if args.urdf:
+        from .files import write_atomic
+        from .urdf import to_urdf
+
+        write_atomic(args.urdf, to_urdf(p))
+        print(
+            f"\nURDF model written to {args.urdf} (z up; set the simulator's gravity to (0, 0, {0.0 - float(p.g):g}))",
+            file=sys.stderr if args.json else sys.stdout,
+        )
     return 0
 
 
@@ -182,7 +191,7 @@ MAX_SEED = 2**32 - 1
 MAX_BATCH_BYTES = 2 * 2**30
 _FLOATS_PER_STEP = 16  # q, qd, tau, the reference and the controller's diagnostics, per saved step
 _VECTORS = ("start", "target", "tau_max")
-_PATHS = ("out", "data", "model", "gains", "log", "plot", "mjcf")
+_PATHS = ("out", "data", "model", "gains", "log", "plot", "mjcf", "urdf")
 
 
 class _UsageError(Exception):
@@ -916,6 +925,7 @@ def build_parser() -> argparse.ArgumentParser:
     info.add_argument("--horizontal", action="store_true", help="the g = 0 (horizontal SCARA) variant")
     info.add_argument("--json", action="store_true", help="print JSON instead of a table")
     info.add_argument("--mjcf", metavar="FILE", help="also write the arm as a MuJoCo MJCF model")
+    info.add_argument("--urdf", metavar="FILE", help="also write the arm as a URDF robot description")
     info.add_argument("--float32", action="store_true", help="compute in float32 (default float64)")
     info.set_defaults(func=_cmd_info)
 

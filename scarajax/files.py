@@ -435,13 +435,14 @@ def _same(a: PathLike, b: PathLike) -> bool:
 _SUFFIXES = {
     "json": (".json",),
     "mjcf": (".xml", ".mjcf"),
+    "urdf": (".urdf", ".xml"),
     "log": (".csv", ".npz"),
     "figure": (".png", ".pdf", ".svg", ".jpg", ".jpeg"),
 }
 
 
 def _looks_like(path: Path, kind: str) -> bool:
-    """Whether the existing file `path` is of the kind `kind` ("json", "mjcf", "log", "figure",
+    """Whether the existing file `path` is of the kind `kind` ("json", "mjcf", "urdf", "log", "figure",
     "text"), so that writing a new one over it replaces a file of the same kind. An empty file
     is of the kind its suffix names (or of any kind without a suffix)."""
     try:
@@ -460,6 +461,8 @@ def _looks_like(path: Path, kind: str) -> bool:
         return True
     if kind == "mjcf":
         return b"<mujoco" in head
+    if kind == "urdf":
+        return b"<robot" in head
     if kind == "log":
         if path.suffix.lower() == ".npz":
             return head.startswith(b"PK")
@@ -474,7 +477,13 @@ def _looks_like(path: Path, kind: str) -> bool:
     return True
 
 
-_KIND_NAMES = {"json": "a JSON file", "mjcf": "an MJCF model", "log": "a CSV or NPZ log", "figure": "a figure"}
+_KIND_NAMES = {
+    "json": "a JSON file",
+    "mjcf": "an MJCF model",
+    "urdf": "a URDF model",
+    "log": "a CSV or NPZ log",
+    "figure": "a figure",
+}
 
 
 def check_outputs(*, inputs: Mapping[str, PathLike | None], outputs: Mapping[str, tuple[PathLike | None, str]]) -> None:
@@ -484,7 +493,7 @@ def check_outputs(*, inputs: Mapping[str, PathLike | None], outputs: Mapping[str
     of the kind that would be written there (see the module docstring).
 
     `inputs`: flag -> path (`None` skipped); `outputs`: flag -> `(path, kind)`, `kind` one of
-    `"json"`, `"mjcf"`, `"log"`, `"figure"`, `"dir"`. A flag may name a file inside a directory
+    `"json"`, `"mjcf"`, `"urdf"`, `"log"`, `"figure"`, `"dir"`. A flag may name a file inside a directory
     output (`"--out sweep.json"`)."""
     given_in = {k: v for k, v in inputs.items() if v is not None}
     given_out = {k: v for k, v in outputs.items() if v[0] is not None}
