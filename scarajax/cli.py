@@ -147,6 +147,8 @@ def _cmd_identify(args: argparse.Namespace) -> int:
 
     from .identification import IdentificationWarning
 
+    if args.method != "least_squares":
+        _note(args, f"compiling the {args.method.replace('_', '-')} fit (once, before its iterations) ...")
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", IdentificationWarning)
         r = identify(ds, args.method, **kw)
@@ -174,6 +176,7 @@ def _cmd_identify(args: argparse.Namespace) -> int:
     if args.out:
         out = r.as_dict()
         out.update(data=str(path), samples=ds.n, finite=finite)
+        out["provenance"] = _provenance(args, {"--data": args.data}, method=args.method, options=kw)
         _write_json(args.out, out)
     return 0 if finite else EXIT_DIVERGED
 
@@ -313,6 +316,46 @@ def _write_json(path, data) -> None:
         path.parent.mkdir(parents=True, exist_ok=True)
     write_atomic(path, json.dumps(jsonable(data), indent=2) + "\n")
     print(f"results written to {path}")
+
+
+def _note(args, message: str) -> None:
+    """A line on stderr before a long wait (a compilation), unless `--quiet`."""
+    if not getattr(args, "quiet", False):
+        print(message, file=sys.stderr, flush=True)
+
+
+def _provenance(args, inputs: dict, **used) -> dict:
+    """The `provenance` object of a results file (`scarajax.provenance.provenance`): the command
+    line, the seed, the versions, the input files (the config file included) with their SHA-256,
+    and what the run `used`."""
+    from .provenance import provenance
+
+    return provenance(
+        command=getattr(args, "command_line", None),
+        seed=getattr(args, "seed", None),
+        inputs={"--config": getattr(args, "config", None), **inputs},
+        used=used,
+    )
+
+
+def _used(args, controller, a_hat) -> dict:
+    """The controller, its gains and the model (with where it came from) that a run used."""
+    import numpy as np
+
+    from .params import BASE_PARAMETER_NAMES
+    from .tuning import default_gains
+
+    try:
+        names = default_gains(controller) if controller is not None else ()
+    except ValueError:  # a controller without gains (feedforward only)
+        names = ()
+    source = getattr(args, "model", None) or f"the default arm's base parameters x (1 + {args.model_error:g})"
+    return dict(
+        controller=getattr(args, "controller", None),
+        gains={k: np.asarray(getattr(controller, k)) for k in names},
+        gains_file=getattr(args, "gains", None),
+        model=dict(source=source, a=dict(zip(BASE_PARAMETER_NAMES, np.asarray(a_hat).tolist(), strict=True))),
+    )
 
 
 def _vector(text, name: str, n: int = 2) -> list[float]:
@@ -457,7 +500,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
             "--out report.md": (out / "report.md", "text"),
         },
     )
-    r = run_demo(out, quick=args.quick, seed=args.seed, quiet=args.quiet)
+    r = run_demo(out, quick=args.quick, seed=args.seed, quiet=args.quiet, command=args.command_line)
     mc = r["monte_carlo"]
     print(f"scarajax demo ({r['mode']}): {r['timing']['total_s']:.1f} s")
     ident = r["identification"]
@@ -516,7 +559,8 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     _check_size("--t1", 1, _steps_of(args))
     p = default_arm()
     ref = _reference(args)
-    c = _controller(args.controller, args, _model_a(args), ref)
+    a_hat = _model_a(args)
+    c = _controller(args.controller, args, a_hat, ref)
     if c is not None and args.gains:
         c = _with_gains_file(c, args.gains)
     tau_max = None if args.tau_max is None else jnp.asarray(_vector(args.tau_max, "tau_max"))
@@ -598,6 +642,8 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
         _plot_run(tr, args.plot, f"{args.controller} on the default arm")
         result["plot"] = str(args.plot)
     if args.out:
+        inputs = {"--model": args.model, "--gains": args.gains}
+        result["provenance"] = _provenance(args, inputs, **_used(args, c, a_hat))
         _write_json(args.out, result)
     return EXIT_DIVERGED if failure else 0
 
@@ -668,9 +714,10 @@ def _cmd_tune(args: argparse.Namespace) -> int:
     nb = 1 if plants.ndim == 1 else plants.shape[0]
     print(
         f"tuning {args.controller} over {nb} model(s) for {args.steps} steps "
-        f"(horizon {args.t1:g} s, dt {args.dt:g} s; compiling first) ...",
+        f"(horizon {args.t1:g} s, dt {args.dt:g} s) ...",
         file=sys.stderr,
     )
+    _note(args, "compiling the tuning step (once, before step 1) ...")
 
     def progress(k, value, gnorm):
         if k == 1 or k % max(1, args.steps // 10) == 0 or k == args.steps:
@@ -700,7 +747,11 @@ def _cmd_tune(args: argparse.Namespace) -> int:
     if not finite:
         print("TUNING FAILED: the loss or the gains are not finite (a rollout diverged)")
     if args.out:
-        _write_json(args.out, dict(controller=args.controller, finite=finite, **r.as_dict()))
+        used = _used(args, c, a_hat)
+        used["initial_gains"] = used.pop("gains")
+        d = dict(controller=args.controller, finite=finite, **r.as_dict())
+        d["provenance"] = _provenance(args, {"--model": args.model}, **used)
+        _write_json(args.out, d)
     return 0 if finite else EXIT_DIVERGED
 
 
@@ -729,6 +780,7 @@ def _cmd_montecarlo(args: argparse.Namespace) -> int:
     tau_max = None if args.tau_max is None else jnp.asarray(_vector(args.tau_max, "tau_max"))
     q0 = jnp.asarray(_vector(args.start, "start"))
     print(f"Monte Carlo: {args.controller} on {args.n} perturbed default arms ...", file=sys.stderr)
+    _note(args, "compiling the Monte Carlo batch (once, on the first chunk) ...")
     r = monte_carlo(
         c,
         default_arm(),
@@ -758,6 +810,7 @@ def _cmd_montecarlo(args: argparse.Namespace) -> int:
         d = dict(controller=args.controller, **r.as_dict(samples=args.samples))
         ok = ~np.asarray(r.samples["diverged"], bool) & np.asarray(r.samples["solver_ok"], bool)
         d["failed_samples"] = np.flatnonzero(~ok).tolist()  # indices of the diverged or failed runs
+        d["provenance"] = _provenance(args, {"--model": args.model, "--gains": args.gains}, **_used(args, c, a_hat))
         _write_json(args.out, d)
     return 0 if s["metrics_n"] > 0 else EXIT_DIVERGED
 
@@ -832,10 +885,12 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
     _quick_horizon(args)
     _check_size("--param", math.prod(n for _, n, _ in axes), _steps_of(args))
     grid = {name: make() for name, _, make in axes}
-    c = _controller(args.controller, args, _model_a(args), _reference(args))
+    a_hat = _model_a(args)
+    c = _controller(args.controller, args, a_hat, _reference(args))
     tau_max = None if args.tau_max is None else jnp.asarray(_vector(args.tau_max, "tau_max"))
     q0 = jnp.asarray(_vector(args.start, "start"))
     print(f"sweeping {' x '.join(f'{k} ({len(v)})' for k, v in grid.items())} as one batch ...", file=sys.stderr)
+    _note(args, "compiling the sweep's batch (once, for the whole grid) ...")
     r = sweep(
         c,
         default_arm(),
@@ -864,6 +919,7 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
     print(f"figure {fig}")
     d = r.as_dict()
     d["failed_cells"] = np.argwhere(failed).tolist()  # grid indices of the diverged or failed runs
+    d["provenance"] = _provenance(args, {"--model": args.model}, **_used(args, c, a_hat))
     _write_json(out / "sweep.json", d)
     return 0 if measured.size else EXIT_DIVERGED
 
@@ -1099,6 +1155,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         if getattr(args, "config", None):
             args = _apply_config(parser, argv, args)
         _check_args(args)
+        args.command_line = list(sys.argv) if argv is None else ["scarajax", *argv]  # for the provenance
         _enable_precision(args)
         return int(args.func(args) or 0)
     except _UsageError as err:

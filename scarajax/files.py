@@ -60,14 +60,16 @@ _NUMBER = re.compile(r"[+-]?(?:(?:\d+\.?\d*|\.\d+)(?:[eE][+-]?\d+)?|inf|infinity
 
 
 def jsonable(x: Any) -> Any:
-    """`x` with NumPy arrays, scalars and tuples turned into JSON values (lists, `bool`, `int`,
-    `float`), recursively through dicts and lists; a non-finite float becomes `None` (`null`)."""
+    """`x` with NumPy and JAX arrays, scalars and tuples turned into JSON values (lists, `bool`,
+    `int`, `float`), recursively through dicts and lists; a non-finite float becomes `None` (`null`)."""
     if isinstance(x, dict):
         return {k: jsonable(v) for k, v in x.items()}
     if isinstance(x, (list, tuple)):
         return [jsonable(v) for v in x]
     if isinstance(x, np.ndarray):
         return jsonable(x.tolist())
+    if hasattr(x, "__array__") and hasattr(x, "dtype"):  # a JAX array
+        return jsonable(np.asarray(x))
     if isinstance(x, (np.bool_, bool)):
         return bool(x)
     if isinstance(x, (np.integer, int)):
