@@ -194,7 +194,7 @@ MAX_SEED = 2**32 - 1
 MAX_BATCH_BYTES = 2 * 2**30
 _FLOATS_PER_STEP = 16  # q, qd, tau, the reference and the controller's diagnostics, per saved step
 _VECTORS = ("start", "target", "tau_max")
-_PATHS = ("out", "data", "model", "gains", "log", "plot", "mjcf", "urdf")
+_PATHS = ("out", "data", "model", "gains", "log", "plot", "mjcf", "urdf", "animate")
 
 
 class _UsageError(Exception):
@@ -550,10 +550,17 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
         raise ValueError(f"--log {args.log}: must end in .csv or .npz (the formats identify reads)")
     if args.plot is not None:
         _check_figure_suffix("--plot", args.plot)
+    if args.animate is not None and not str(args.animate).lower().endswith(".gif"):
+        raise ValueError(f"--animate {args.animate}: must end in .gif (an animated GIF)")
     _guard(
         args,
         inputs={"--model": args.model, "--gains": args.gains},
-        outputs={"--out": (args.out, "json"), "--log": (args.log, "log"), "--plot": (args.plot, "figure")},
+        outputs={
+            "--out": (args.out, "json"),
+            "--log": (args.log, "log"),
+            "--plot": (args.plot, "figure"),
+            "--animate": (args.animate, "figure"),
+        },
     )
     _quick_horizon(args)
     _check_size("--t1", 1, _steps_of(args))
@@ -641,6 +648,14 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     if args.plot:
         _plot_run(tr, args.plot, f"{args.controller} on the default arm")
         result["plot"] = str(args.plot)
+    if args.animate and failure:
+        print(f"animation not written to {args.animate}: the run failed", file=sys.stderr)
+    elif args.animate:
+        from .animation import animate
+
+        animate(tr, p, args.animate, title=f"{args.controller} on the default arm")
+        result["animation"] = str(args.animate)
+        print(f"animation written to {args.animate}")
     if args.out:
         inputs = {"--model": args.model, "--gains": args.gains}
         result["provenance"] = _provenance(args, inputs, **_used(args, c, a_hat))
@@ -1001,6 +1016,7 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--log-counts", type=_int_arg, default=0, help="quantize the logged angles to this many counts")
     sim.add_argument("--torque-noise", type=_real_arg, default=0.0, help="relative noise on the logged torque")
     sim.add_argument("--plot", metavar="FILE.png", help="write a figure of q and tau")
+    sim.add_argument("--animate", metavar="FILE.gif", help="write an animation of the arm (GIF, 20 frames per s)")
     sim.add_argument(
         "--excitation",
         action="store_true",

@@ -439,7 +439,7 @@ _SUFFIXES = {
     "mjcf": (".xml", ".mjcf"),
     "urdf": (".urdf", ".xml"),
     "log": (".csv", ".npz"),
-    "figure": (".png", ".pdf", ".svg", ".jpg", ".jpeg"),
+    "figure": (".png", ".pdf", ".svg", ".jpg", ".jpeg", ".gif"),
 }
 
 
@@ -473,7 +473,14 @@ def _looks_like(path: Path, kind: str) -> bool:
         cols = {c.strip() for c in lines[0].split(",")} if lines else set()
         return {"t", "q1", "q2", "tau1", "tau2"} <= cols
     if kind == "figure":
-        magic = {".png": b"\x89PNG", ".pdf": b"%PDF", ".svg": b"<", ".jpg": b"\xff\xd8", ".jpeg": b"\xff\xd8"}
+        magic = {
+            ".png": b"\x89PNG",
+            ".pdf": b"%PDF",
+            ".svg": b"<",
+            ".jpg": b"\xff\xd8",
+            ".jpeg": b"\xff\xd8",
+            ".gif": b"GIF8",
+        }
         m = magic.get(path.suffix.lower())
         return m is None or head.lstrip().startswith(m)
     return True

@@ -26,7 +26,7 @@ from __future__ import annotations
 import json
 import sys
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -46,6 +46,7 @@ from .identification import identify
 from .losses import Effort, Overshoot, TrackingError
 from .montecarlo import monte_carlo
 from .params import BASE_PARAMETER_NAMES, base_parameters, default_arm
+from .provenance import provenance
 from .simulation import simulate
 from .tracking import tracking_error
 from .trajectories import Quintic
@@ -135,10 +136,13 @@ def _params(a) -> dict[str, float]:
     return {k: float(v) for k, v in zip(BASE_PARAMETER_NAMES, np.asarray(a), strict=True)}
 
 
-def run_demo(out: str | Path, *, quick: bool = False, seed: int = 0, quiet: bool = False) -> dict:
+def run_demo(
+    out: str | Path, *, quick: bool = False, seed: int = 0, quiet: bool = False, command: Sequence[str] | None = None
+) -> dict:
     """Run the pipeline and write `report.md`, `results.json` and the figures into `out`.
 
     Needs float64 (`jax.config.update("jax_enable_x64", True)`, as the command line sets).
+    `command`: the command line recorded in the provenance (default `sys.argv`).
     Returns the results dictionary (the content of `results.json`).
     """
     if not jax.config.jax_enable_x64:
@@ -282,6 +286,15 @@ def run_demo(out: str | Path, *, quick: bool = False, seed: int = 0, quiet: bool
         monte_carlo=robustness,
         timing=timing,
         jax=dict(version=jax.__version__, backend=jax.default_backend(), devices=len(jax.devices())),
+        provenance=provenance(
+            command=command,
+            seed=seed,
+            used=dict(
+                controller="computed_torque",
+                gains=tuning["tuned_gains"],
+                model=dict(source=f"identified by {ident['model_used']}", a=_params(a_hat)),
+            ),
+        ),
     )
     figures = _figures(out, traj, ds, ident, tr, ct0, ct1, p, sim_kw, q_start, mc)
     results["figures"] = figures
