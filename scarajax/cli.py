@@ -124,6 +124,8 @@ def _cmd_identify(args: argparse.Namespace) -> int:
     from .params import BASE_PARAMETER_NAMES
 
     _guard(args, inputs={"--data": args.data}, outputs={"--out": (args.out, "json")})
+    if args.data is None and (args.topic is not None or args.joints is not None):
+        raise ValueError("--topic and --joints choose what to read from a ROS 2 bag: give the bag with --data")
     if args.data is None:
         seconds = 2.0 if args.quick else args.seconds
         _check_size("--seconds", 1, int(seconds / 1e-3))
@@ -132,7 +134,7 @@ def _cmd_identify(args: argparse.Namespace) -> int:
         path = Path("<simulated default arm>")
     else:
         path = Path(args.data)
-        ds = read_log(path, flag="--data")
+        ds = read_log(path, flag="--data", topic=args.topic, joints=_joint_names(args.joints))
     if args.quick and args.steps is None and args.method != "least_squares":
         args.steps = 20
     kw = dict(window=args.window, order=args.order, physical=args.physical, torque_hold=args.torque_hold)
@@ -373,6 +375,16 @@ def _vector(text, name: str, n: int = 2) -> list[float]:
     if len(v) != n or not all(math.isfinite(x) for x in v):
         raise ValueError(f"{_flag(name)} must be {n} comma-separated finite numbers (e.g. 0.8,-0.6); got {text!r}")
     return v
+
+
+def _joint_names(text: str | None) -> tuple[str, str] | None:
+    """`--joints "j1,j2"` -> ("j1", "j2"): two different, non-empty names."""
+    if text is None:
+        return None
+    names = tuple(x.strip() for x in str(text).split(","))
+    if len(names) != 2 or not all(names) or names[0] == names[1]:
+        raise ValueError(f"--joints must be two different comma-separated joint names (e.g. j1,j2); got {text!r}")
+    return names
 
 
 def _model_a(args):
@@ -1027,13 +1039,22 @@ def build_parser() -> argparse.ArgumentParser:
 
     ident = sub.add_parser(
         "identify",
-        help="estimate the base parameters from a measured log (CSV or NPZ)",
+        help="estimate the base parameters from a measured log (CSV, NPZ or ROS 2 bag)",
         description="Estimate a = [M12, m11, m22, D1, D2, g1, g2] from a log with columns "
-        "t,q1,q2,tau1,tau2 (optional qd1,qd2,qdd1,qdd2), as CSV or NPZ. Without --data, a simulated "
-        "excitation log of the default arm is used.",
+        "t,q1,q2,tau1,tau2 (optional qd1,qd2,qdd1,qdd2), as CSV or NPZ, or from the "
+        "sensor_msgs/msg/JointState messages of a ROS 2 bag (a bag directory, .mcap or .db3). Without "
+        "--data, a simulated excitation log of the default arm is used.",
     )
     _common(ident, out_help="write the estimate and its uncertainty as JSON")
-    ident.add_argument("--data", metavar="FILE", help="the log (.csv or .npz); default: a simulated log")
+    ident.add_argument(
+        "--data",
+        metavar="FILE",
+        help="the log (.csv, .npz, or a ROS 2 bag: .mcap, .db3, a bag directory); default: a simulated log",
+    )
+    ident.add_argument("--topic", metavar="NAME", help="ROS 2 bag: the JointState topic (default: the only one)")
+    ident.add_argument(
+        "--joints", metavar="J1,J2", help="ROS 2 bag: the two joints' names (default: the first message's first two)"
+    )
     ident.add_argument("--seconds", type=_real_arg, default=10.0, help="length of the simulated log without --data")
     ident.add_argument("--method", choices=["least_squares", "gradient", "output_error"], default="least_squares")
     ident.add_argument(

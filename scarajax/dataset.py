@@ -16,7 +16,7 @@ they refuse corrupt values (a torque of `1e300`) that would otherwise pass throu
 regression as absurd estimates. Times are only required to be finite and strictly increasing
 (Unix-epoch stamps are fine).
 
-**Files.** Two formats, both validated on reading (nothing is silently dropped or repaired):
+**Files.** Three formats, all validated on reading (nothing is silently dropped or repaired):
 
 - **CSV** ([`Dataset.from_csv`][], [`Dataset.to_csv`][]): optional comment lines starting
   with `#`, then a header line naming the columns, then one line per sample. A comment
@@ -36,6 +36,11 @@ regression as absurd estimates. Times are only required to be finite and strictl
   `q`, `tau` and optionally `qd`, `qdd`, and optionally `torque_hold`, a 0-d string array
   (`np.array("zoh")` or `np.array("sample")`, readable without pickle); other keys are
   ignored. Errors name the file, the key and the 0-based row (and column) index.
+- **ROS 2 bags** ([`Dataset.from_rosbag`][], reading only): the `sensor_msgs/msg/JointState`
+  messages of one topic of a bag directory (sqlite3 or MCAP storage) or of a single `.mcap`
+  or `.db3` file, through the optional package `rosbags` (`pip install "scarajax[ros]"`); the
+  two joints chosen by name, the times from the header stamps. Errors name the file, the
+  topic, the 0-based message index and the joint.
 
 Writing uses the shortest representation that reads back to the same float (`repr`), so
 `Dataset.from_csv(p)` after `d.to_csv(p)` gives back exactly `d`, `torque_hold` included
@@ -45,6 +50,7 @@ Writing uses the shortest representation that reads back to the same float (`rep
 from __future__ import annotations
 
 import csv
+import errno
 import io
 import itertools
 import math
@@ -52,6 +58,8 @@ import os
 import re
 import zipfile
 import zlib
+from collections.abc import Sequence
+from pathlib import Path
 
 import equinox as eqx
 import jax
@@ -441,6 +449,101 @@ class Dataset(eqx.Module):
         with open(path, "wb") as f:
             np.savez(f, **arrays)
 
+    # ---------------------------------------------------------------------------------------
+    @classmethod
+    def from_rosbag(
+        cls,
+        path: str | os.PathLike,
+        *,
+        topic: str | None = None,
+        joints: Sequence[str] | None = None,
+        torque_hold: TorqueHold | None = None,
+    ) -> Dataset:
+        r"""Read the `sensor_msgs/msg/JointState` messages of a ROS 2 bag: a bag directory
+        (with its `metadata.yaml`, sqlite3 or MCAP storage), or a single `.mcap` or `.db3`
+        file, through the `rosbags` package (`pip install "scarajax[ros]"`).
+
+        **Arguments:**
+        - `path`: the bag.
+        - `topic`: the topic to read; by default the bag's only `JointState` topic.
+        - `joints`: the names of the two joints, in the order `(q1, q2)`; by default the first
+          two names of the first message. Each message is read by name, so the order of the
+          names may change from message to message.
+        - `torque_hold`: the torque convention (a bag does not record it; see [`Dataset`][]).
+
+        **What is read.** `q` from `position` (rad), `tau` from `effort` (N m), `qd` from
+        `velocity` (rad/s) when every message has it (an empty `velocity` in every message
+        gives `qd = None`). The time of a sample is its header stamp; when every header stamp
+        is zero (a publisher that does not stamp), the bag's receive time of each message
+        instead. `t` is in seconds from the first sample's time (`t[0] = 0`): the stamps are
+        integer nanoseconds, and their differences are converted to float exactly to the
+        nanosecond, which an absolute Unix-epoch time in float64 seconds would not be (its
+        resolution is ~0.2 us).
+
+        Raises `ValueError` naming the file, the topic, the 0-based message index (in the
+        bag's order) and the joint for: a path that is not a bag, a bag `rosbags` cannot read,
+        a missing topic or a topic of another type (listing the bag's topics), a message that
+        cannot be decoded, a requested joint the message does not name (listing the names it
+        has), a name given twice, an empty `position` or `effort` array (identification needs
+        the torques), an array whose length differs from the names', `velocity` in some
+        messages but not in others, a header stamp of zero among non-zero ones, a time not
+        after the previous message's (unsorted or duplicate stamps), a non-finite or
+        out-of-limits value (`MAX_ABS_Q` etc.), or fewer than 2 messages. As for the other
+        formats, uniform sampling is checked by [`Dataset.dt`][] and by
+        `scarajax.files.read_log` (the command line), not here.
+        """
+        name = os.fspath(path)
+        try:
+            from rosbags.highlevel import AnyReader
+            from rosbags.typesys import Stores, get_typestore
+        except ImportError as err:
+            raise ImportError(
+                "Dataset.from_rosbag needs the optional package rosbags: pip install 'scarajax[ros]'"
+            ) from err
+        check_torque_hold(torque_hold, "Dataset.from_rosbag")
+        if topic is not None and not isinstance(topic, str):
+            raise ValueError(f"Dataset.from_rosbag: topic must be a string or None; got {topic!r}")
+        joints = _check_joint_names(joints)
+        p = Path(path)
+        if not p.exists():
+            raise FileNotFoundError(errno.ENOENT, "no such file or directory", name)
+        if p.is_dir():
+            if not (p / "metadata.yaml").is_file():
+                raise ValueError(f"{name}: a directory without metadata.yaml, not a ROS 2 bag")
+        elif p.suffix.lower() not in (".mcap", ".db3"):
+            raise ValueError(
+                f"{name}: expected a ROS 2 bag (a directory, an .mcap or a .db3 file); got the suffix "
+                f"{p.suffix or '(none)'!r}"
+            )
+        # rosbags raises many kinds of exceptions for a damaged bag (its own reader errors, YAML,
+        # sqlite, struct and decompression errors), as numpy does for a damaged NPZ; each `try`
+        # below holds nothing but rosbags calls, so every exception there is the file's
+        unreadable = f"{name}: not a readable ROS 2 bag"
+        try:
+            reader = AnyReader([p], default_typestore=get_typestore(Stores.ROS2_HUMBLE))
+            reader.open()
+        except Exception as err:  # (see above)
+            raise ValueError(f"{unreadable} ({type(err).__name__}: {err})") from err
+        try:
+            topic, connections = _joint_state_connections(reader.connections, topic, name)
+            where = f"{name}: topic {topic!r}"
+            try:
+                raw = list(reader.messages(connections=connections))
+            except Exception as err:  # (see above)
+                raise ValueError(f"{unreadable} ({type(err).__name__}: {err})") from err
+            messages = []
+            for i, (connection, received, data) in enumerate(raw):
+                try:
+                    msg = reader.deserialize(data, connection.msgtype)
+                except Exception as err:  # (see above)
+                    raise ValueError(
+                        f"{where}, message {i}: cannot be decoded as {_JOINT_STATE} ({type(err).__name__}: {err})"
+                    ) from None
+                messages.append((received, msg))
+        finally:
+            reader.close()
+        return cls(**_joint_state_arrays(messages, joints, where), torque_hold=torque_hold)
+
     def _require_single(self, func: str) -> None:
         if jnp.ndim(self.t) != 1:
             raise ValueError(
@@ -568,3 +671,139 @@ def _parse_cell(cell: str, name: str, line: int, col: str, j: int) -> float:
     if field in _LIMITS and abs(v) > _LIMITS[field][0]:
         raise ValueError(f"{where}: the value {s} is {_limit_text(field)}")
     return v
+
+
+# --------------------------------------------------------------------------------------------
+# ROS 2 bags (Dataset.from_rosbag)
+
+_JOINT_STATE = "sensor_msgs/msg/JointState"
+# JointState's arrays -> the Dataset field they fill
+_JOINT_STATE_FIELDS = (("position", "q"), ("velocity", "qd"), ("effort", "tau"))
+
+
+def _check_joint_names(joints) -> tuple[str, str] | None:
+    if joints is None:
+        return None
+    if not isinstance(joints, (list, tuple)) or len(joints) != 2 or not all(isinstance(j, str) and j for j in joints):
+        raise ValueError(
+            f"Dataset.from_rosbag: joints must be the names of two joints, e.g. ('joint1', 'joint2'); got {joints!r}"
+        )
+    if joints[0] == joints[1]:
+        raise ValueError(f"Dataset.from_rosbag: joints must name two different joints; got {tuple(joints)!r}")
+    return tuple(joints)
+
+
+def _joint_state_connections(connections, topic: str | None, name: str):
+    """`(topic, its connections)`: the given topic, which must be a JointState topic, or the
+    bag's only JointState topic."""
+    types = {}
+    for c in connections:
+        types.setdefault(c.topic, set()).add(c.msgtype)
+    listing = ", ".join(f"{t!r} ({', '.join(sorted(m))})" for t, m in sorted(types.items())) or "none"
+    if topic is None:
+        found = sorted(t for t, m in types.items() if _JOINT_STATE in m)
+        if len(found) != 1:
+            what = (
+                f"{len(found)} {_JOINT_STATE} topics; name one with topic= (--topic)"
+                if found
+                else f"no {_JOINT_STATE} topic"
+            )
+            raise ValueError(f"{name}: the bag has {what} (its topics: {listing})")
+        topic = found[0]
+    elif topic not in types:
+        raise ValueError(f"{name}: no topic {topic!r} in the bag (its topics: {listing})")
+    elif types[topic] != {_JOINT_STATE}:
+        raise ValueError(
+            f"{name}: topic {topic!r} has messages of type {', '.join(sorted(types[topic]))}, not {_JOINT_STATE}"
+        )
+    return topic, [c for c in connections if c.topic == topic]
+
+
+def _joint_state_arrays(messages, joints: tuple[str, str] | None, where: str) -> dict[str, np.ndarray | None]:
+    """The fields `t, q, qd, tau` of the Dataset from `(receive time in ns, JointState)`
+    pairs, each message checked; `ValueError` starting with `where` (file and topic)."""
+    n = len(messages)
+    if n == 0:
+        raise ValueError(f"{where}: a log needs at least 2 messages; the topic has none")
+    if joints is None:
+        first = list(messages[0][1].name)
+        if len(first) < 2:
+            raise ValueError(
+                f"{where}, message 0: names {len(first)} joint(s) {first!r}; a log needs two (give joints=)"
+            )
+        joints = (first[0], first[1])
+    values = {field: np.empty((n, 2)) for _, field in _JOINT_STATE_FIELDS}
+    has_velocity = None
+    stamps = np.empty(n, dtype=np.int64)
+    received = np.empty(n, dtype=np.int64)
+    for i, (recv, msg) in enumerate(messages):
+        at = f"{where}, message {i}"
+        names = list(msg.name)
+        index = {}
+        for k, joint in enumerate(names):
+            if joint in index:
+                raise ValueError(f"{at}: the joint name {joint!r} appears twice in {names!r}")
+            index[joint] = k
+        for joint in joints:
+            if joint not in index:
+                raise ValueError(f"{at}: no joint named {joint!r}; the message names the joints {names!r}")
+        for array, field in _JOINT_STATE_FIELDS:
+            v = np.asarray(getattr(msg, array), dtype=np.float64)
+            if array == "velocity":
+                if has_velocity is None:
+                    has_velocity = v.size > 0
+                if (v.size > 0) != has_velocity:
+                    state = "has" if v.size else "has an empty"
+                    before = "none of" if not has_velocity else "all"
+                    raise ValueError(
+                        f"{at}: {state} velocity array while {before} the messages before it have one; "
+                        "give velocity in every message or in none"
+                    )
+                if not has_velocity:
+                    continue
+            if v.size == 0:
+                need = "the joint angles" if array == "position" else "the joint torques (N m)"
+                raise ValueError(f"{at}: empty {array} array; identification needs {need}")
+            if v.shape != (len(names),):
+                raise ValueError(
+                    f"{at}: the {array} array has {v.size} value(s) for the {len(names)} joint names {names!r}"
+                )
+            for j, joint in enumerate(joints):
+                x = float(v[index[joint]])
+                if not math.isfinite(x):
+                    raise ValueError(f"{at}, joint {joint!r}: non-finite {array} {x!r}")
+                limit = _LIMITS[field][0]
+                if abs(x) > limit:
+                    raise ValueError(f"{at}, joint {joint!r}: the {array} {x!r} is {_limit_text(field)}")
+                values[field][i, j] = x
+        stamps[i] = int(msg.header.stamp.sec) * 1_000_000_000 + int(msg.header.stamp.nanosec)
+        received[i] = recv
+    if n < 2:
+        raise ValueError(f"{where}: a log needs at least 2 messages; the topic has {n}")
+    zero = stamps == 0
+    if np.all(zero):  # a publisher that does not stamp: the bag's receive times
+        times, kind = received, "receive time"
+    elif np.any(zero):
+        i = int(np.argmax(zero))
+        raise ValueError(
+            f"{where}, message {i}: header stamp 0 among non-zero stamps (message {int(np.argmax(~zero))} has "
+            f"{_stamp_text(stamps[int(np.argmax(~zero))])} s); stamp every message or none"
+        )
+    else:
+        times, kind = stamps, "header stamp"
+    bad = ~(np.diff(times) > 0)
+    if np.any(bad):
+        i = int(np.argmax(bad)) + 1
+        raise ValueError(
+            f"{where}, message {i}: {kind} {_stamp_text(times[i])} s is not after message {i - 1}'s "
+            f"{_stamp_text(times[i - 1])} s; the times must strictly increase"
+        )
+    # integer differences first, then one rounding each (see from_rosbag's docstring)
+    t = (times - times[0]).astype(np.float64) / 1e9
+    return dict(t=t, q=values["q"], tau=values["tau"], qd=values["qd"] if has_velocity else None)
+
+
+def _stamp_text(ns) -> str:
+    """Integer nanoseconds as exact decimal seconds, e.g. `12.000000500`."""
+    sec, nsec = divmod(int(ns), 1_000_000_000)
+    return f"{sec}.{nsec:09d}"

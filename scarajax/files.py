@@ -12,7 +12,8 @@ the file, the key (or line) and the offending value:
   (an `ArmParams` from a mapping of its eleven fields).
 - [`read_config`][]: a TOML file of options, each value checked against the option's kind
   (booleans must be booleans, numbers must not be booleans, integers must be integers).
-- [`read_log`][]: a CSV or NPZ log ([`Dataset.from_csv`][], [`Dataset.from_npz`][]), checked
+- [`read_log`][]: a CSV or NPZ log or a ROS 2 bag ([`Dataset.from_csv`][],
+  [`Dataset.from_npz`][], [`Dataset.from_rosbag`][]), checked
   to be uniformly sampled at a usable step, a bad step named by its file line or row.
 - [`parse_number`][]: the one strict grammar of a number in a text cell or flag
   (`[+-]digits[.digits][e[+-]digits]`, `inf`, `nan`): no underscores (`1_0` is not 10), no
@@ -365,12 +366,22 @@ def read_config(
     return out
 
 
-def read_log(path: PathLike, *, flag: str = "--data", rtol: float | None = None):
+def read_log(
+    path: PathLike,
+    *,
+    flag: str = "--data",
+    rtol: float | None = None,
+    topic: str | None = None,
+    joints: tuple[str, str] | None = None,
+):
     """A log for identification: [`Dataset.from_csv`][] for `.csv`, [`Dataset.from_npz`][] for
-    `.npz`, then checked to be uniformly sampled at a step of at least `MIN_SAMPLE_STEP`.
+    `.npz`, [`Dataset.from_rosbag`][] (with `topic` and `joints`, which only a bag takes) for a
+    ROS 2 bag directory (one with a `metadata.yaml`), an `.mcap` or a `.db3` file; then checked
+    to be uniformly sampled at a step of at least `MIN_SAMPLE_STEP`.
 
     A step off the log's median step by more than `rtol` (the package's `UNIFORM_RTOL`) is
-    named by its file line (CSV) or row (NPZ). `ValueError` naming `flag` and the file."""
+    named by its file line (CSV), row (NPZ) or message (bag, 0-based). `ValueError` naming
+    `flag` and the file."""
     from .dataset import Dataset
     from .filtering import UNIFORM_RTOL
 
@@ -380,10 +391,24 @@ def read_log(path: PathLike, *, flag: str = "--data", rtol: float | None = None)
     p = Path(path)
     if not p.exists():
         raise ValueError(f"{source}: no such file")
-    if p.is_dir():
-        raise ValueError(f"{source}: is a directory, not a file")
     suffix = p.suffix.lower()
-    if suffix == ".csv":
+    bag = p.is_dir() or suffix in (".mcap", ".db3")
+    if p.is_dir() and not (p / "metadata.yaml").is_file():
+        raise ValueError(f"{source}: is a directory, not a file (nor a ROS 2 bag: it has no metadata.yaml)")
+    if not bag and (topic is not None or joints is not None):
+        raise ValueError(
+            f"{source}: --topic and --joints apply only to a ROS 2 bag (a bag directory, .mcap or .db3); "
+            f"this is a {suffix or 'suffix-less'} file"
+        )
+    if bag:
+        try:
+            ds = Dataset.from_rosbag(path, topic=topic, joints=joints)
+        except ImportError as err:
+            raise ValueError(f"{source}: {err}") from err
+
+        def where(i: int) -> str:
+            return f"message {i}" if topic is None else f"topic {topic!r}, message {i}"
+    elif suffix == ".csv":
         ds = Dataset.from_csv(path)
         lines = read_text(path, flag=flag).splitlines()
         n_comments = next((i for i, s in enumerate(lines) if not s.strip().startswith("#")), len(lines))
@@ -397,7 +422,10 @@ def read_log(path: PathLike, *, flag: str = "--data", rtol: float | None = None)
         def where(i: int) -> str:
             return f"key 't', row {i}"
     else:
-        raise ValueError(f"{source}: expected a .csv or .npz file; got the suffix {p.suffix or '(none)'!r}")
+        raise ValueError(
+            f"{source}: expected a .csv or .npz file or a ROS 2 bag (a directory, .mcap or .db3); got the suffix "
+            f"{p.suffix or '(none)'!r}"
+        )
     t = np.asarray(ds.t, dtype=np.float64)
     steps = np.diff(t)
     h = float(np.median(steps))
