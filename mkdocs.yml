@@ -40,6 +40,7 @@ hooks:
 
 exclude_docs: |
   hooks/
+  figures/**/*.txt
 
 markdown_extensions:
   - admonition

@@ -239,3 +239,40 @@ def test_docs_build_strict(tmp_path):
     )
     assert proc.returncode == 0, proc.stderr[-4000:]
     assert (tmp_path / "site" / "index.html").exists()
+
+
+def _load_pages():
+    spec = importlib.util.spec_from_file_location("pages", ROOT / "docs" / "hooks" / "pages.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+@pytest.mark.parametrize("facade", ["scarajax", "scarajax.control"])
+def test_api_reference_covers_every_public_name(facade):
+    import importlib
+    import inspect
+
+    pages = _load_pages()
+    listed = dict(pages.public_names()[facade])
+    package = importlib.import_module(facade)
+    public = {n for n in vars(package) if not n.startswith("_") and not inspect.ismodule(getattr(package, n))}
+    assert public == set(listed), f"names of {facade} the API reference misses or invents"
+    modules = set(pages.api_modules())
+    for name, module in listed.items():
+        assert module in modules
+        assert getattr(importlib.import_module(module), name) is getattr(package, name), (name, module)
+
+
+def test_every_experiment_has_a_page_and_figures_are_small():
+    pages = _load_pages()
+    scripts = {p.stem for p in (ROOT / "experiments").glob("*.py") if not p.stem.startswith("_")}
+    assert set(pages.experiment_scripts()) == scripts
+    figures = list((ROOT / "docs" / "figures").rglob("*.png"))
+    for fig in figures:
+        assert fig.parent.name in scripts, f"{fig}: not under docs/figures/<experiment>/"
+        assert fig.stat().st_size < 300_000, f"{fig}: committed figures stay under 300 KB"
+        assert fig.with_suffix(".txt").read_text(encoding="utf-8").strip(), f"{fig}: no caption"
+    page = pages.experiment_page("kinematics", ROOT / "docs")
+    assert "python experiments/kinematics.py --quick" in page
+    assert all(f"figures/kinematics/{f.name}" in page for f in figures if f.parent.name == "kinematics")

@@ -8,7 +8,7 @@ new public name, module or experiment script appears on the site without editing
   build).
 - Experiments: one page per script `experiments/<name>.py` (not `_*.py`), from the script's
   module docstring, with how to run it and the figures committed under
-  `docs/figures/<name>/` (if any).
+  `docs/figures/<name>/` (if any), each with the caption in the `.txt` file of its name.
 
 A page of the same path committed under `docs/` takes the place of the generated one.
 """
@@ -18,8 +18,6 @@ from __future__ import annotations
 import ast
 import re
 from pathlib import Path
-
-from mkdocs.structure.files import File
 
 ROOT = Path(__file__).resolve().parents[2]
 PACKAGE = ROOT / "scarajax"
@@ -135,7 +133,7 @@ def _doc(script: str) -> str:
     return ast.get_docstring(tree) or ""
 
 
-def _experiment_page(script: str, docs_dir: Path) -> str:
+def experiment_page(script: str, docs_dir: Path) -> str:
     doc = _doc(script)
     summary, _, rest = doc.partition("\n\n")
     lines = [f"# `experiments/{script}.py`", "", " ".join(summary.split()), ""]
@@ -155,7 +153,7 @@ def _experiment_page(script: str, docs_dir: Path) -> str:
     if figures:
         lines += ["## Figures", ""]
         for fig in figures:
-            caption_file = fig.with_suffix(".md")
+            caption_file = fig.with_suffix(".txt")
             caption = caption_file.read_text(encoding="utf-8").strip() if caption_file.exists() else fig.stem
             lines += [f"![{fig.stem}](../figures/{script}/{fig.name})", "", caption, ""]
     return "\n".join(lines)
@@ -177,10 +175,12 @@ def on_config(config, **kwargs):
 
 def on_files(files, config, **kwargs):
     """Add each generated page unless a committed page has its path."""
+    from mkdocs.structure.files import File
+
     docs_dir = Path(config["docs_dir"])
     pages = {"api/index.md": _api_index()}
     pages |= {_api_path(m): _api_page(m) for m in api_modules()}
-    pages |= {_experiment_path(s): _experiment_page(s, docs_dir) for s in experiment_scripts()}
+    pages |= {_experiment_path(s): experiment_page(s, docs_dir) for s in experiment_scripts()}
     for path, content in pages.items():
         if files.get_file_from_path(path) is None:
             files.append(File.generated(config, path, content=content))
