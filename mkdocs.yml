@@ -25,14 +25,14 @@ theme:
         icon: material/weather-sunny
         name: Light mode
 
-# pages of the site; the API reference and the experiment pages are appended by docs/hooks/pages.py
+# pages of the site; the API reference and the experiments (results.md and a page per script) are
+# appended by docs/hooks/pages.py
 nav:
   - Home: index.md
   - Install and quick start: install.md
   - API tour: tour.md
   - Command line: cli.md
   - Layout and architecture: architecture.md
-  - Results of the experiments: results.md
 
 hooks:
   - docs/hooks/pages.py

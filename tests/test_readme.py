@@ -136,6 +136,15 @@ def test_flag_table_reports_a_missing_flag():
     assert demo.split("|")[head.index(" `--quick` ")].strip() == "yes"
 
 
+def test_docs_pages_render_the_table_anew():
+    hook = _load_hook()
+    page = f"intro\n{hook.START}\n| stale | table |\n{hook.END}\nafter\n"
+    out = hook.on_page_markdown(page)
+    assert "stale" not in out and hook.flag_table() in out and out.endswith("after\n")
+    assert hook.flag_table() in hook.on_page_markdown(f"intro\n{hook.START}\n")
+    assert hook.on_page_markdown("no marker") == "no marker"
+
+
 def test_no_prose_claims_every_subcommand_has_a_flag():
     assert not re.search(r"[Ee]very subcommand has", _text())
 

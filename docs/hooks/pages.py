@@ -167,7 +167,7 @@ def on_config(config, **kwargs):
     """Append the generated pages to the navigation."""
     nav = config["nav"] or []
     api = [{"Overview": "api/index.md"}] + [{m: _api_path(m)} for m in api_modules()]
-    experiments = [{s: _experiment_path(s)} for s in experiment_scripts()]
+    experiments = [{"Results": "results.md"}] + [{s: _experiment_path(s)} for s in experiment_scripts()]
     nav += [{"API reference": api}, {"Experiments": experiments}]
     config["nav"] = nav
     return config
