@@ -59,10 +59,7 @@ TARGET = 0.02  # 2 % median relative error
 
 def simulate_log(ref, plant, t1):
     """The arm tracking `ref` under computed torque, sampled data with zero-order hold."""
-    Kp, Kd = sj.ComputedTorque.critically_damped(GAIN_OMEGA)
-    ctrl = sj.ComputedTorque(ref, sj.base_parameters(plant) * (1 + MODEL_ERROR), Kp=Kp, Kd=Kd)
-    r0 = ref(0.0)
-    return sj.simulate(plant, ctrl, r0.q, r0.qd, t1=t1, dt=DT, sensor=sj.Sensor(velocity="exact"))
+    return sj.excitation_run(plant, ref, t1, model_error=MODEL_ERROR, omega_c=GAIN_OMEGA, dt=DT)
 
 
 def exact_qdd(plant, traj):

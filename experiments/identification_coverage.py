@@ -1,6 +1,6 @@
 """Would the error bars have covered the truth? `identify` over many noise seeds, cell by cell.
 
-    python experiments/identification_coverage.py [--quick] [--seeds N] [--out DIR]
+    python experiments/identification_coverage.py [--quick] [--seeds N] [--methods M] [--cells C] [--out DIR]
 
 Every log comes from MuJoCo (an engine no one here wrote, [`mujoco_log`][]): a random arm
 (`random_arm(key(0))`) in closed loop under a digital computed-torque controller written in
@@ -122,14 +122,19 @@ def summarize(a_true, est, std, warned) -> dict:
     )
 
 
-def main(quick: bool = False, out: str | None = None, seeds: int | None = None, methods=METHODS) -> dict:
+def main(
+    quick: bool = False, out: str | None = None, seeds: int | None = None, methods=METHODS, cells=tuple(CELLS)
+) -> dict:
+    unknown = sorted(set(cells) - set(CELLS))
+    if unknown:
+        raise ValueError(f"--cells: unknown cell(s) {unknown}; the cells are {list(CELLS)}")
     path = out_dir("identification_coverage", out)
     n_seeds = seeds if seeds is not None else (3 if quick else 100)
     p = sj.random_arm(jax.random.key(ARM_KEY))
     a_true = np.asarray(sj.base_parameters(p), float)
     results = dict(arm=p.as_dict(), a_true=dict(zip(NAMES, a_true.tolist(), strict=True)), seeds=n_seeds, cells={})
     for name, change in CELLS.items():
-        if quick and name not in QUICK_CELLS:
+        if (quick and name not in QUICK_CELLS) or name not in cells:
             continue
         cfg = {**BASE, **change}
         if quick:
@@ -177,5 +182,11 @@ if __name__ == "__main__":
             type=lambda s: tuple(s.split(",")),
             default=METHODS,
             help=f"comma-separated, default {','.join(METHODS)}",
+        ),
+        option(
+            "--cells",
+            type=lambda s: tuple(s.split(",")),
+            default=tuple(CELLS),
+            help=f"comma-separated subset of {','.join(CELLS)} (default: all)",
         ),
     )

@@ -558,8 +558,15 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     from .params import default_arm
     from .simulation import Sensor, simulate
 
-    if args.log is not None and not str(args.log).lower().endswith((".csv", ".npz")):
-        raise ValueError(f"--log {args.log}: must end in .csv or .npz (the formats identify reads)")
+    if args.log is not None and not str(args.log).lower().endswith((".csv", ".npz", ".mcap")):
+        raise ValueError(f"--log {args.log}: must end in .csv, .npz or .mcap (the formats identify reads)")
+    if args.log is not None and str(args.log).lower().endswith(".mcap"):
+        import importlib.util
+
+        if importlib.util.find_spec("rosbags") is None:
+            raise ValueError(
+                f"--log {args.log}: writing a ROS 2 bag needs the optional package rosbags: pip install 'scarajax[ros]'"
+            )
     if args.plot is not None:
         _check_figure_suffix("--plot", args.plot)
     if args.animate is not None and not str(args.animate).lower().endswith(".gif"):
@@ -653,6 +660,8 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
         with atomic_path(args.log) as tmp:
             if str(args.log).lower().endswith(".npz"):
                 ds.to_npz(tmp)
+            elif str(args.log).lower().endswith(".mcap"):
+                ds.to_rosbag(tmp)  # a JointState bag: no torque convention (identify --torque-hold)
             else:
                 ds.to_csv(tmp)
         result["log"] = str(args.log)
@@ -1024,7 +1033,11 @@ def build_parser() -> argparse.ArgumentParser:
         "--counts", type=_int_arg, default=0, help="sampled-data control through an encoder of this many counts"
     )
     sim.add_argument("--angle-noise", type=_real_arg, default=0.0, help="sampled-data control: angle noise std, rad")
-    sim.add_argument("--log", metavar="FILE.csv|.npz", help="write the run as a log (t,q1,q2,tau1,tau2,...)")
+    sim.add_argument(
+        "--log",
+        metavar="FILE.csv|.npz|.mcap",
+        help="write the run as a log (t,q1,q2,tau1,tau2,...; .mcap: a ROS 2 bag of sensor_msgs/JointState)",
+    )
     sim.add_argument("--log-counts", type=_int_arg, default=0, help="quantize the logged angles to this many counts")
     sim.add_argument("--torque-noise", type=_real_arg, default=0.0, help="relative noise on the logged torque")
     sim.add_argument("--plot", metavar="FILE.png", help="write a figure of q and tau")

@@ -36,11 +36,12 @@ regression as absurd estimates. Times are only required to be finite and strictl
   `q`, `tau` and optionally `qd`, `qdd`, and optionally `torque_hold`, a 0-d string array
   (`np.array("zoh")` or `np.array("sample")`, readable without pickle); other keys are
   ignored. Errors name the file, the key and the 0-based row (and column) index.
-- **ROS 2 bags** ([`Dataset.from_rosbag`][], reading only): the `sensor_msgs/msg/JointState`
-  messages of one topic of a bag directory (sqlite3 or MCAP storage) or of a single `.mcap`
-  or `.db3` file, through the optional package `rosbags` (`pip install "scarajax[ros]"`); the
-  two joints chosen by name, the times from the header stamps. Errors name the file, the
-  topic, the 0-based message index and the joint.
+- **ROS 2 bags** ([`Dataset.from_rosbag`][], [`Dataset.to_rosbag`][]): the
+  `sensor_msgs/msg/JointState` messages of one topic of a bag directory (sqlite3 or MCAP
+  storage) or of a single `.mcap` or `.db3` file, through the optional package `rosbags`
+  (`pip install "scarajax[ros]"`); the two joints chosen by name, the times from the header
+  stamps. Errors name the file, the topic, the 0-based message index and the joint. The
+  writer makes a single `.mcap` file; a bag keeps no `qdd` and no `torque_hold`.
 
 Writing uses the shortest representation that reads back to the same float (`repr`), so
 `Dataset.from_csv(p)` after `d.to_csv(p)` gives back exactly `d`, `torque_hold` included
@@ -56,6 +57,7 @@ import itertools
 import math
 import os
 import re
+import tempfile
 import zipfile
 import zlib
 from collections.abc import Sequence
@@ -475,10 +477,11 @@ class Dataset(eqx.Module):
         `velocity` (rad/s) when every message has it (an empty `velocity` in every message
         gives `qd = None`). The time of a sample is its header stamp; when every header stamp
         is zero (a publisher that does not stamp), the bag's receive time of each message
-        instead. `t` is in seconds from the first sample's time (`t[0] = 0`): the stamps are
-        integer nanoseconds, and their differences are converted to float exactly to the
-        nanosecond, which an absolute Unix-epoch time in float64 seconds would not be (its
-        resolution is ~0.2 us).
+        instead (a zero stamp among others is a time like any other, e.g. that of a log that
+        starts at 0). `t` is in seconds from the first sample's time (`t[0] = 0`): the times
+        are integer nanoseconds, subtracted as integers and then rounded once to float, which
+        keeps every nanosecond; absolute Unix-epoch times in float64 seconds would keep only
+        ~0.2 us.
 
         Raises `ValueError` naming the file, the topic, the 0-based message index (in the
         bag's order) and the joint for: a path that is not a bag, a bag `rosbags` cannot read,
@@ -486,8 +489,8 @@ class Dataset(eqx.Module):
         cannot be decoded, a requested joint the message does not name (listing the names it
         has), a name given twice, an empty `position` or `effort` array (identification needs
         the torques), an array whose length differs from the names', `velocity` in some
-        messages but not in others, a header stamp of zero among non-zero ones, a time not
-        after the previous message's (unsorted or duplicate stamps), a non-finite or
+        messages but not in others, a time not after the previous message's (unsorted or
+        duplicate stamps, or a zero stamp after non-zero ones), a non-finite or
         out-of-limits value (`MAX_ABS_Q` etc.), or fewer than 2 messages. As for the other
         formats, uniform sampling is checked by [`Dataset.dt`][] and by
         `scarajax.files.read_log` (the command line), not here.
@@ -543,6 +546,71 @@ class Dataset(eqx.Module):
         finally:
             reader.close()
         return cls(**_joint_state_arrays(messages, joints, where), torque_hold=torque_hold)
+
+    def to_rosbag(
+        self, path: str | os.PathLike, *, topic: str = "/joint_states", joints: Sequence[str] = ("joint1", "joint2")
+    ) -> None:
+        r"""Write the log as a single MCAP file of a ROS 2 bag (`path` must end in `.mcap`; an
+        existing file is replaced), one `sensor_msgs/msg/JointState` message per sample on
+        `topic`, through `rosbags` (`pip install "scarajax[ros]"`).
+
+        Each message names `joints` and has `position = q`, `effort = tau`, `velocity = qd`
+        (empty when `qd` is `None`); its header stamp and its receive time are `t` in integer
+        nanoseconds, so `t` must lie in `[0, 9.2e9)` s. `qdd` and `torque_hold` are not
+        written (JointState has no place for them: give `torque_hold` to
+        [`Dataset.from_rosbag`][] when reading). Reading back gives the same `q`, `qd`, `tau`
+        and `t - t[0]` to the nanosecond rounding of the stamps.
+        """
+        self._require_single("to_rosbag")
+        name = os.fspath(path)
+        try:
+            from rosbags.rosbag2 import StoragePlugin, Writer
+            from rosbags.typesys import Stores, get_typestore
+        except ImportError as err:
+            raise ImportError(
+                "Dataset.to_rosbag needs the optional package rosbags: pip install 'scarajax[ros]'"
+            ) from err
+        if Path(name).suffix.lower() != ".mcap":
+            raise ValueError(f"Dataset.to_rosbag: {name}: the file name must end in .mcap")
+        if not isinstance(topic, str) or not topic.startswith("/"):
+            raise ValueError(f"Dataset.to_rosbag: topic must be a string starting with '/'; got {topic!r}")
+        if joints is None:
+            raise ValueError("Dataset.to_rosbag: joints must be the names of two joints; got None")
+        joints = _check_joint_names(joints, "Dataset.to_rosbag")
+        t = np.asarray(self.t, dtype=np.float64)
+        if not (t[0] >= 0 and t[-1] < _MAX_STAMP_S):
+            raise ValueError(
+                f"Dataset.to_rosbag: the times must lie in [0, {_MAX_STAMP_S:g}) s to be stamped in nanoseconds; "
+                f"t runs from {float(t[0])!r} to {float(t[-1])!r}"
+            )
+        stamps = np.round(t * 1e9).astype(np.int64)
+        q, tau = np.asarray(self.q, dtype=np.float64), np.asarray(self.tau, dtype=np.float64)
+        qd = None if self.qd is None else np.asarray(self.qd, dtype=np.float64)
+        store = get_typestore(Stores.ROS2_HUMBLE)
+        types = store.types
+        joint_state, header, time = (
+            types[_JOINT_STATE],
+            types["std_msgs/msg/Header"],
+            types["builtin_interfaces/msg/Time"],
+        )
+        target = Path(name)
+        # rosbags writes a bag directory; its one storage file is the .mcap wanted
+        with tempfile.TemporaryDirectory(dir=target.parent, prefix=f".{target.name}.") as tmp:
+            bag = Path(tmp) / "bag"
+            with Writer(bag, version=9, storage_plugin=StoragePlugin.MCAP) as writer:
+                connection = writer.add_connection(topic, _JOINT_STATE, typestore=store)
+                for k, stamp in enumerate(stamps.tolist()):
+                    sec, nanosec = divmod(stamp, 1_000_000_000)
+                    msg = joint_state(
+                        header=header(stamp=time(sec=sec, nanosec=nanosec), frame_id=""),
+                        name=list(joints),
+                        position=q[k],
+                        velocity=np.zeros(0) if qd is None else qd[k],
+                        effort=tau[k],
+                    )
+                    writer.write(connection, stamp, store.serialize_cdr(msg, _JOINT_STATE))
+            (storage,) = bag.glob("*.mcap")
+            os.replace(storage, target)
 
     def _require_single(self, func: str) -> None:
         if jnp.ndim(self.t) != 1:
@@ -677,19 +745,18 @@ def _parse_cell(cell: str, name: str, line: int, col: str, j: int) -> float:
 # ROS 2 bags (Dataset.from_rosbag)
 
 _JOINT_STATE = "sensor_msgs/msg/JointState"
+_MAX_STAMP_S = 9.2e9  # s: int64 nanoseconds reach 9.22e18
 # JointState's arrays -> the Dataset field they fill
 _JOINT_STATE_FIELDS = (("position", "q"), ("velocity", "qd"), ("effort", "tau"))
 
 
-def _check_joint_names(joints) -> tuple[str, str] | None:
+def _check_joint_names(joints, owner: str = "Dataset.from_rosbag") -> tuple[str, str] | None:
     if joints is None:
         return None
     if not isinstance(joints, (list, tuple)) or len(joints) != 2 or not all(isinstance(j, str) and j for j in joints):
-        raise ValueError(
-            f"Dataset.from_rosbag: joints must be the names of two joints, e.g. ('joint1', 'joint2'); got {joints!r}"
-        )
+        raise ValueError(f"{owner}: joints must be the names of two joints, e.g. ('joint1', 'joint2'); got {joints!r}")
     if joints[0] == joints[1]:
-        raise ValueError(f"Dataset.from_rosbag: joints must name two different joints; got {tuple(joints)!r}")
+        raise ValueError(f"{owner}: joints must name two different joints; got {tuple(joints)!r}")
     return tuple(joints)
 
 
@@ -780,23 +847,18 @@ def _joint_state_arrays(messages, joints: tuple[str, str] | None, where: str) ->
         received[i] = recv
     if n < 2:
         raise ValueError(f"{where}: a log needs at least 2 messages; the topic has {n}")
-    zero = stamps == 0
-    if np.all(zero):  # a publisher that does not stamp: the bag's receive times
-        times, kind = received, "receive time"
-    elif np.any(zero):
-        i = int(np.argmax(zero))
-        raise ValueError(
-            f"{where}, message {i}: header stamp 0 among non-zero stamps (message {int(np.argmax(~zero))} has "
-            f"{_stamp_text(stamps[int(np.argmax(~zero))])} s); stamp every message or none"
-        )
-    else:
-        times, kind = stamps, "header stamp"
+    # every stamp zero: a publisher that does not stamp, so the bag's receive times; otherwise a
+    # zero stamp is a time like any other (a log that starts at t = 0), and one after a positive
+    # stamp fails the order check below
+    unstamped = bool(np.all(stamps == 0))
+    times, kind = (received, "receive time") if unstamped else (stamps, "header stamp")
     bad = ~(np.diff(times) > 0)
     if np.any(bad):
         i = int(np.argmax(bad)) + 1
+        hint = " (an unstamped message among stamped ones?)" if times[i] == 0 else ""
         raise ValueError(
             f"{where}, message {i}: {kind} {_stamp_text(times[i])} s is not after message {i - 1}'s "
-            f"{_stamp_text(times[i - 1])} s; the times must strictly increase"
+            f"{_stamp_text(times[i - 1])} s; the times must strictly increase{hint}"
         )
     # integer differences first, then one rounding each (see from_rosbag's docstring)
     t = (times - times[0]).astype(np.float64) / 1e9

@@ -97,6 +97,26 @@ def optimize_excitation(
     return build(x), conds
 
 
+def excitation_run(
+    arm: ArmParams,
+    excitation: FourierSeries,
+    t1: float,
+    *,
+    model_error: float = 0.10,
+    omega_c: float = 20.0,
+    dt: float = 1e-3,
+) -> Trajectory:
+    """The closed-loop run of an identification experiment, without the sensor: `arm` tracks
+    `excitation` over `[0, t1]` (s) under computed torque with a model `model_error` off (every
+    base parameter that much high), critically damped at `omega_c` (rad/s), as a digital
+    controller at `1/dt` Hz holding its torque over each sample (so the logged torque is the
+    one applied). Pure: jit it with `t1` static and `jax.vmap` it over arms or excitations."""
+    Kp, Kd = ComputedTorque.critically_damped(omega_c)
+    ctrl = ComputedTorque(excitation, base_parameters(arm) * (1 + model_error), Kp=Kp, Kd=Kd)
+    r0 = excitation(0.0)
+    return simulate(arm, ctrl, r0.q, r0.qd, t1=t1, dt=dt, sensor=Sensor(velocity="exact"))
+
+
 def excitation_experiment(
     seconds: float,
     k_exc: Array,
@@ -113,17 +133,14 @@ def excitation_experiment(
     torque_noise: float = 0.01,
 ) -> tuple[FourierSeries, Trajectory, Dataset]:
     """The identification experiment of the demo and the command line: `arm` (default: the
-    default arm) tracks a [`random_excitation`][] (drawn from `k_exc`, period `seconds`) under
-    computed torque with a model `model_error` off (every base parameter that much high),
-    critically damped at `omega_c` (rad/s), as a digital controller at `1/dt` Hz holding its
-    torque; the run is then [`measure`][]d (from `k_meas`) with `counts_per_rev`-count encoders
-    and relative torque noise `torque_noise`.
+    default arm) tracks a [`random_excitation`][] (drawn from `k_exc`, period `seconds`) in an
+    [`excitation_run`][] (computed torque with a model `model_error` off, critically damped at
+    `omega_c` rad/s, a digital controller at `1/dt` Hz holding its torque); the run
+    is then [`measure`][]d (from `k_meas`) with `counts_per_rev`-count encoders and relative
+    torque noise `torque_noise`.
 
     **Returns:** `(excitation, trajectory, measured Dataset)`."""
     p = default_arm() if arm is None else arm
     exc = random_excitation(k_exc, harmonics=harmonics, omega=2 * np.pi / seconds, q_center=q_center, scale=scale)
-    Kp, Kd = ComputedTorque.critically_damped(omega_c)
-    ctrl = ComputedTorque(exc, base_parameters(p) * (1 + model_error), Kp=Kp, Kd=Kd)
-    r0 = exc(0.0)
-    traj = simulate(p, ctrl, r0.q, r0.qd, t1=seconds, dt=dt, sensor=Sensor(velocity="exact"))
+    traj = excitation_run(p, exc, seconds, model_error=model_error, omega_c=omega_c, dt=dt)
     return exc, traj, measure(traj, k_meas, counts_per_rev=counts_per_rev, torque_noise=torque_noise)

@@ -466,7 +466,7 @@ _SUFFIXES = {
     "json": (".json",),
     "mjcf": (".xml", ".mjcf"),
     "urdf": (".urdf", ".xml"),
-    "log": (".csv", ".npz"),
+    "log": (".csv", ".npz", ".mcap"),
     "figure": (".png", ".pdf", ".svg", ".jpg", ".jpeg", ".gif"),
 }
 
@@ -496,6 +496,8 @@ def _looks_like(path: Path, kind: str) -> bool:
     if kind == "log":
         if path.suffix.lower() == ".npz":
             return head.startswith(b"PK")
+        if path.suffix.lower() == ".mcap":
+            return head.startswith(b"\x89MCAP")
         text = head.decode("utf-8-sig", errors="replace")
         lines = [s for s in text.splitlines() if not s.strip().startswith("#")]
         cols = {c.strip() for c in lines[0].split(",")} if lines else set()
@@ -518,7 +520,7 @@ _KIND_NAMES = {
     "json": "a JSON file",
     "mjcf": "an MJCF model",
     "urdf": "a URDF model",
-    "log": "a CSV or NPZ log",
+    "log": "a CSV, NPZ or MCAP log",
     "figure": "a figure",
 }
 

@@ -88,6 +88,7 @@ and $D \ge 0$ hold for every value of the unconstrained $\theta$.
 
 from __future__ import annotations
 
+import dataclasses
 import warnings
 from typing import Literal, NamedTuple
 
@@ -111,14 +112,20 @@ from .diagnostics import (
 )
 from .equation_error import Band, choose_band, regression_rows
 from .filtering import uniform_spacing
-from .output_error import default_segment, minimize, output_error_fit, output_error_fit_jit
+from .output_error import (
+    RESIDUAL_MODELS,
+    TORQUE_HOLDS,
+    OutputErrorOptions,
+    default_segment,
+    minimize,
+    output_error_fit,
+    output_error_fit_jit,
+)
 from .params import BASE_PARAMETER_NAMES, consistent_from_theta, is_physically_consistent, theta_from_consistent
 from .regressor import regressor
 
 TorqueHold = Literal["zoh", "sample"]
-_TORQUE_HOLDS = ("zoh", "sample")
 _VARIANCES = ("hac", "per_joint", "pooled")
-_RESIDUAL_MODELS = ("input_noise", "white")
 _MIN_SAMPLES = 4  # regression samples: 8 torque equations for the 7 base parameters, one to spare
 
 
@@ -450,7 +457,7 @@ def resolve_torque_hold(torque_hold, dataset, func: str = "identify") -> tuple[s
     """The torque convention to use: the caller's, else the log's own, else `"zoh"`; and
     whether it was only assumed (the log does not say)."""
     if torque_hold is not None:
-        _check_option(torque_hold, _TORQUE_HOLDS, "torque_hold", func)
+        _check_option(torque_hold, TORQUE_HOLDS, "torque_hold", func)
         return torque_hold, False
     own = getattr(dataset, "torque_hold", None)
     if own is not None:
@@ -489,7 +496,20 @@ def _weak_excitation(a, std, A, y, identifiable) -> list[str]:
     ]
 
 
-def _equation_error(dataset, hold, assumed, band, weights, variance, on_unidentifiable):
+class _EquationError(NamedTuple):
+    """Least squares with its verdict (`ls`), the weighted regression it solved (`A, y, w`,
+    formed in `band`), its `info` and `warns`: what the gradient and output-error fits start from."""
+
+    ls: IdentificationResult
+    A: Array
+    y: Array
+    w: Array
+    band: Band
+    info: dict
+    warns: list[str]
+
+
+def _equation_error(dataset, hold, assumed, band, weights, variance, on_unidentifiable) -> _EquationError:
     """Least squares with the log's noise floor, residual checks and the verdict."""
     A, y, m = _regression(dataset, band, hold)
     if m < _MIN_SAMPLES:
@@ -556,7 +576,7 @@ def _equation_error(dataset, hold, assumed, band, weights, variance, on_unidenti
             jnp.diag(_covariance(_svd_solve(A, y, w, 1e-7), A, jnp.sqrt(w) * (A @ ls.a - y), w, "hac", band.hac_lag))
         ),
     )
-    return ls, A, y, w, info, warns
+    return _EquationError(ls, A, y, w, band, info, warns)
 
 
 @eqx.filter_jit
@@ -687,73 +707,73 @@ def identify(
     if a0 is not None:
         a0 = _check_start(a0, "a0", "identify")
     _check_option(variance, _VARIANCES, "variance", "identify")
-    _check_option(residual_model, _RESIDUAL_MODELS, "residual_model", "identify")
+    _check_option(residual_model, RESIDUAL_MODELS, "residual_model", "identify")
     hold, assumed = resolve_torque_hold(torque_hold, dataset)
+    if method == "output_error":  # its settings checked before anything runs
+        settings = dict(window=window, order=3 if order is None else order, segment=segment, optimizer=optimizer)
+        settings.update(steps=steps, torque_hold=hold, physical=physical, residual_model=residual_model)
+        oe = _output_error_options(None, settings, "identify")
     band = choose_band(dataset, torque_hold=hold, window=window, order=order, cutoff=cutoff)
-    ls, A, y, w, info, warns = _equation_error(dataset, hold, assumed, band, weights, variance, on_unidentifiable)
+    fit = _equation_error(dataset, hold, assumed, band, weights, variance, on_unidentifiable)
     if method == "least_squares":
-        res = eqx.tree_at(lambda r: r.info, ls, info)
-        res = IdentificationResult(**{**{f: getattr(res, f) for f in _RESULT_FIELDS}, "warnings": tuple(warns)})
-        _emit(warns)
+        res = eqx.tree_at(lambda r: r.info, fit.ls, fit.info)
+        res = IdentificationResult(**{**{f: getattr(res, f) for f in _RESULT_FIELDS}, "warnings": tuple(fit.warns)})
+        _emit(fit.warns)
         return res
     if method == "gradient":
-        optimizer = optax.lbfgs() if optimizer is None else optimizer
-        steps = 300 if steps is None else steps
-        sw = jnp.sqrt(w)
-        Aw, yw = A * sw[:, None], y * sw
-        # optimize in column-normalized coordinates (units of N m at the data's scale)
-        col = jnp.linalg.norm(Aw, axis=0)
-        col = jnp.where(col > 0, col, 1.0)
-        yscale = jnp.sqrt(jnp.mean(yw**2))
+        res = _identify_gradient(fit, variance, physical, a0, optimizer, steps)
+        _emit(fit.warns)
+        return res
+    return _identify_output_error(dataset, fit, oe, a0)
 
-        def to_a(x):
-            return consistent_from_theta(x) if physical else x / col * yscale * jnp.sqrt(yw.shape[0])
 
-        if physical:
-            x0 = theta_from_consistent(ls.a if a0 is None else jnp.asarray(a0, A.dtype))
-        else:
-            x0 = (
-                jnp.zeros(7, A.dtype) if a0 is None else jnp.asarray(a0, A.dtype) * col / yscale / jnp.sqrt(yw.shape[0])
-            )
-        loss = lambda x: jnp.mean(((Aw @ to_a(x) - yw) / yscale) ** 2)  # noqa: E731
-        x, losses = jax.jit(lambda x0: minimize(loss, x0, optimizer, steps))(x0)
-        a = to_a(x)
-        sol = _svd_solve(A, y, w, 1e-7)
-        r = A @ a - y
-        cov = _covariance(sol, A, jnp.sqrt(w) * r, w, variance, band.hac_lag)
-        info = dict(info, loss=np.asarray(losses))
-        _emit(warns)
-        return _result(a, cov, r, sol, ls.identifiable, "gradient", info, warns)
+def _identify_gradient(fit: _EquationError, variance, physical, a0, optimizer, steps) -> IdentificationResult:
+    """Equation error by an optax optimizer (default L-BFGS, 300 steps) in column-normalized
+    coordinates (units of N m at the data's scale), optionally physically consistent."""
+    ls, A, y, w = fit.ls, fit.A, fit.y, fit.w
+    optimizer = optax.lbfgs() if optimizer is None else optimizer
+    steps = 300 if steps is None else steps
+    sw = jnp.sqrt(w)
+    Aw, yw = A * sw[:, None], y * sw
+    col = jnp.linalg.norm(Aw, axis=0)
+    col = jnp.where(col > 0, col, 1.0)
+    yscale = jnp.sqrt(jnp.mean(yw**2))
+
+    def to_a(x):
+        return consistent_from_theta(x) if physical else x / col * yscale * jnp.sqrt(yw.shape[0])
+
+    if physical:
+        x0 = theta_from_consistent(ls.a if a0 is None else jnp.asarray(a0, A.dtype))
+    else:
+        x0 = jnp.zeros(7, A.dtype) if a0 is None else jnp.asarray(a0, A.dtype) * col / yscale / jnp.sqrt(yw.shape[0])
+    loss = lambda x: jnp.mean(((Aw @ to_a(x) - yw) / yscale) ** 2)  # noqa: E731
+    x, losses = jax.jit(lambda x0: minimize(loss, x0, optimizer, steps))(x0)
+    a = to_a(x)
+    sol = _svd_solve(A, y, w, 1e-7)
+    r = A @ a - y
+    cov = _covariance(sol, A, jnp.sqrt(w) * r, w, variance, fit.band.hac_lag)
+    return _result(a, cov, r, sol, ls.identifiable, "gradient", dict(fit.info, loss=np.asarray(losses)), fit.warns)
+
+
+def _identify_output_error(dataset, fit: _EquationError, oe: OutputErrorOptions, a0) -> IdentificationResult:
+    """Output error from `a0` (default: the least-squares estimate), judged against it."""
+    ls, A, y, info, warns = fit.ls, fit.A, fit.y, fit.info, fit.warns
     start = ls.a if a0 is None else jnp.asarray(a0, A.dtype)
     work = jnp.result_type(float)  # a float32 log runs in the working precision (float64 under x64)
     if jnp.asarray(dataset.q).dtype != work:
         dataset = dataset.replace(**{f: jnp.asarray(getattr(dataset, f), work) for f in ("t", "q", "tau")})
         start = jnp.asarray(start, work)
     dt = float(uniform_spacing(np.asarray(dataset.t, np.float64), rtol=1e-3, func="identify"))
-    segment = default_segment(dt) if segment is None else segment
-    oe_window = window if window is not None else _widest_window_for_oe(dataset.n)  # initial states only
-    out = output_error_fit_jit(
-        dataset.replace(qd=None, qdd=None),
-        start,
-        dt=dt,
-        window=oe_window,
-        order=3 if order is None else order,
-        optimizer=optimizer,
-        steps=_oe_steps(steps),
-        segment=segment,
-        torque_hold=hold,
-        physical=physical,
-        residual_model=residual_model,
-        qd_log=dataset.qd,
-    )
+    segment = default_segment(dt) if oe.segment is None else oe.segment
+    out = output_error_fit_jit(dataset.replace(qd=None, qdd=None), start, dt=dt, options=oe, qd_log=dataset.qd)
     a = out["a"]
     oe_warns = [m for m in warns if not m.startswith(("joint 1: the residual", "joint 2: the residual"))]
-    oe_warns += _output_error_checks(out, residual_model, ls)
+    oe_warns += _output_error_checks(out, oe.residual_model, ls)
     oe_warns += [
         m.replace("the log determines", "output error: the log determines")
         for m in _weak_excitation(out["a"], out["std"], A, y, np.asarray(ls.identifiable))
     ]
-    _emit(oe_warns)
+    _emit(oe_warns, stacklevel=4)
     return IdentificationResult(
         a=a,
         std=jnp.where(ls.identifiable, out["std"], jnp.inf),
@@ -792,10 +812,6 @@ _RESULT_FIELDS = (
     "method",
     "info",
 )
-
-
-def _widest_window_for_oe(n: int) -> int:
-    return max(7, min(51, n // 5) - 1 + min(51, n // 5) % 2)
 
 
 _OE_WHITE_RATIO = 1.5  # whitened residual RMS above which the input-noise model does not hold
@@ -870,37 +886,47 @@ def fit_output_error(
     a_start: Float[ArrayLike, "7"],
     *,
     dt: float,
-    window: int = 51,
-    order: int = 3,
-    segment: int | None = None,
-    optimizer: optax.GradientTransformation | None = None,
-    steps: int | None = None,
-    torque_hold: TorqueHold | None = None,
-    physical: bool = False,
-    residual_model: Literal["input_noise", "white"] = "input_noise",
+    options: OutputErrorOptions | None = None,
     return_std: bool = False,
+    **settings,
 ) -> Float[Array, "7"] | tuple[Float[Array, "7"], Float[Array, "7"]]:
     """The output-error estimate alone, as a pure function: jit it, or `jax.vmap` it over
     logs (e.g. noise seeds). `dt` is the (uniform) sample step; initial segment states come
-    from Savitzky-Golay filtering of `q`. `return_std=True` also returns the (segment-clustered)
-    standard errors. See [`identify`][] for the arguments and the full result."""
+    from Savitzky-Golay filtering of `q`. The settings are an
+    [`OutputErrorOptions`][scarajax.output_error.OutputErrorOptions] `options`, or its fields
+    as keywords (`window=51, segment=200, steps=8, torque_hold="zoh", ...`; `window` defaults
+    to 51 here, `torque_hold` to the log's own convention, else `"zoh"`), not both.
+    `return_std=True` also returns the (segment-clustered) standard errors. See [`identify`][]
+    for the full result and its checks."""
     _check_dataset(dataset, "fit_output_error")
-    _check_steps(steps, "fit_output_error")
     a_start = _check_start(a_start, "a_start", "fit_output_error")
-    hold, _ = resolve_torque_hold(torque_hold, dataset, "fit_output_error")
-    segment = default_segment(dt) if segment is None else segment
-    _check_option(residual_model, _RESIDUAL_MODELS, "residual_model", "fit_output_error")
-    out = output_error_fit(
-        dataset,
-        jnp.asarray(a_start),
-        dt=dt,
-        window=window,
-        order=order,
-        optimizer=optimizer,
-        steps=_oe_steps(steps),
-        segment=segment,
-        torque_hold=hold,
-        physical=physical,
-        residual_model=residual_model,
-    )
+    options = _output_error_options(options, settings, "fit_output_error")
+    hold, _ = resolve_torque_hold(options.torque_hold, dataset, "fit_output_error")
+    out = output_error_fit(dataset, jnp.asarray(a_start), dt=dt, options=dataclasses.replace(options, torque_hold=hold))
     return (out["a"], out["std"]) if return_std else out["a"]
+
+
+def _output_error_options(options, settings: dict, func: str) -> OutputErrorOptions:
+    """`options` itself, or an `OutputErrorOptions` from the keywords `settings` (window 51 by
+    default), named `func` in the messages."""
+    fields = tuple(OutputErrorOptions.__dataclass_fields__)
+    unknown = sorted(set(settings) - set(fields))
+    if unknown:
+        raise TypeError(f"{func}: unexpected keyword argument(s) {unknown}; output-error settings are {list(fields)}")
+    if options is not None:
+        if not isinstance(options, OutputErrorOptions):
+            raise ValueError(f"{func}: options must be an OutputErrorOptions; got {type(options).__name__}")
+        if settings:
+            raise ValueError(
+                f"{func}: give the settings as options=OutputErrorOptions(...) or as keywords, not both; "
+                f"got {sorted(settings)}"
+            )
+        return options
+    _check_steps(settings.get("steps"), func)
+    if "residual_model" in settings:
+        _check_option(settings["residual_model"], RESIDUAL_MODELS, "residual_model", func)
+    settings = {"window": 51, **settings, "steps": _oe_steps(settings.get("steps"))}
+    try:
+        return OutputErrorOptions(**settings)
+    except ValueError as e:
+        raise ValueError(str(e).replace("OutputErrorOptions:", f"{func}:", 1)) from None

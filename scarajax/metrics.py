@@ -22,6 +22,40 @@ QUANTILES: tuple[float, ...] = (0.05, 0.5, 0.95, 0.99)
 """Default quantiles of the summary."""
 
 
+def _finite(x) -> Array:
+    """Per saved sample: every entry of `x (n, ...)` finite."""
+    return jnp.all(jnp.isfinite(x), axis=tuple(range(1, jnp.ndim(x))))
+
+
+def _state_valid(traj: Trajectory, max_state: float) -> Array:
+    """Per saved sample: the state (and the controller's state) finite and within `max_state`."""
+    valid = _finite(traj.q) & _finite(traj.qd)
+    valid = valid & (jnp.max(jnp.abs(traj.q), -1) <= max_state) & (jnp.max(jnp.abs(traj.qd), -1) <= max_state)
+    for leaf in jax.tree.leaves(traj.z):
+        valid = valid & _finite(leaf)
+    return valid
+
+
+def failure_reason(traj: Trajectory, *, max_state: float = 1e4) -> str | None:
+    """Why and when one concrete run failed, in words, or `None` when it did not: the first
+    saved time at which the state (or the controller's state) was non-finite or left
+    `|q|, |qd| <= max_state` (the bound of [`simulate`][scarajax.simulation.simulate]), a
+    divergence between saved samples, or a failed ODE solve. The same test as
+    [`trajectory_metrics`][]' `diverged` and `t_diverged`, for a message (passive runs too)."""
+    if not bool(traj.diverged) and bool(traj.solver_ok):
+        return None
+    q, qd = np.asarray(traj.q), np.asarray(traj.qd)
+    finite = np.all(np.isfinite(q), -1) & np.all(np.isfinite(qd), -1)
+    bounded = np.asarray(_state_valid(traj, max_state))
+    if not bounded.all():
+        k = int(np.argmax(~bounded))
+        why = "the state became non-finite" if not finite[k] else f"the state left the bound |q|, |qd| <= {max_state:g}"
+        return f"diverged at t = {float(np.asarray(traj.t)[k]):.6g} s: {why}"
+    if bool(traj.diverged):
+        return "diverged between saved samples (the state or the controller's state left the bound)"
+    return "the ODE solver failed"
+
+
 def trajectory_metrics(traj: Trajectory, *, max_state: float = 1e4, measured: bool = False) -> dict[str, Array]:
     r"""Reduce one simulated run to the numbers of [`METRICS`][] plus `diverged`, `solver_ok`
     and `t_diverged`.
@@ -42,11 +76,8 @@ def trajectory_metrics(traj: Trajectory, *, max_state: float = 1e4, measured: bo
     if not isinstance(traj, Trajectory) or traj.q.ndim != 2:
         shape = getattr(getattr(traj, "q", None), "shape", type(traj).__name__)
         raise ValueError(f"trajectory_metrics: expected one run (q of shape (n, 2)); got {shape}: use jax.vmap")
-    q, qd, tau = traj.q, traj.qd, traj.tau
-    valid = jnp.all(jnp.isfinite(q), -1) & jnp.all(jnp.isfinite(qd), -1) & jnp.all(jnp.isfinite(tau), -1)
-    valid = valid & (jnp.max(jnp.abs(q), -1) <= max_state) & (jnp.max(jnp.abs(qd), -1) <= max_state)
-    for leaf in jax.tree.leaves(traj.z):
-        valid = valid & jnp.all(jnp.isfinite(leaf), axis=tuple(range(1, jnp.ndim(leaf))))
+    tau = traj.tau
+    valid = _finite(tau) & _state_valid(traj, max_state)
     e = tracking_error(traj, measured=measured)
     valid = valid & jnp.all(jnp.isfinite(e), -1)  # a NaN target is no zero error
     e = jnp.where(valid[:, None], e, 0.0)

@@ -96,204 +96,310 @@ def _substeps(dt: float) -> int:
     return max(1, int(np.ceil(float(dt) / OE_MAX_STEP - 1e-9)))
 
 
-def output_error_fit(
-    ds, a_start, *, dt, window, order, optimizer, steps, segment, torque_hold, physical, residual_model, qd_log=None
-) -> dict:
-    """Multiple-shooting output error; pure (jit / vmap). Returns a dict of arrays."""
+RESIDUAL_MODELS = ("input_noise", "white")
+TORQUE_HOLDS = ("zoh", "sample")
+
+
+def widest_window(n: int) -> int:
+    """Output error's default Savitzky-Golay window for the segments' initial states: odd, at
+    most 51 samples and a fifth of the log, at least 7."""
+    return max(7, min(51, n // 5) - 1 + min(51, n // 5) % 2)
+
+
+class OutputErrorOptions(eqx.Module):
+    r"""How output error fits a log: one settings object shared by
+    [`identify`][scarajax.identification.identify] (`method="output_error"`),
+    [`fit_output_error`][scarajax.identification.fit_output_error] and [`output_error_fit`][].
+
+    **Fields** (all static: a change compiles a new fit):
+    - `window, order`: the Savitzky-Golay filter giving the segments' initial states (default
+      window: [`widest_window`][] of the log, order 3).
+    - `segment`: samples per shooting segment (default [`default_segment`][], 0.2 s worth).
+    - `optimizer`: `None` for the structured Levenberg-Marquardt (the module docstring), or an
+      optax optimizer on the same objective.
+    - `steps`: its iterations (default 10; with the input-noise model, half are spent on the
+      white model first).
+    - `torque_hold`: `"zoh"` or `"sample"` (how the logged torque acted); `None` until a caller
+      resolves it from the log ([`output_error_fit`][] needs it given).
+    - `physical`: keep the estimate physically consistent.
+    - `residual_model`: `"input_noise"` (default) or `"white"` (the module docstring).
+    """
+
+    window: int | None = eqx.field(static=True, default=None)
+    order: int = eqx.field(static=True, default=3)
+    segment: int | None = eqx.field(static=True, default=None)
+    optimizer: optax.GradientTransformation | None = eqx.field(static=True, default=None)
+    steps: int = eqx.field(static=True, default=10)
+    torque_hold: str | None = eqx.field(static=True, default=None)
+    physical: bool = eqx.field(static=True, default=False)
+    residual_model: str = eqx.field(static=True, default="input_noise")
+
+    def __check_init__(self):
+        def positive_int(name, value, least):
+            if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < least:
+                raise ValueError(f"OutputErrorOptions: {name} must be an integer >= {least}; got {name}={value!r}")
+
+        if self.window is not None:
+            positive_int("window", self.window, 3)
+        positive_int("order", self.order, 1)
+        if self.window is not None and (self.window % 2 == 0 or self.window <= self.order):
+            raise ValueError(
+                f"OutputErrorOptions: window must be odd and larger than order; got window={self.window}, "
+                f"order={self.order}"
+            )
+        if self.segment is not None:
+            positive_int("segment", self.segment, 3)
+        positive_int("steps", self.steps, 1)
+        if self.torque_hold is not None and self.torque_hold not in TORQUE_HOLDS:
+            raise ValueError(f"OutputErrorOptions: torque_hold must be one of {TORQUE_HOLDS}; got {self.torque_hold!r}")
+        if self.residual_model not in RESIDUAL_MODELS:
+            raise ValueError(
+                f"OutputErrorOptions: residual_model must be one of {RESIDUAL_MODELS}; got {self.residual_model!r}"
+            )
+        if not isinstance(self.physical, bool | np.bool_):
+            raise ValueError(f"OutputErrorOptions: physical must be True or False; got {self.physical!r}")
+
+
+class _Shooting(eqx.Module):
+    """One log cut into `S` shooting segments of `L` samples: the measured angles, the logged
+    torque at each sample and the next, and the scalings of the unknowns (the parameters `xa`
+    and each segment's initial state `z = [q, qd / v_scale]`)."""
+
+    qs: jax.Array  # (S, L, 2)
+    taus: jax.Array  # (S, L, 2)
+    tau_next: jax.Array  # (S, L, 2)
+    a_scale: jax.Array  # (7,)
+    v_scale: jax.Array  # (2,)
+    dt: float = eqx.field(static=True)
+    torque_hold: str = eqx.field(static=True)
+    physical: bool = eqx.field(static=True)
+
+    def to_a(self, xa):
+        return consistent_from_theta(xa) if self.physical else xa * self.a_scale
+
+    def segment_residual(self, xa, z, tau_s, tau_next_s, q_s):
+        a = self.to_a(xa)
+
+        def step(state, u):
+            qq, vv = state
+            return _rk4_step(a, qq, vv, u[0], u[1], self.dt, self.torque_hold), qq
+
+        _, qsim = jax.lax.scan(step, (z[:2], z[2:] * self.v_scale), (tau_s, tau_next_s))
+        return qsim - q_s  # (L, 2): the angle at each sample, before its interval
+
+    def residuals(self, xa, z):
+        return jax.vmap(self.segment_residual, in_axes=(None, 0, 0, 0, 0))(xa, z, self.taus, self.tau_next, self.qs)
+
+    def linearize(self, xa, z):
+        def one(zs, tau_s, tau_next_s, q_s):
+            f = lambda xa, zs: (self.segment_residual(xa, zs, tau_s, tau_next_s, q_s),) * 2  # noqa: E731
+            (Ja, Jz), r = jax.jacfwd(f, argnums=(0, 1), has_aux=True)(xa, zs)
+            return r, Ja, Jz
+
+        return jax.vmap(one)(z, self.taus, self.tau_next, self.qs)  # (S, L, 2), (S, L, 2, 7), (S, L, 2, 4)
+
+
+def _white_of(r):
+    """Per-joint weights from the residual (white angle noise)."""
+    w = 1.0 / jnp.sqrt(floor_variance(jnp.mean(r**2, axis=(0, 1))))
+
+    def apply(X):
+        return X * w.reshape((1, 1, 2) + (1,) * (X.ndim - 3))
+
+    return apply
+
+
+def _normal_equations(r, Ja, Jz, white):
+    X = white(jnp.concatenate([r[..., None], Ja, Jz], axis=-1))  # one pass for all 12 columns
+    rw, Jaw, Jzw = X[..., 0], X[..., 1:8], X[..., 8:]
+    Haa = jnp.einsum("slji,sljk->ik", Jaw, Jaw)
+    Haz = jnp.einsum("slji,sljk->sik", Jaw, Jzw)
+    Hzz = jnp.einsum("slji,sljk->sik", Jzw, Jzw)
+    ga = jnp.einsum("slji,slj->si", Jaw, rw)  # per segment
+    gz = jnp.einsum("slji,slj->si", Jzw, rw)
+    return (Haa, Haz, Hzz, ga, gz), jnp.sum(rw**2)
+
+
+def _eliminate(Haa, Haz, Hzz, ga, gz):
+    """Schur complement on the parameters after eliminating every segment's state."""
+    X = jnp.linalg.solve(Hzz, jnp.concatenate([jnp.swapaxes(Haz, 1, 2), gz[..., None]], axis=2))
+    Sc = Haa - jnp.einsum("sik,skj->ij", Haz, X[..., :7])
+    g_seg = ga - jnp.einsum("sik,sk->si", Haz, X[..., 7])
+    return Sc, g_seg, X
+
+
+def _lm_step(H, lam, b):
+    Haa, Haz, Hzz, ga, gz = H
+    dtype = Haa.dtype
+    eye4, eye7 = jnp.eye(4, dtype=dtype), jnp.eye(7, dtype=dtype)
+    dz_ = jnp.diagonal(Hzz, axis1=1, axis2=2)
+    Hzz_d = Hzz + lam * (dz_ + 1e-12 * jnp.max(dz_, axis=1, keepdims=True))[:, :, None] * eye4
+    Haa_d = Haa + lam * (jnp.diag(Haa) + 1e-12 * jnp.max(jnp.diag(Haa))) * eye7
+    Sc, g_seg, X = _eliminate(Haa_d, Haz, Hzz_d, ga, gz)
+    da = -jnp.linalg.solve(Sc, g_seg.sum(axis=0) - b)
+    dz = -(X[..., 7] + jnp.einsum("skj,j->sk", X[..., :7], da))
+    return da, dz
+
+
+def _levenberg_marquardt(pb: _Shooting, xa, z, white_fixed, b, n_steps):
+    """Levenberg-Marquardt (Marquardt's diagonal scaling) on the score equation
+    J^T W^T W r = b; `white_fixed=None`: per-joint weights re-estimated at each iteration."""
+
+    def iteration(carry, _):
+        xa, z, lam = carry
+        r, Ja, Jz = pb.linearize(xa, z)
+        white = _white_of(r) if white_fixed is None else white_fixed
+        H, loss = _normal_equations(r, Ja, Jz, white)
+        da, dz = _lm_step(H, lam, b)
+        # accept when the objective whose stationary point solves the score equation decreases
+        loss_new = jnp.sum(white(pb.residuals(xa + da, z + dz)) ** 2) - 2 * b @ da
+        ok = jnp.isfinite(loss_new) & (loss_new < loss)
+        xa, z = jnp.where(ok, xa + da, xa), jnp.where(ok, z + dz, z)
+        lam = jnp.clip(jnp.where(ok, lam / 3, lam * 4), 1e-12, 1e12)
+        return (xa, z, lam), (jnp.sqrt(jnp.mean(r**2, axis=(0, 1))), ok)
+
+    (xa, z, _), (rms, ok) = jax.lax.scan(iteration, (xa, z, jnp.asarray(1e-3, xa.dtype)), None, length=n_steps)
+    return xa, z, rms, ok
+
+
+def _first_order(pb: _Shooting, optimizer, xa, z, white, b, n_steps):
+    """An optax optimizer on the same objective, whitening fixed."""
+
+    def loss(x):
+        return (jnp.sum(white(pb.residuals(x["a"], x["z"])) ** 2) - 2 * b @ (x["a"] - xa)) / pb.qs.size
+
+    x, losses = minimize(loss, dict(a=xa, z=z), optimizer, n_steps)
+    rms = jnp.broadcast_to(jnp.sqrt(jnp.abs(losses))[:, None], (n_steps, 2))
+    return x["a"], x["z"], rms, jnp.ones(n_steps, bool)
+
+
+def _solve(pb: _Shooting, optimizer, xa, z, white, b, n_steps):
+    """`n_steps` iterations from `(xa, z)` of the score equation with the whitening `white`
+    (`None`: per-joint weights from the residual, re-estimated by Levenberg-Marquardt)."""
+    if optimizer is None:
+        return _levenberg_marquardt(pb, xa, z, white, b, n_steps)
+    white = _white_of(pb.residuals(xa, z)) if white is None else white
+    return _first_order(pb, optimizer, xa, z, white, b, n_steps)
+
+
+def _uncertainty(pb: _Shooting, xa, z, white, b):
+    """Schur complement of the undamped normal equations at the estimate; segments as
+    independent clusters (sandwich); too few segments for a 7x7 estimate: Gauss-Newton."""
+    S = pb.qs.shape[0]
+    r, Ja, Jz = pb.linearize(xa, z)
+    (Haa, Haz, Hzz, ga, gz), wss = _normal_equations(r, Ja, Jz, white)
+    Sc, g_seg, _ = _eliminate(Haa, Haz, Hzz, ga, gz)
+    Sc_inv = jnp.linalg.inv(Sc)
+    cov_gn = wss / max(r.size - 7 - 4 * S, 1) * Sc_inv
+    g_c = g_seg - b / S
+    # the jackknife (CR3) correction of the cluster sandwich: each segment's score is taken
+    # as if its own data were left out of the fit, g_s <- (I - Sc_s Sc^-1)^-1 g_s, with
+    # Sc_s its block of the Schur complement (a fit with a few dozen segments otherwise
+    # leaves their scores too small: the standard errors came out 10-20 % low)
+    Jaw = white(Ja)  # the whitening acts column by column
+    Haa_s = jnp.einsum("slji,sljk->sik", Jaw, Jaw)
+    Sc_s = Haa_s - jnp.einsum("sik,skj->sij", Haz, jnp.linalg.solve(Hzz, jnp.swapaxes(Haz, 1, 2)))
+    lev = jnp.eye(7, dtype=xa.dtype)[None] - jnp.einsum("sij,jk->sik", Sc_s, Sc_inv)
+    g_c = jnp.linalg.solve(lev, g_c[..., None])[..., 0]
+    meat = g_c.T @ g_c * ((S - 1) / S)
+    cov_x = Sc_inv @ meat @ Sc_inv if S >= 15 else cov_gn
+    Jt = jax.jacfwd(pb.to_a)(xa)
+    return dict(
+        cov=Jt @ cov_x @ Jt.T,
+        cov_gn=Jt @ cov_gn @ Jt.T,
+        rms=jnp.sqrt(jnp.mean(r**2, axis=(0, 1))),
+        wrms=jnp.sqrt(wss / max(r.size - 7 - 4 * S, 1)),
+    )
+
+
+_INPUT_NOISE_GUARD = 1.25  # the input-noise fit may leave at most this much more angle residual
+
+
+def _fit_white(pb: _Shooting, o: OutputErrorOptions, x0a, z0):
+    zero = jnp.zeros(7, x0a.dtype)
+    xa, z, rms_history, accepted = _solve(pb, o.optimizer, x0a, z0, None, zero, o.steps)
+    u = _uncertainty(pb, xa, z, _white_of(pb.residuals(xa, z)), zero)
+    return xa, z, zero, u, jnp.asarray(True), rms_history, accepted
+
+
+def _fit_input_noise(pb: _Shooting, o: OutputErrorOptions, x0a, z0, *, tau, q_meas, q_s, window):
+    """Two phases: the white model (robust from a poor start), then, from its estimate, the
+    input-noise whitening along that simulation with the errors-in-variables correction."""
+    n, dtype = q_meas.shape[0], q_meas.dtype
+    h = window // 2
+    # the white part of the logged torque, its sensor noise, from the second differences
+    # (E (e_{k+1} - 2 e_k + e_{k-1})^2 = 6 s_e^2; a smooth torque adds next to nothing)
+    s_e2 = floor_variance(jnp.mean((tau[2:] - 2 * tau[1:-1] + tau[:-2]) ** 2, axis=0) / 6)
+    # the angle noise: what the smoothing filter removes, E (q - smooth q)^2 = (1 - c0) s_q^2
+    c0 = _savgol_smoothing_weights(window, o.order)[h]
+    s_q2 = floor_variance(jnp.mean((q_meas - q_s)[h : n - h] ** 2, axis=0) / (1 - c0))
+    kalman = _kalman_whitener(_segment_linearization_fn(pb.to_a, pb.dt, pb.torque_hold, pb.v_scale), s_e2, s_q2, dtype)
+    zero = jnp.zeros(7, dtype)
+    n1 = o.steps - o.steps // 2
+    xa1, z1, rms1, ok1 = _solve(pb, o.optimizer, x0a, z0, None, zero, n1)
+    _, _, Jz1 = pb.linearize(xa1, z1)
+    xa1_c, z1_c = jax.lax.stop_gradient(xa1), jax.lax.stop_gradient(z1)
+    white1 = kalman(xa1_c, z1_c, pb.taus, pb.tau_next)
+    b = _noise_score(pb.segment_residual, white1, xa1_c, z1_c, Jz1, pb.taus, pb.tau_next, pb.qs, s_e2)
+    xa, z, rms2, ok2 = _solve(pb, o.optimizer, xa1, z1, white1, b, o.steps - n1)
+    # a guard: the input-noise phase corrects a bias of some tenths of a per cent; when it
+    # moves the simulation away from the log instead (a torque-noise estimate inflated by
+    # real, unlogged torque chatter), the white-model estimate of phase 1 is kept
+    u2 = _uncertainty(pb, xa, z, white1, b)
+    u1 = _uncertainty(pb, xa1, z1, _white_of(pb.residuals(xa1, z1)), zero)
+    kept = jnp.all(u2["rms"] <= _INPUT_NOISE_GUARD * u1["rms"]) & jnp.all(jnp.isfinite(u2["cov"]))
+    u = jax.tree.map(lambda x2, x1: jnp.where(kept, x2, x1), u2, u1)
+    xa, z, b = jnp.where(kept, xa, xa1), jnp.where(kept, z, z1), jnp.where(kept, b, zero)
+    return xa, z, b, u, kept, jnp.concatenate([rms1, rms2]), jnp.concatenate([ok1, ok2])
+
+
+def output_error_fit(ds, a_start, *, dt: float, options: OutputErrorOptions, qd_log=None) -> dict:
+    """Multiple-shooting output error of the log `ds` (uniform sample step `dt`, s) from the
+    estimate `a_start (7,)`, with the settings `options` (its `torque_hold` given); pure (jit /
+    vmap). `qd_log`: measured velocities for the segments' initial states (default: filtered).
+    Returns a dict of arrays: `a, cov, std, std_gauss_newton, residual_rms, rms_history,
+    accepted, noise_bias, whitened_rms, input_noise_kept`."""
     from .filtering import differentiate
 
+    o = options
+    if not isinstance(o, OutputErrorOptions):
+        raise ValueError(f"output_error_fit: options must be an OutputErrorOptions; got {type(o).__name__}")
+    if o.torque_hold is None:
+        raise ValueError("output_error_fit: options.torque_hold must be given ('zoh' or 'sample'); got None")
     q_meas = jnp.asarray(ds.q)
     tau = jnp.asarray(ds.tau)
-    dtype = q_meas.dtype
     n = q_meas.shape[0]
+    window = widest_window(n) if o.window is None else o.window
+    segment = default_segment(dt) if o.segment is None else o.segment
     L = int(min(segment, n))
     if L < 3:
         raise ValueError(f"identify: segment must be at least 3 samples; got {segment}")
     S = n // L
     used = S * L
-    q_s, qd_f, qdd_f = differentiate(ds.t, q_meas, window=window, order=order, uniform_rtol=1e-3)
+    q_s, qd_f, qdd_f = differentiate(ds.t, q_meas, window=window, order=o.order, uniform_rtol=1e-3)
     qd_init = qd_f if qd_log is None else jnp.asarray(qd_log)
-    qs = q_meas[:used].reshape(S, L, 2)
-    taus = tau[:used].reshape(S, L, 2)
-    tau_next = jnp.concatenate([tau[1 : used + 1], tau[used - 1 : used]])[:used].reshape(S, L, 2)
-    a_scale = jnp.where(jnp.abs(a_start) > 0, jnp.abs(a_start), 1.0)
     v_scale = jnp.maximum(jnp.std(qd_init, axis=0), 1e-3)
+    pb = _Shooting(
+        qs=q_meas[:used].reshape(S, L, 2),
+        taus=tau[:used].reshape(S, L, 2),
+        tau_next=jnp.concatenate([tau[1 : used + 1], tau[used - 1 : used]])[:used].reshape(S, L, 2),
+        a_scale=jnp.where(jnp.abs(a_start) > 0, jnp.abs(a_start), 1.0),
+        v_scale=v_scale,
+        dt=dt,
+        torque_hold=o.torque_hold,
+        physical=o.physical,
+    )
     z0 = jnp.concatenate([q_s[:used:L], qd_init[:used:L] / v_scale], axis=1)  # (S, 4) segment initial states
-    x0a = theta_from_consistent(a_start) if physical else a_start / a_scale
-
-    def to_a(xa):
-        return consistent_from_theta(xa) if physical else xa * a_scale
-
-    def segment_residual(xa, z, tau_s, tau_next_s, q_s):
-        a = to_a(xa)
-
-        def step(state, u):
-            qq, vv = state
-            return _rk4_step(a, qq, vv, u[0], u[1], dt, torque_hold), qq
-
-        _, qsim = jax.lax.scan(step, (z[:2], z[2:] * v_scale), (tau_s, tau_next_s))
-        return qsim - q_s  # (L, 2): the angle at each sample, before its interval
-
-    def residuals(xa, z):
-        return jax.vmap(segment_residual, in_axes=(None, 0, 0, 0, 0))(xa, z, taus, tau_next, qs)
-
-    def linearize(xa, z):
-        def one(zs, tau_s, tau_next_s, q_s):
-            f = lambda xa, zs: (segment_residual(xa, zs, tau_s, tau_next_s, q_s),) * 2  # noqa: E731
-            (Ja, Jz), r = jax.jacfwd(f, argnums=(0, 1), has_aux=True)(xa, zs)
-            return r, Ja, Jz
-
-        return jax.vmap(one)(z, taus, tau_next, qs)  # (S, L, 2), (S, L, 2, 7), (S, L, 2, 4)
-
-    if residual_model == "input_noise":
-        h = window // 2
-        # the white part of the logged torque, its sensor noise, from the second differences
-        # (E (e_{k+1} - 2 e_k + e_{k-1})^2 = 6 s_e^2; a smooth torque adds next to nothing)
-        s_e2 = floor_variance(jnp.mean((tau[2:] - 2 * tau[1:-1] + tau[:-2]) ** 2, axis=0) / 6)
-        # the angle noise: what the smoothing filter removes, E (q - smooth q)^2 = (1 - c0) s_q^2
-        c0 = _savgol_smoothing_weights(window, order)[h]
-        s_q2 = floor_variance(jnp.mean((q_meas - q_s)[h : n - h] ** 2, axis=0) / (1 - c0))
-        kalman = _kalman_whitener(_segment_linearization_fn(to_a, dt, torque_hold, v_scale), s_e2, s_q2, dtype)
-
-    def white_of(xa, z, r):
-        """Per-joint weights from the residual (white angle noise)."""
-        w = 1.0 / jnp.sqrt(floor_variance(jnp.mean(r**2, axis=(0, 1))))
-
-        def apply(X):
-            return X * w.reshape((1, 1, 2) + (1,) * (X.ndim - 3))
-
-        return apply
-
-    def kalman_of(xa, z):
-        return kalman(jax.lax.stop_gradient(xa), jax.lax.stop_gradient(z), taus, tau_next)
-
-    def normal_equations(r, Ja, Jz, white):
-        X = white(jnp.concatenate([r[..., None], Ja, Jz], axis=-1))  # one pass for all 12 columns
-        rw, Jaw, Jzw = X[..., 0], X[..., 1:8], X[..., 8:]
-        Haa = jnp.einsum("slji,sljk->ik", Jaw, Jaw)
-        Haz = jnp.einsum("slji,sljk->sik", Jaw, Jzw)
-        Hzz = jnp.einsum("slji,sljk->sik", Jzw, Jzw)
-        ga = jnp.einsum("slji,slj->si", Jaw, rw)  # per segment
-        gz = jnp.einsum("slji,slj->si", Jzw, rw)
-        return (Haa, Haz, Hzz, ga, gz), jnp.sum(rw**2)
-
-    def eliminate(Haa, Haz, Hzz, ga, gz):
-        """Schur complement on the parameters after eliminating every segment's state."""
-        X = jnp.linalg.solve(Hzz, jnp.concatenate([jnp.swapaxes(Haz, 1, 2), gz[..., None]], axis=2))
-        Sc = Haa - jnp.einsum("sik,skj->ij", Haz, X[..., :7])
-        g_seg = ga - jnp.einsum("sik,sk->si", Haz, X[..., 7])
-        return Sc, g_seg, X
-
-    def lm_step(H, lam, b):
-        Haa, Haz, Hzz, ga, gz = H
-        eye4, eye7 = jnp.eye(4, dtype=dtype), jnp.eye(7, dtype=dtype)
-        dz_ = jnp.diagonal(Hzz, axis1=1, axis2=2)
-        Hzz_d = Hzz + lam * (dz_ + 1e-12 * jnp.max(dz_, axis=1, keepdims=True))[:, :, None] * eye4
-        Haa_d = Haa + lam * (jnp.diag(Haa) + 1e-12 * jnp.max(jnp.diag(Haa))) * eye7
-        Sc, g_seg, X = eliminate(Haa_d, Haz, Hzz_d, ga, gz)
-        da = -jnp.linalg.solve(Sc, g_seg.sum(axis=0) - b)
-        dz = -(X[..., 7] + jnp.einsum("skj,j->sk", X[..., :7], da))
-        return da, dz
-
-    def lm(xa, z, white_fixed, b, n_steps):
-        """Levenberg-Marquardt (Marquardt's diagonal scaling) on the score equation
-        J^T W^T W r = b; `white_fixed=None`: per-joint weights re-estimated at each iteration."""
-
-        def iteration(carry, _):
-            xa, z, lam = carry
-            r, Ja, Jz = linearize(xa, z)
-            white = white_of(xa, z, r) if white_fixed is None else white_fixed
-            H, loss = normal_equations(r, Ja, Jz, white)
-            da, dz = lm_step(H, lam, b)
-            # accept when the objective whose stationary point solves the score equation decreases
-            loss_new = jnp.sum(white(residuals(xa + da, z + dz)) ** 2) - 2 * b @ da
-            ok = jnp.isfinite(loss_new) & (loss_new < loss)
-            xa, z = jnp.where(ok, xa + da, xa), jnp.where(ok, z + dz, z)
-            lam = jnp.clip(jnp.where(ok, lam / 3, lam * 4), 1e-12, 1e12)
-            return (xa, z, lam), (jnp.sqrt(jnp.mean(r**2, axis=(0, 1))), ok)
-
-        (xa, z, _), (rms, ok) = jax.lax.scan(iteration, (xa, z, jnp.asarray(1e-3, dtype)), None, length=n_steps)
-        return xa, z, rms, ok
-
-    def first_order(xa, z, white, b, n_steps):
-        """An optax optimizer on the same objective, whitening fixed."""
-
-        def loss(x):
-            return (jnp.sum(white(residuals(x["a"], x["z"])) ** 2) - 2 * b @ (x["a"] - xa)) / r0.size
-
-        x, losses = minimize(loss, dict(a=xa, z=z), optimizer, n_steps)
-        rms = jnp.broadcast_to(jnp.sqrt(jnp.abs(losses))[:, None], (n_steps, 2))
-        return x["a"], x["z"], rms, jnp.ones(n_steps, bool)
-
-    r0 = residuals(x0a, z0)
-    zero = jnp.zeros(7, dtype)
-    if residual_model == "white":
-        if optimizer is None:
-            xa, z, rms_history, accepted = lm(x0a, z0, None, zero, steps)
-        else:
-            xa, z, rms_history, accepted = first_order(x0a, z0, white_of(x0a, z0, r0), zero, steps)
-        b = zero
+    x0a = theta_from_consistent(a_start) if o.physical else a_start / pb.a_scale
+    if o.residual_model == "white":
+        xa, z, b, u, kept, rms_history, accepted = _fit_white(pb, o, x0a, z0)
     else:
-        # two phases: the white model (robust from a poor start), then, from its estimate, the
-        # input-noise whitening along that simulation with the errors-in-variables correction
-        n1 = steps - steps // 2
-        if optimizer is None:
-            xa, z, rms1, ok1 = lm(x0a, z0, None, zero, n1)
-        else:
-            xa, z, rms1, ok1 = first_order(x0a, z0, white_of(x0a, z0, r0), zero, n1)
-        _, _, Jz1 = linearize(xa, z)
-        white1 = kalman_of(xa, z)
-        b = _noise_score(
-            segment_residual, white1, jax.lax.stop_gradient(xa), jax.lax.stop_gradient(z), Jz1, taus, tau_next, qs, s_e2
+        xa, z, b, u, kept, rms_history, accepted = _fit_input_noise(
+            pb, o, x0a, z0, tau=tau, q_meas=q_meas, q_s=q_s, window=window
         )
-        solve = lm if optimizer is None else first_order
-        xa1, z1 = xa, z
-        xa, z, rms2, ok2 = solve(xa, z, white1, b, steps - n1)
-        rms_history, accepted = jnp.concatenate([rms1, rms2]), jnp.concatenate([ok1, ok2])
-
-    def uncertainty(xa, z, white, b):
-        """Schur complement of the undamped normal equations at the estimate; segments as
-        independent clusters (sandwich); too few segments for a 7x7 estimate: Gauss-Newton."""
-        r, Ja, Jz = linearize(xa, z)
-        (Haa, Haz, Hzz, ga, gz), wss = normal_equations(r, Ja, Jz, white)
-        Sc, g_seg, _ = eliminate(Haa, Haz, Hzz, ga, gz)
-        Sc_inv = jnp.linalg.inv(Sc)
-        cov_gn = wss / max(r.size - 7 - 4 * S, 1) * Sc_inv
-        g_c = g_seg - b / S
-        # the jackknife (CR3) correction of the cluster sandwich: each segment's score is taken
-        # as if its own data were left out of the fit, g_s <- (I - Sc_s Sc^-1)^-1 g_s, with
-        # Sc_s its block of the Schur complement (a fit with a few dozen segments otherwise
-        # leaves their scores too small: the standard errors came out 10-20 % low)
-        Jaw = white(Ja)  # the whitening acts column by column
-        Haa_s = jnp.einsum("slji,sljk->sik", Jaw, Jaw)
-        Sc_s = Haa_s - jnp.einsum("sik,skj->sij", Haz, jnp.linalg.solve(Hzz, jnp.swapaxes(Haz, 1, 2)))
-        lev = jnp.eye(7, dtype=dtype)[None] - jnp.einsum("sij,jk->sik", Sc_s, Sc_inv)
-        g_c = jnp.linalg.solve(lev, g_c[..., None])[..., 0]
-        meat = g_c.T @ g_c * ((S - 1) / S)
-        cov_x = Sc_inv @ meat @ Sc_inv if S >= 15 else cov_gn
-        Jt = jax.jacfwd(to_a)(xa)
-        return dict(
-            cov=Jt @ cov_x @ Jt.T,
-            cov_gn=Jt @ cov_gn @ Jt.T,
-            rms=jnp.sqrt(jnp.mean(r**2, axis=(0, 1))),
-            wrms=jnp.sqrt(wss / max(r.size - 7 - 4 * S, 1)),
-        )
-
-    if residual_model == "white":
-        u = uncertainty(xa, z, white_of(xa, z, residuals(xa, z)), b)
-        kept = jnp.asarray(True)
-    else:
-        # a guard: the input-noise phase corrects a bias of some tenths of a per cent; when it
-        # moves the simulation away from the log instead (a torque-noise estimate inflated by
-        # real, unlogged torque chatter), the white-model estimate of phase 1 is kept
-        u2 = uncertainty(xa, z, white1, b)
-        u1 = uncertainty(xa1, z1, white_of(xa1, z1, residuals(xa1, z1)), zero)
-        kept = jnp.all(u2["rms"] <= _INPUT_NOISE_GUARD * u1["rms"]) & jnp.all(jnp.isfinite(u2["cov"]))
-        u = jax.tree.map(lambda x2, x1: jnp.where(kept, x2, x1), u2, u1)
-        xa, z, b = jnp.where(kept, xa, xa1), jnp.where(kept, z, z1), jnp.where(kept, b, zero)
     cov = u["cov"]
     return dict(
-        a=to_a(xa),
+        a=pb.to_a(xa),
         cov=cov,
         std=jnp.sqrt(jnp.diag(cov)),
         std_gauss_newton=jnp.sqrt(jnp.diag(u["cov_gn"])),
@@ -304,9 +410,6 @@ def output_error_fit(
         whitened_rms=u["wrms"],
         input_noise_kept=kept,
     )
-
-
-_INPUT_NOISE_GUARD = 1.25  # the input-noise fit may leave at most this much more angle residual
 
 
 output_error_fit_jit = eqx.filter_jit(output_error_fit)  # compiled once per log shape and settings

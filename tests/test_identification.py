@@ -200,9 +200,9 @@ def test_output_error_with_noisy_torque_is_unbiased_and_its_std_holds():
     def one(k):
         ds = sj.measure(tr, k, torque_noise=0.01)
         a_ls = fit_least_squares(ds, band=band)
-        kw = dict(dt=1e-3, window=41, order=3, optimizer=None, steps=8, segment=200, torque_hold="zoh", physical=False)
-        oe = _output_error(ds, a_ls, residual_model="input_noise", **kw)
-        white = _output_error(ds, a_ls, residual_model="white", **kw)
+        kw = dict(window=41, order=3, optimizer=None, steps=8, segment=200, torque_hold="zoh", physical=False)
+        oe = _output_error(ds, a_ls, dt=1e-3, options=sj.OutputErrorOptions(residual_model="input_noise", **kw))
+        white = _output_error(ds, a_ls, dt=1e-3, options=sj.OutputErrorOptions(residual_model="white", **kw))
         return oe["a"], oe["std"], white["a"], white["std_gauss_newton"]
 
     a_oe, s_oe, a_w, s_w = (np.asarray(x) for x in jax.jit(jax.vmap(one))(keys))

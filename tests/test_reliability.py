@@ -250,6 +250,22 @@ def test_ik_unreachable_under_grad_jacfwd_and_jit_returns_not_ok():
     np.testing.assert_allclose(q, [np.arctan2(0.2, 3.0), 0.0], atol=1e-12)
 
 
+def test_failure_reason_says_when_and_why_as_the_metrics_do():
+    """One test of a failed run: `failure_reason`'s words and `trajectory_metrics`' flags and
+    `t_diverged` agree (a stiff gain, a failed solve, a good run, a passive run)."""
+    stiff = sj.simulate(sj.default_arm(), _ct(Kp=1e12), np.zeros(2), np.zeros(2), t1=T1, dt=DT)
+    m = trajectory_metrics(stiff)
+    assert bool(m["diverged"]) and float(m["t_diverged"]) == pytest.approx(DT)
+    assert sj.failure_reason(stiff) == f"diverged at t = {DT:g} s: the state left the bound |q|, |qd| <= 10000"
+    good = sj.simulate(sj.default_arm(), _ct(), np.zeros(2), np.zeros(2), t1=T1, dt=DT)
+    assert sj.failure_reason(good) is None and not bool(trajectory_metrics(good)["diverged"])
+    assert sj.failure_reason(eqx.tree_at(lambda t: t.solver_ok, good, jnp.asarray(False))) == "the ODE solver failed"
+    blown = eqx.tree_at(lambda t: t.diverged, good, jnp.asarray(True))
+    assert sj.failure_reason(blown).startswith("diverged between saved samples")
+    passive = sj.simulate(sj.default_arm(), None, np.zeros(2), np.zeros(2), t1=T1, dt=DT)
+    assert sj.failure_reason(passive) is None
+
+
 # --------------------------------------------------------------------------------------------
 # 4. Clear errors instead of tracebacks
 
@@ -283,6 +299,39 @@ def test_identify_refuses_bad_a0_and_non_datasets(short_log):
         sj.fit_output_error(short_log, np.full(7, np.inf), dt=1e-2)
     with pytest.raises(TypeError, match="identify: dataset must be a scarajax Dataset .* got dict"):
         sj.identify(dict(t=short_log.t, q=short_log.q, tau=short_log.tau))
+
+
+@pytest.mark.parametrize(
+    ("settings", "message"),
+    [
+        (dict(window=40), r"fit_output_error: window must be odd and larger than order; got window=40"),
+        (dict(segment=2), r"fit_output_error: segment must be an integer >= 3; got segment=2"),
+        (dict(order=0), r"fit_output_error: order must be an integer >= 1; got order=0"),
+        (dict(torque_hold="foh"), r"fit_output_error: torque_hold must be one of \('zoh', 'sample'\); got 'foh'"),
+        (dict(residual_model="pink"), r"fit_output_error: residual_model must be one of .*'pink'"),
+        (dict(physical="yes"), r"fit_output_error: physical must be True or False; got 'yes'"),
+    ],
+)
+def test_output_error_settings_are_checked_naming_the_function(short_log, settings, message):
+    """The settings of output error are one object, `OutputErrorOptions`, checked once; given
+    as keywords, the message names the function they were given to."""
+    with pytest.raises(ValueError, match=message):
+        sj.fit_output_error(short_log, np.ones(7), dt=1e-2, **settings)
+    with pytest.raises(ValueError, match=message.replace("fit_output_error:", "OutputErrorOptions:")):
+        sj.OutputErrorOptions(**settings)
+
+
+def test_output_error_options_or_keywords_not_both(short_log):
+    with pytest.raises(ValueError, match=r"fit_output_error: give the settings as .* not both; got \['steps'\]"):
+        sj.fit_output_error(short_log, np.ones(7), dt=1e-2, options=sj.OutputErrorOptions(), steps=3)
+    with pytest.raises(TypeError, match=r"fit_output_error: unexpected keyword argument\(s\) \['windw'\]"):
+        sj.fit_output_error(short_log, np.ones(7), dt=1e-2, windw=41)
+    with pytest.raises(ValueError, match=r"fit_output_error: options must be an OutputErrorOptions; got dict"):
+        sj.fit_output_error(short_log, np.ones(7), dt=1e-2, options=dict(steps=3))
+    with pytest.raises(ValueError, match=r"identify: segment must be an integer >= 3; got segment=1"):
+        sj.identify(short_log, "output_error", segment=1)
+    with pytest.raises(ValueError, match=r"fit_output_error: steps must be a positive integer .* got steps=0"):
+        sj.fit_output_error(short_log, np.ones(7), dt=1e-2, steps=0)
 
 
 def test_identify_refuses_a_log_too_short(short_log):

@@ -232,7 +232,10 @@ BAD_MESSAGES = {
         rf"message 2: header stamp {T0_NS // 10**9}.010000000 s is not after message 1's {T0_NS // 10**9}.010000000 s",
     ),
     "unsorted stamps": ([_msg(0), _stamped(*_msg(1), T0_NS - 1)], r"message 1: header stamp .* is not after message 0"),
-    "zero stamp among others": ([_msg(0), _stamped(*_msg(1), 0)], r"message 1: header stamp 0 among non-zero stamps"),
+    "zero stamp among others": (
+        [_msg(0), _stamped(*_msg(1), 0)],
+        r"message 1: header stamp 0.000000000 s is not after .* \(an unstamped message among stamped ones\?\)",
+    ),
     "nan position": ([_msg(0), _msg(1, position=[0.5, np.nan])], r"message 1, joint 'joint2': non-finite position nan"),
     "inf effort": ([_msg(0, effort=[-np.inf, 0.0]), _msg(1)], r"message 0, joint 'joint1': non-finite effort -inf"),
     "huge effort": ([_msg(0), _msg(1, effort=[0.0, 1e300])],
@@ -366,3 +369,66 @@ def test_cli_identify_from_bag(tmp_path, measured):
         assert _run([*common, "--data", str(path), "--out", str(out)])[0] == 0
         results[kind] = np.array(list(json.loads(out.read_text())["a"].values()))
     assert np.all(np.abs(results["bag"] - results["csv"]) <= _RTOL_ESTIMATE * np.abs(results["csv"]))
+
+
+@pytest.mark.parametrize("with_velocity", [True, False])
+def test_to_rosbag_round_trip(tmp_path, with_velocity):
+    """The writer's single .mcap file reads back to the same samples (times to the nanosecond
+    rounding of the stamps); an existing file is replaced."""
+    rng = np.random.default_rng(5)
+    n = 200
+    t = 3.0 + np.cumsum(rng.uniform(0.5e-3, 1.5e-3, n))  # any increasing times
+    qd = rng.normal(size=(n, 2)) if with_velocity else None
+    log = sj.Dataset(t=t, q=rng.normal(size=(n, 2)), tau=rng.normal(size=(n, 2)), qd=qd, torque_hold="zoh")
+    path = tmp_path / "run.mcap"
+    path.write_bytes(b"old")
+    log.to_rosbag(path, topic="/arm/joint_states", joints=("shoulder", "elbow"))
+    assert path.read_bytes().startswith(b"\x89MCAP") and [p.name for p in tmp_path.iterdir()] == ["run.mcap"]
+    back = sj.Dataset.from_rosbag(path, joints=("shoulder", "elbow"))
+    np.testing.assert_array_equal(back.q, log.q)
+    np.testing.assert_array_equal(back.tau, log.tau)
+    assert (back.qd is None) == (qd is None) and back.torque_hold is None
+    if qd is not None:
+        np.testing.assert_array_equal(back.qd, qd)
+    np.testing.assert_allclose(back.t, t - t[0], rtol=0, atol=1e-9)
+
+
+def test_to_rosbag_bad_arguments(tmp_path):
+    log = sj.Dataset(t=[0.0, 1.0], q=np.zeros((2, 2)), tau=np.zeros((2, 2)))
+    with pytest.raises(ValueError, match=r"run.bag: the file name must end in .mcap"):
+        log.to_rosbag(tmp_path / "run.bag")
+    with pytest.raises(ValueError, match=r"topic must be a string starting with '/'; got 'joint_states'"):
+        log.to_rosbag(tmp_path / "run.mcap", topic="joint_states")
+    with pytest.raises(ValueError, match=r"Dataset.to_rosbag: joints must name two different joints"):
+        log.to_rosbag(tmp_path / "run.mcap", joints=("a", "a"))
+    with pytest.raises(ValueError, match=r"the times must lie in \[0, 9.2e\+09\) s .* t runs from -1.0 to 0.0"):
+        log.replace(t=[-1.0, 0.0]).to_rosbag(tmp_path / "run.mcap")
+    batch = jax.vmap(lambda t: sj.Dataset(t=t, q=jnp.zeros((2, 2)), tau=jnp.zeros((2, 2))))(
+        jnp.stack([jnp.array([0.0, 1.0])] * 3)
+    )
+    with pytest.raises(ValueError, match=r"Dataset.to_rosbag: this Dataset is a batch of logs"):
+        batch.to_rosbag(tmp_path / "run.mcap")
+    assert not list(tmp_path.iterdir())  # nothing written, no temporary left
+
+
+@pytest.mark.slow
+def test_cli_simulate_log_mcap(tmp_path):
+    """`scarajax simulate --log run.mcap` writes the run as a JointState bag holding the samples
+    of `--log run.csv` (a log that starts at t = 0); an existing file that is not an MCAP log is
+    refused (slow: the simulation compiles for ~30 s)."""
+    argv = ["simulate", "--quick", "--seed", "3"]
+    assert _run([*argv, "--log", str(tmp_path / "run.csv")])[0] == 0
+    rc, out, err = _run([*argv, "--log", str(tmp_path / "run.mcap")])
+    assert rc == 0 and "log written to" in out, err
+    csv = sj.Dataset.from_csv(tmp_path / "run.csv")
+    bag = sj.Dataset.from_rosbag(tmp_path / "run.mcap")
+    for field in ("q", "qd", "tau"):
+        np.testing.assert_array_equal(getattr(bag, field), getattr(csv, field))
+    np.testing.assert_allclose(bag.t, csv.t - csv.t[0], rtol=0, atol=1e-9)
+    assert _run([*argv, "--log", str(tmp_path / "run.mcap")])[0] == 0  # an MCAP log over an MCAP log
+    (tmp_path / "notes.mcap").write_text("notes")
+    rc, _, err = _run([*argv, "--log", str(tmp_path / "notes.mcap")])
+    assert rc == 2 and "exists and is not a CSV, NPZ or MCAP log" in err
+    assert (tmp_path / "notes.mcap").read_text() == "notes"
+    rc, _, err = _run([*argv, "--log", str(tmp_path / "run.db3")])
+    assert rc == 2 and "must end in .csv, .npz or .mcap" in err
