@@ -38,6 +38,7 @@ from .dynamics import skew_symmetry_matrix as skew_symmetry_matrix
 from .equation_error import Band as Band
 from .equation_error import choose_band as choose_band
 from .excitation import excitation_experiment as excitation_experiment
+from .excitation import excitation_run as excitation_run
 from .excitation import optimize_excitation as optimize_excitation
 from .excitation import random_excitation as random_excitation
 from .excitation import regressor_condition as regressor_condition
@@ -74,12 +75,14 @@ from .losses import SettlingTime as SettlingTime
 from .losses import TrackingError as TrackingError
 from .measurement import measure as measure
 from .metrics import METRICS as METRICS
+from .metrics import failure_reason as failure_reason
 from .metrics import summarize as summarize
 from .metrics import trajectory_metrics as trajectory_metrics
 from .mjcf import to_mjcf as to_mjcf
 from .montecarlo import MonteCarloResult as MonteCarloResult
 from .montecarlo import monte_carlo as monte_carlo
 from .newton_euler import newton_euler as newton_euler
+from .output_error import OutputErrorOptions as OutputErrorOptions
 from .params import BASE_PARAMETER_NAMES as BASE_PARAMETER_NAMES
 from .params import PHYSICAL_FIELDS as PHYSICAL_FIELDS
 from .params import ArmParams as ArmParams
