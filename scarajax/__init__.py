@@ -7,6 +7,8 @@ from .control import GravityPD as GravityPD
 from .control import InverseDynamicsFBPD as InverseDynamicsFBPD
 from .control import InverseDynamicsFF as InverseDynamicsFF
 from .control import InverseDynamicsFFPD as InverseDynamicsFFPD
+from .control import ModelReferenceAdaptive as ModelReferenceAdaptive
+from .control import ModelReferenceState as ModelReferenceState
 from .control import ResolvedAcceleration as ResolvedAcceleration
 from .control import SelfTuning as SelfTuning
 from .control import SlidingMode as SlidingMode

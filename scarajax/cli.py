@@ -186,8 +186,8 @@ def _cmd_identify(args: argparse.Namespace) -> int:
 # --- shared pieces --------------------------------------------------------------------------------
 
 EXCITATION_SECONDS = 10.0
-CONTROLLERS = ("none", "gravity_pd", "ff", "ffpd", "fbpd", "computed_torque", "sliding_mode", "adaptive")
-TUNABLE = ("gravity_pd", "computed_torque", "sliding_mode", "adaptive")
+CONTROLLERS = ("none", "gravity_pd", "ff", "ffpd", "fbpd", "computed_torque", "sliding_mode", "adaptive", "mrac")
+TUNABLE = ("gravity_pd", "computed_torque", "sliding_mode", "adaptive", "mrac")
 EXIT_DIVERGED = 1  # the run finished but diverged, or its results are not finite
 EXIT_USAGE = 2  # invalid arguments or input files; nothing was run or written
 MAX_SEED = 2**32 - 1
@@ -243,6 +243,8 @@ _RULES = {
     "k": (lambda v: v > 0, "positive"),
     "gamma": (lambda v: v > 0, "positive"),
     "boundary_layer": (lambda v: v >= 0, "non-negative"),
+    "reference_omega": (lambda v: v > 0, "positive"),
+    "reference_zeta": (lambda v: v > 0, "positive"),
     "model_error": (lambda v: v > -1, "greater than -1 (the model is a (1 + this))"),
     "save_every": (lambda v: v >= 1, "a positive integer"),
     "counts": (lambda v: v >= 0, "a non-negative integer"),
@@ -413,7 +415,9 @@ def _reference(args):
 
 def _controller(name: str, args, a_hat, ref):
     """A controller of the notes by name, with gains from `--omega` (critically damped: Kp =
-    omega^2, Kd = 2 omega; sliding mode and adaptive: Lambda = omega, K_D or K from --k)."""
+    omega^2, Kd = 2 omega; sliding mode and adaptive: Lambda = omega, K_D or K from --k; mrac:
+    the adaptive gains, with the move as the command of a reference model of bandwidth
+    --reference-omega and damping --reference-zeta)."""
     import jax.numpy as jnp
 
     from .control import (
@@ -423,6 +427,7 @@ def _controller(name: str, args, a_hat, ref):
         InverseDynamicsFBPD,
         InverseDynamicsFF,
         InverseDynamicsFFPD,
+        ModelReferenceAdaptive,
         SlidingMode,
     )
     from .trajectories import SetPoint
@@ -445,6 +450,16 @@ def _controller(name: str, args, a_hat, ref):
         return SlidingMode(ref, a_hat, Lambda=jnp.full(2, w), K=jnp.full(2, args.k), boundary_layer=args.boundary_layer)
     if name == "adaptive":
         return Adaptive(ref, a_hat, Lambda=jnp.full(2, w), K_D=jnp.full(2, args.k), Gamma=args.gamma)
+    if name == "mrac":
+        return ModelReferenceAdaptive(
+            ref,
+            a_hat,
+            omega_m=jnp.full(2, args.reference_omega),
+            zeta_m=jnp.full(2, args.reference_zeta),
+            Lambda=jnp.full(2, w),
+            K_D=jnp.full(2, args.k),
+            Gamma=args.gamma,
+        )
     raise ValueError(f"--controller must be one of {CONTROLLERS}; got {name!r}")
 
 
@@ -987,6 +1002,10 @@ def _motion(p: argparse.ArgumentParser, *, t1: float = 1.0, dt: float = 1e-3) ->
         "--boundary-layer", type=_real_arg, default=0.05, help="sliding-mode boundary layer phi (default 0.05)"
     )
     g.add_argument("--gamma", type=_real_arg, default=0.5, help="adaptive gain Gamma (default 0.5)")
+    g.add_argument(
+        "--reference-omega", type=_real_arg, default=20.0, help="mrac: reference-model bandwidth, rad/s (default 20)"
+    )
+    g.add_argument("--reference-zeta", type=_real_arg, default=1.0, help="mrac: reference-model damping (default 1)")
     g.add_argument("--tau-max", default=None, help="torque limits, N m, e.g. 80,40 (default none)")
     g.add_argument("--model", metavar="FILE.json", help="controller model from `scarajax identify --out`")
     g.add_argument("--model-error", type=_real_arg, default=0.0, help="without --model: the model is a (1 + this)")
@@ -1091,8 +1110,8 @@ def build_parser() -> argparse.ArgumentParser:
         "tune",
         help="tune a controller's gains by gradient descent through rollouts",
         description="Tune the gains (kept positive) of gravity PD, computed torque, sliding mode (boundary "
-        "layer) or adaptive control on a quintic move, by Adam through diffrax rollouts of the model, "
-        "optionally over a batch of models around it (robust tuning).",
+        "layer), adaptive or model reference adaptive (mrac) control on a quintic move, by Adam through "
+        "diffrax rollouts of the model, optionally over a batch of models around it (robust tuning).",
     )
     _common(tun)
     _motion(tun, dt=2e-3)

@@ -59,6 +59,7 @@ from .control import (
     GravityPD,
     InverseDynamicsFBPD,
     InverseDynamicsFFPD,
+    ModelReferenceAdaptive,
     ResolvedAcceleration,
     SelfTuning,
     SlidingMode,
@@ -76,6 +77,7 @@ DEFAULT_GAINS: dict[type, tuple[str, ...]] = {
     ResolvedAcceleration: ("Kp", "Kd"),
     SlidingMode: ("Lambda", "K"),
     Adaptive: ("Lambda", "K_D", "Gamma"),
+    ModelReferenceAdaptive: ("Lambda", "K_D", "Gamma"),
 }
 
 RISKS = ("mean", "max", "cvar")

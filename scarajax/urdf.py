@@ -52,8 +52,9 @@ def to_urdf(p: ArmParams, *, name: str = "scarajax_arm") -> str:
     **Damping and friction.** Each joint has `<dynamics damping="D_i" friction="0"/>`. Pinocchio
     reads them into `model.damping` and `model.friction` but none of its dynamics algorithms
     (`rnea`, `aba`, `crba`, `computeCoriolisMatrix`) applies them: the torque of the notes is
-    `pinocchio.rnea(model, data, q, qd, qdd) + D * qd` ([`inverse_dynamics`][]). Simulators
-    such as Gazebo apply the damping as a viscous joint torque `-D_i qd_i`.
+    `pinocchio.rnea(model, data, q, qd, qdd) + D * qd` ([`inverse_dynamics`][]). MuJoCo's
+    URDF import (`mujoco.MjModel.from_xml_string(to_urdf(p))`, then `opt.gravity`) and
+    Gazebo apply the damping, as the viscous joint torque `-D_i qd_i`.
 
     Load with `pinocchio.buildModelFromXML(to_urdf(p))`, then
     `model.gravity.linear[:] = (0, 0, -g)`; the configuration of the angles `q` is

@@ -121,3 +121,24 @@ def test_cli_info_urdf(tmp_path, capsys):
     assert "does not exist" in capsys.readouterr().err
     assert main(["info", "--urdf", str(path), "--mjcf", str(path)]) == 2
     assert "the same file" in capsys.readouterr().err
+
+
+def test_mujoco_loads_the_urdf(arms, states):
+    """A second URDF reader: MuJoCo's import of the file gives the same M, C qd + g and the
+    viscous damping -D qd (MuJoCo applies URDF damping), on the first 20 arms."""
+    import mujoco
+
+    q, qd, _ = states
+    for i, p in enumerate(arms[:20]):
+        m = mujoco.MjModel.from_xml_string(sj.to_urdf(p))
+        m.opt.gravity[:] = (0.0, 0.0, -float(p.g))
+        d = mujoco.MjData(m)
+        d.qpos[:], d.qvel[:] = q[i], qd[i]
+        mujoco.mj_forward(m, d)
+        M = np.zeros((2, 2))
+        mujoco.mj_fullM(m, d, M)
+        msg = f"arm {i}"
+        assert_rel_close(sj.mass_matrix(p, q[i]), M, _RTOL, err_msg=f"{msg} M")
+        bias = sj.coriolis_centrifugal(p, q[i], qd[i]) + sj.gravity_torque(p, q[i])
+        assert_rel_close(bias, d.qfrc_bias, _RTOL, err_msg=f"{msg} bias")
+        assert_rel_close(-sj.friction_torque(p, qd[i]), d.qfrc_passive, _RTOL, err_msg=f"{msg} passive")

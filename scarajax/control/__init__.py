@@ -24,6 +24,11 @@ from .lyapunov import adaptive_V as adaptive_V
 from .lyapunov import adaptive_Vdot as adaptive_Vdot
 from .lyapunov import gravity_pd_V as gravity_pd_V
 from .lyapunov import gravity_pd_Vdot as gravity_pd_Vdot
+from .lyapunov import mrac_V as mrac_V
+from .lyapunov import mrac_Vdot as mrac_Vdot
+from .mrac import ModelReferenceAdaptive as ModelReferenceAdaptive
+from .mrac import ModelReferenceState as ModelReferenceState
+from .mrac import reference_model_acceleration as reference_model_acceleration
 from .sliding import SlidingMode as SlidingMode
 from .task import ResolvedAcceleration as ResolvedAcceleration
 

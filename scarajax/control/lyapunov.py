@@ -6,6 +6,10 @@ $V = \tfrac12(\dot q^T M(q)\dot q + e^T K_p e) > 0$, $\dot V = -\dot q^T(K_d + D
 **Slotine-Li adaptive control**: $V = \tfrac12(s^T M(q) s + \tilde a^T\Gamma^{-1}\tilde a)$,
 $\dot V = -s^T K_D s \le 0$.
 
+**Model reference adaptive control** (`scarajax.control.mrac`): the same $V$ with
+$s = \dot e + \Lambda e$, $e = q - q_m$ the error to the reference model's output (a
+controller state), and again $\dot V = -s^T K_D s \le 0$.
+
 The `*_dot` functions give the closed-form derivative of the notes; tests compare it with the
 derivative of `V` along the simulated motion.
 """
@@ -16,10 +20,11 @@ import jax.numpy as jnp
 from jaxtyping import Array, Float
 
 from ..dynamics import mass_matrix
-from ..params import ArmParams, base_parameters
+from ..params import ArmParams, as_base_parameters, base_parameters
 from .adaptive import Adaptive
 from .base import as_matrix
 from .joint import GravityPD
+from .mrac import ModelReferenceAdaptive, ModelReferenceState
 from .sliding import reference_velocity
 
 
@@ -46,4 +51,24 @@ def adaptive_V(plant: ArmParams, ctrl: Adaptive, t, q, qd, a_hat: Float[Array, "
 def adaptive_Vdot(plant: ArmParams, ctrl: Adaptive, t, q, qd, a_hat) -> Float[Array, ""]:
     r"""$\dot V = -s^T K_D s$."""
     _, _, _, _, _, s = reference_velocity(ctrl.reference, ctrl.Lambda, t, q, qd)
+    return -s @ as_matrix(ctrl.K_D) @ s
+
+
+def mrac_V(
+    plant: ArmParams | Float[Array, "7"], ctrl: ModelReferenceAdaptive, t, q, qd, z: ModelReferenceState
+) -> Float[Array, ""]:
+    r"""$V = \tfrac12(s^T M s + \tilde a^T \Gamma^{-1} \tilde a)$ of model reference adaptive
+    control, with the true $M$ and $a$ (`plant`: `ArmParams` or base parameters `(7,)`),
+    $s = \dot e + \Lambda e$ and $e = q - q_m$ from the controller state `z`."""
+    s = ctrl.signals(t, q, qd, z)["s"]
+    a_err = z.a_hat - as_base_parameters(plant, name="plant")
+    G = as_matrix(ctrl.Gamma, 7)
+    return 0.5 * (s @ mass_matrix(plant, q) @ s + a_err @ jnp.linalg.solve(G, a_err))
+
+
+def mrac_Vdot(
+    plant: ArmParams | Float[Array, "7"], ctrl: ModelReferenceAdaptive, t, q, qd, z: ModelReferenceState
+) -> Float[Array, ""]:
+    r"""$\dot V = -s^T K_D s$ (model reference adaptive control, no torque saturation)."""
+    s = ctrl.signals(t, q, qd, z)["s"]
     return -s @ as_matrix(ctrl.K_D) @ s
