@@ -3,6 +3,7 @@
 from .control import Adaptive as Adaptive
 from .control import ComputedTorque as ComputedTorque
 from .control import Controller as Controller
+from .control import FourierFeedforward as FourierFeedforward
 from .control import GravityPD as GravityPD
 from .control import InverseDynamicsFBPD as InverseDynamicsFBPD
 from .control import InverseDynamicsFF as InverseDynamicsFF

@@ -36,13 +36,27 @@ saturation is Lipschitz and whose gradient is the true one.
 
 [`random_search`][] is the gradient-free baseline: log-uniform samples in a box of gains,
 evaluated in one batched run, the best kept.
+
+**Compiled once per structure.** The rollout step (loss and gradient over the batch) is a
+module-level function compiled ahead of time and kept in a cache keyed by the structure of
+its inputs: the controller's, plant's, loss's and run's tree structure, static fields and
+array shapes and dtypes, never their values. A second `tune` (or `random_search`) with new
+gains, new plants of the same batch size, new initial states or a new optimizer of the same
+kind therefore compiles nothing and traces nothing; [`clear_cache`][] empties the cache.
+The optimizer's own update is compiled apart (it is small) and cached by the optimizer
+object. An optimizer with a line search (`optax.lbfgs`) evaluates the loss inside its
+update, so its step is compiled whole, once per optimizer object and structure; every loss
+and gradient its line search evaluates is counted in `rollouts_history`.
 """
 
 from __future__ import annotations
 
+import collections
 import dataclasses
+import functools
 import math
 import time
+import types
 from collections.abc import Callable, Sequence
 
 import equinox as eqx
@@ -56,6 +70,7 @@ from .control import (
     Adaptive,
     ComputedTorque,
     Controller,
+    FourierFeedforward,
     GravityPD,
     InverseDynamicsFBPD,
     InverseDynamicsFFPD,
@@ -78,9 +93,23 @@ DEFAULT_GAINS: dict[type, tuple[str, ...]] = {
     SlidingMode: ("Lambda", "K"),
     Adaptive: ("Lambda", "K_D", "Gamma"),
     ModelReferenceAdaptive: ("Lambda", "K_D", "Gamma"),
+    FourierFeedforward: ("c", "a", "b"),
+}
+
+# Fields that are signed (not gains): tuned as they are, without the positive parameterization.
+SIGNED_FIELDS: dict[type, tuple[str, ...]] = {
+    FourierFeedforward: ("c", "a", "b"),
 }
 
 RISKS = ("mean", "max", "cvar")
+
+
+def signed_fields(controller: Controller) -> tuple[str, ...]:
+    """The fields of this controller that [`tune`][] optimizes as they are (signed) by default."""
+    for cls, names in SIGNED_FIELDS.items():
+        if isinstance(controller, cls):
+            return names
+    return ()
 
 
 def default_gains(controller: Controller) -> tuple[str, ...]:
@@ -96,7 +125,11 @@ def default_gains(controller: Controller) -> tuple[str, ...]:
 # --- the positive parameterization ------------------------------------------------------------
 
 
-def _to_theta(K: Array, name: str) -> Array:
+def to_theta(K: ArrayLike, name: str = "K") -> Array:
+    r"""The unconstrained parameters of a positive gain (see the module docstring): $\log K$
+    for a positive scalar or vector, the log-Cholesky factor (strict lower triangle of $L$, and
+    $\log L_{ii}$ on the diagonal) of a symmetric positive definite matrix. Inverse of
+    [`from_theta`][]; a `ValueError` naming `name` for a gain that is not positive (definite)."""
     K = np.asarray(K, dtype=float)
     if K.ndim <= 1:
         if not np.all(K > 0):
@@ -112,7 +145,10 @@ def _to_theta(K: Array, name: str) -> Array:
     raise ValueError(f"tune: gain {name} must be a scalar, a vector or a square matrix; got shape {K.shape}")
 
 
-def _from_theta(theta: Array) -> Array:
+def from_theta(theta: Array) -> Array:
+    r"""The gain of unconstrained parameters `theta` ([`to_theta`][]): $e^\theta$ for a scalar
+    or vector, $L L^T$ with $L$ lower triangular and $L_{ii} = e^{\theta_{ii}}$ for a matrix.
+    Every `theta` gives a valid (positive / positive definite) gain; differentiable."""
     if theta.ndim <= 1:
         return jnp.exp(theta)
     L = jnp.tril(theta, -1) + jnp.diag(jnp.exp(jnp.diag(theta)))
@@ -133,6 +169,16 @@ def with_gains(controller: Controller, values: dict[str, ArrayLike]) -> Controll
         controller,
         tuple(jnp.asarray(values[n], dtype=jnp.result_type(getattr(controller, n))) for n in names),
     )
+
+
+def _check_free(controller: Controller, gains: tuple[str, ...], free: Sequence[str] | None) -> tuple[str, ...]:
+    if free is None:
+        return tuple(n for n in signed_fields(controller) if n in gains)
+    free = tuple(free)
+    unknown = [n for n in free if n not in gains]
+    if unknown:
+        raise ValueError(f"tune: free names {unknown}, which are not among the tuned gains {list(gains)}")
+    return free
 
 
 def _check_gain_names(controller: Controller, gains: Sequence[str] | None) -> tuple[str, ...]:
@@ -296,6 +342,184 @@ def batch_loss(
     return jax.vmap(one, in_axes=(0, ax_q, ax_qd))(plant, q0, qd0)
 
 
+# --- the compiled steps, cached by structure --------------------------------------------------
+
+# Compiled executables keyed by the structure of their inputs (see the module docstring).
+# `jax.jit` caches by the identity of the function it wraps, and a closure built inside every
+# call of `tune` is a new function each time, so it never hits; the steps below are
+# module-level functions whose data (controller, plants, loss, run, optimizer state) are
+# arguments, compiled ahead of time (to time the compilation) and kept here.
+_CACHE_SIZE = 32
+_COMPILED: collections.OrderedDict = collections.OrderedDict()
+TRACES: collections.Counter = collections.Counter()
+"""How many times each compiled step of this module has been traced (a step traced again is
+a step compiled again): `TRACES["gradient"]`, `TRACES["linesearch"]`, `TRACES["losses"]`."""
+
+
+def clear_cache() -> None:
+    """Forget the compiled tuning steps (the next `tune` or `random_search` compiles anew)."""
+    _COMPILED.clear()
+
+
+class _Same:
+    """Compares equal to the very object it holds only (and keeps it alive while cached, so its
+    id cannot be reused by another)."""
+
+    __slots__ = ("obj",)
+
+    def __init__(self, obj):
+        self.obj = obj
+
+    def __eq__(self, other):
+        return isinstance(other, _Same) and other.obj is self.obj
+
+    def __hash__(self):
+        return id(self.obj)
+
+
+def _fingerprint(x, seen: frozenset = frozenset()):
+    """A hashable value equal for two static leaves that compute the same thing.
+
+    An optax optimizer is a pair of closures, new objects at every `optax.adam(0.1)`; `jit`
+    would tell them apart by identity and compile again. Two functions with the same code,
+    globals, defaults and closure contents (compared the same way, recursively) behave the
+    same, so they share a compiled step. Anything not understood here matches only itself.
+    (No library offers this comparison; it is written here for that reason.)
+    """
+    if id(x) in seen:
+        return ("cycle",)
+    seen = seen | {id(x)}
+    if x is None or isinstance(x, bool | int | float | complex | str | bytes | type | np.dtype):
+        return (type(x), x)
+    if isinstance(x, types.FunctionType):
+        cells = []
+        for cell in x.__closure__ or ():
+            try:
+                cells.append(_fingerprint(cell.cell_contents, seen))
+            except ValueError:  # an empty cell
+                cells.append(("empty",))
+        return (
+            "function",
+            x.__code__,
+            _Same(x.__globals__),
+            _fingerprint(x.__defaults__, seen),
+            _fingerprint(x.__kwdefaults__, seen),
+            tuple(cells),
+        )
+    if isinstance(x, functools.partial):
+        return ("partial", _fingerprint(x.func, seen), _fingerprint(x.args, seen), _fingerprint(x.keywords, seen))
+    if isinstance(x, tuple | list):
+        return (type(x), tuple(_fingerprint(v, seen) for v in x))
+    if isinstance(x, dict):
+        return (type(x), tuple((_fingerprint(k, seen), _fingerprint(v, seen)) for k, v in x.items()))
+    if isinstance(x, np.ndarray | jax.Array) and not isinstance(x, jax.core.Tracer) and x.size <= 10_000:
+        a = np.asarray(x)
+        return ("array", type(x), a.shape, a.dtype, a.tobytes())
+    try:
+        hash(x)
+    except TypeError:
+        return _Same(x)
+    return (type(x), _Same(x)) if type(x).__eq__ is object.__eq__ else (type(x), x)
+
+
+def _signature(fn: Callable, args: tuple):
+    dynamic, static = eqx.partition(args, eqx.is_array)
+    leaves, treedef = jax.tree.flatten(dynamic)
+    static_leaves, static_def = jax.tree.flatten(static)
+    avals = tuple(jax.typeof(jnp.asarray(x) if isinstance(x, np.ndarray) else x) for x in leaves)
+    statics = tuple(_fingerprint(x) for x in static_leaves)
+    return (fn, treedef, avals, static_def, statics, jax.config.jax_enable_x64)
+
+
+def _compiled(fn: Callable, *args) -> tuple[Callable, float]:
+    """`fn` compiled for `args` (from the cache when their structure was seen) and the seconds
+    spent compiling now (0 on a cache hit)."""
+    try:
+        key = _signature(fn, args)
+        hash(key)
+    except TypeError:  # an unhashable static leaf: compile without caching
+        key = None
+    if key is not None and key in _COMPILED:
+        _COMPILED.move_to_end(key)
+        return _COMPILED[key], 0.0
+    t = time.perf_counter()
+    compiled = eqx.filter_jit(fn).lower(*args).compile()
+    seconds = time.perf_counter() - t
+    if key is not None:
+        _COMPILED[key] = compiled
+        while len(_COMPILED) > _CACHE_SIZE:
+            _COMPILED.popitem(last=False)
+    return compiled, seconds
+
+
+class _Problem(eqx.Module):
+    """What a tuning run evaluates: the controller (its tuned fields replaced by the
+    parameters), the plants, the loss, the initial states and the run, and how the batch is
+    reduced. Arrays are data; the names, the truncation and the reduction are structure."""
+
+    controller: Controller
+    plant: PyTree
+    loss: Callable
+    q0: Array
+    qd0: Array
+    run: RunConfig
+    gains: tuple[str, ...] = eqx.field(static=True)
+    free: tuple[str, ...] = eqx.field(static=True)
+    truncate: int | None = eqx.field(static=True)
+    risk: str = eqx.field(static=True)
+    alpha: float = eqx.field(static=True)
+    batched: bool = eqx.field(static=True)
+
+
+def _values(theta: dict[str, Array], free: Sequence[str]) -> dict[str, Array]:
+    return {n: v if n in free else from_theta(v) for n, v in theta.items()}
+
+
+def _objective(theta: dict[str, Array], problem: _Problem) -> Array:
+    c = with_gains(problem.controller, _values(theta, problem.free))
+    per = batch_loss(c, problem.plant, problem.loss, problem.q0, problem.qd0, problem.run, truncate=problem.truncate)
+    return _reduce(per, problem.risk, problem.alpha) if problem.batched else per
+
+
+def _gradient(theta, problem):
+    TRACES["gradient"] += 1
+    value, g = jax.value_and_grad(_objective)(theta, problem)
+    return value, g, optax.tree.norm(g)
+
+
+def _optimizer(optimizer, clip_norm):
+    tx = optimizer if clip_norm is None else optax.chain(optax.clip_by_global_norm(clip_norm), optimizer)
+    return optax.apply_if_finite(tx, max_consecutive_errors=10**9)
+
+
+def _update(optimizer, clip_norm, g, opt_state, theta):
+    updates, opt_state = _optimizer(optimizer, clip_norm).update(g, opt_state, theta)
+    return optax.apply_updates(theta, updates), opt_state
+
+
+def _linesearch_step(optimizer, theta, opt_state, value, g, problem):
+    # one step of an optimizer whose update evaluates the loss (a line search): the value and
+    # gradient at the new point come back in its state, and so does the number of evaluations
+    TRACES["linesearch"] += 1
+    updates, opt_state = optimizer.update(
+        g, opt_state, theta, value=value, grad=g, value_fn=lambda th: _objective(th, problem)
+    )
+    finite = jnp.all(jnp.asarray([jnp.all(jnp.isfinite(u)) for u in jax.tree.leaves(updates)]))
+    new_theta = jax.tree.map(lambda t, u: jnp.where(finite, t + u, t), theta, updates)
+    new_value = optax.tree.get(opt_state, "value")
+    new_g = optax.tree.get(opt_state, "grad")
+    evaluations = optax.tree.get(opt_state, "num_linesearch_steps")
+    return new_theta, opt_state, new_value, new_g, optax.tree.norm(new_g), evaluations
+
+
+_LINESEARCH_STATES = (optax.ScaleByZoomLinesearchState, optax.ScaleByBacktrackingLinesearchState)
+
+
+def _has_linesearch(opt_state) -> bool:
+    nodes = jax.tree.leaves(opt_state, is_leaf=lambda x: isinstance(x, _LINESEARCH_STATES))
+    return any(isinstance(x, _LINESEARCH_STATES) for x in nodes)
+
+
 # --- tune ---------------------------------------------------------------------------------------
 
 
@@ -308,7 +532,9 @@ class TuneResult(eqx.Module):
     `rollouts_history (k,)` the closed-loop runs simulated up to each entry, `grad_norm_history`
     (the gradient norm before clipping at every step; empty for random search),
     `initial_loss`, `final_loss`, `rollouts`, `seconds` (wall time, compilation excluded),
-    `compile_seconds`, `method`.
+    `compile_seconds`, `method`, `gains_history` (the gains of every entry of `loss_history`:
+    for `tune` the iterate evaluated, for `random_search` the best so far), `seconds_history`
+    (the wall time spent up to each entry).
     """
 
     controller: Controller
@@ -322,6 +548,8 @@ class TuneResult(eqx.Module):
     seconds: float
     compile_seconds: float
     method: str
+    gains_history: tuple[dict[str, np.ndarray], ...] = ()
+    seconds_history: np.ndarray = eqx.field(default_factory=lambda: np.zeros(0))
 
     def as_dict(self) -> dict:
         """Plain-Python summary (for JSON)."""
@@ -354,6 +582,8 @@ def tune(
     alpha: float = 0.9,
     truncate: int | None = None,
     clip_norm: float | None = None,
+    free: Sequence[str] | None = None,
+    max_rollouts: int | None = None,
     progress: Callable[[int, float, float], None] | None = None,
     **options,
 ) -> TuneResult:
@@ -375,6 +605,10 @@ def tune(
       worst `1 - alpha` fraction).
     - `truncate`: truncated backpropagation in segments of this many steps (see the module).
     - `clip_norm`: clip the gradient to this global norm.
+    - `free`: the tuned fields optimized as they are, signed, without the positive
+      parameterization (default [`signed_fields`][]: a feedforward's coefficients).
+    - `max_rollouts`: stop early once this many closed-loop runs have been simulated (a
+      line-search step may end past it: `rollouts` says how many were used).
     - `progress`: called as `progress(step, loss, grad_norm)` after every step.
 
     **Returns:** a [`TuneResult`][]; `result.controller` has the gains with the lowest loss
@@ -388,66 +622,81 @@ def tune(
         raise ValueError(f"tune: clip_norm must be positive; got {clip_norm!r}")
     if not isinstance(optimizer, optax.GradientTransformation):
         raise ValueError(f"tune: optimizer must be an optax GradientTransformation; got {type(optimizer).__name__}")
+    if max_rollouts is not None and not (isinstance(max_rollouts, int | np.integer) and max_rollouts >= 1):
+        raise ValueError(f"tune: max_rollouts must be a positive integer; got {max_rollouts!r}")
     plant, B = _batch_of(plant)
     qd0 = jnp.zeros_like(jnp.asarray(q0, dtype=jnp.result_type(float))) if qd0 is None else qd0
     run = as_run(run, options, "tune")  # validated before compiling
 
-    theta0 = {n: _to_theta(getattr(controller, n), n).astype(getattr(controller, n).dtype) for n in gains}
-    tx = optimizer if clip_norm is None else optax.chain(optax.clip_by_global_norm(clip_norm), optimizer)
-    tx = optax.apply_if_finite(tx, max_consecutive_errors=10**9)
-
-    def objective(theta):
-        c = with_gains(controller, {n: _from_theta(v) for n, v in theta.items()})
-        per = batch_loss(c, plant, loss, q0, qd0, run, truncate=truncate)
-        return per if B is None else _reduce(per, risk, alpha)
-
-    value_and_grad = jax.value_and_grad(objective)
-
-    @eqx.filter_jit
-    def step(theta, opt_state):
-        value, g = value_and_grad(theta)
-        gnorm = optax.tree.norm(g)
-        updates, opt_state = tx.update(g, opt_state, theta)
-        return optax.apply_updates(theta, updates), opt_state, value, gnorm
-
-    theta, opt_state = theta0, tx.init(theta0)
-    t_start = time.perf_counter()
-    step_c = step.lower(theta, opt_state).compile() if hasattr(step, "lower") else step
-    compile_s = time.perf_counter() - t_start
-
+    free = _check_free(controller, gains, free)
+    theta0 = {
+        n: (jnp.asarray(getattr(controller, n)) if n in free else to_theta(getattr(controller, n), n)).astype(
+            getattr(controller, n).dtype
+        )
+        for n in gains
+    }
+    q0, qd0, _ = _state_axes(q0, qd0, B)  # checked (and cast) before compiling
+    problem = _Problem(controller, plant, loss, q0, qd0, run, gains, free, truncate, risk, float(alpha), B is not None)
     runs = 1 if B is None else B
-    losses, grad_norms, thetas = [], [], []
+    theta = theta0
+    opt_state = optimizer.init(theta0)
+    linesearch = _has_linesearch(opt_state)
+    if linesearch and clip_norm is not None:
+        raise ValueError("tune: clip_norm is not supported with a line-search optimizer (it scales its own steps)")
+    grad_c, compile_s = _compiled(_gradient, theta, problem)
+    if linesearch:
+        value0 = jnp.zeros((), jnp.result_type(*jax.tree.leaves(theta)))  # stands for the loss when compiling
+        step_c, more = _compiled(_linesearch_step, optimizer, theta, opt_state, value0, theta, problem)
+    else:
+        opt_state = _optimizer(optimizer, clip_norm).init(theta0)
+        step_c, more = _compiled(_update, optimizer, clip_norm, theta, opt_state, theta)
+    compile_s += more
+
+    losses, grad_norms, thetas, rollouts, clock = [], [], [], [], []
     t_start = time.perf_counter()
+    value, g, gnorm = grad_c(theta, problem)
+    done = runs
     for k in range(int(steps)):
-        new_theta, opt_state, value, gnorm = step_c(theta, opt_state)
         losses.append(float(value))
         grad_norms.append(float(gnorm))
         thetas.append(theta)
-        theta = new_theta
+        rollouts.append(done)
+        clock.append(time.perf_counter() - t_start)
+        if max_rollouts is not None and (done >= max_rollouts if linesearch else done + runs > max_rollouts):
+            break
+        if linesearch:
+            theta, opt_state, value, g, gnorm, evaluations = step_c(optimizer, theta, opt_state, value, g, problem)
+            done += runs * int(evaluations)
+        else:
+            theta, opt_state = step_c(optimizer, clip_norm, g, opt_state, theta)
+            value, g, gnorm = grad_c(theta, problem)  # the new point's loss and gradient
+            done += runs
         if progress is not None:
             progress(k + 1, losses[-1], grad_norms[-1])
-    # the loss at the last iterate, from the compiled step (its update is discarded): no
-    # second compilation of the rollout for a forward-only evaluation
-    last = float(step_c(theta, opt_state)[2])
     seconds = time.perf_counter() - t_start
-    losses.append(last)
-    thetas.append(theta)
+    if len(thetas) == 0 or thetas[-1] is not theta:
+        losses.append(float(value))  # the last iterate's loss, from the compiled step
+        thetas.append(theta)
+        rollouts.append(done)
+        clock.append(seconds)
 
     finite = np.where(np.isfinite(losses), losses, np.inf)
     best = int(np.argmin(finite))
-    best_gains = {n: _from_theta(v) for n, v in thetas[best].items()}
+    best_gains = _values(thetas[best], free)
     return TuneResult(
         controller=with_gains(controller, best_gains),
         gains=best_gains,
         loss_history=np.asarray(losses),
-        rollouts_history=runs * np.arange(1, len(losses) + 1),
+        rollouts_history=np.asarray(rollouts),
         grad_norm_history=np.asarray(grad_norms),
         initial_loss=losses[0],
         final_loss=float(finite[best]),
-        rollouts=runs * len(losses),
+        rollouts=int(done),
         seconds=seconds,
         compile_seconds=compile_s,
         method="gradient",
+        gains_history=tuple({n: np.asarray(v) for n, v in _values(th, free).items()} for th in thetas),
+        seconds_history=np.asarray(clock),
     )
 
 
@@ -484,12 +733,12 @@ def gradient_norm_vs_horizon(
         runs = {T: dataclasses.replace(run, t1=T) for T in horizons}
     plant, B = _batch_of(plant)
     qd0 = jnp.zeros_like(jnp.asarray(q0, dtype=jnp.result_type(float))) if qd0 is None else qd0
-    theta0 = {n: _to_theta(getattr(controller, n), n) for n in gains}
+    theta0 = {n: to_theta(getattr(controller, n), n) for n in gains}
     out = dict(horizon=[], loss=[], grad_norm=[])
     for T in horizons:
 
         def objective(theta, T=T):
-            c = with_gains(controller, {n: _from_theta(v) for n, v in theta.items()})
+            c = with_gains(controller, {n: from_theta(v) for n, v in theta.items()})
             per = batch_loss(c, plant, loss, q0, qd0, runs[T], truncate=truncate)
             return jnp.mean(per)
 
@@ -506,6 +755,65 @@ def gradient_norm_vs_horizon(
 
 
 # --- random search --------------------------------------------------------------------------------
+
+
+def _candidate_losses(values: dict[str, Array], problem: _Problem) -> Array:
+    """The reduced loss of every candidate gain set (`values`: name -> `(n, *shape)`)."""
+    TRACES["losses"] += 1
+
+    def one(v):
+        per = batch_loss(
+            with_gains(problem.controller, v), problem.plant, problem.loss, problem.q0, problem.qd0, problem.run
+        )
+        return _reduce(per, problem.risk, problem.alpha) if problem.batched else per
+
+    return jax.vmap(one)(values)
+
+
+def population_loss(
+    controller: Controller,
+    plant: ArmParams | Float[ArrayLike, "*B 7"],
+    loss: Callable[[Trajectory], Array],
+    values: dict[str, ArrayLike],
+    *,
+    q0: Float[ArrayLike, "*B 2"],
+    qd0: Float[ArrayLike, "*B 2"] | None = None,
+    run: RunConfig | None = None,
+    risk: str = "mean",
+    alpha: float = 0.9,
+    **options,
+) -> np.ndarray:
+    """The loss of each of `n` candidate settings of a controller's fields, reduced over the
+    plant batch by `risk`, in one batched run compiled once per structure (the cache of
+    [`tune`][]; the values are data).
+
+    `values` maps field names to arrays `(n, *field shape)` of the fields' values (gains as
+    they are, not their parameters). For population methods (random search in a box of one's
+    own, CMA-ES) and for judging tuned controllers on held-out arms. `run` (or its fields as
+    keywords) as for [`tune`][].
+
+    **Returns:** `(n,)` NumPy losses; a non-finite loss (a diverged run) is returned as it is.
+    """
+    run = as_run(run, options, "population_loss")
+    if not isinstance(values, dict) or not values:
+        raise ValueError("population_loss: values must be a non-empty dict of field name -> (n, *shape) array")
+    names = _check_gain_names(controller, tuple(values))
+    values = {k: jnp.asarray(v, dtype=jnp.result_type(getattr(controller, k))) for k, v in values.items()}
+    sizes = set()
+    for k, v in values.items():
+        want = jnp.shape(getattr(controller, k))
+        if v.ndim != len(want) + 1 or v.shape[1:] != want:
+            raise ValueError(f"population_loss: values[{k!r}] must have shape (n, *{want}); got {v.shape}")
+        sizes.add(v.shape[0])
+    if len(sizes) != 1:
+        raise ValueError(f"population_loss: every value must have the same n; got {sorted(sizes)}")
+    _check_risk(risk, alpha)
+    plant, B = _batch_of(plant)
+    qd0 = jnp.zeros_like(jnp.asarray(q0, dtype=jnp.result_type(float))) if qd0 is None else qd0
+    q0, qd0, _ = _state_axes(q0, qd0, B)
+    problem = _Problem(controller, plant, loss, q0, qd0, run, names, (), None, risk, float(alpha), B is not None)
+    evaluate, _ = _compiled(_candidate_losses, values, problem)
+    return np.asarray(evaluate(values, problem))
 
 
 def random_search(
@@ -546,40 +854,34 @@ def random_search(
     _check_risk(risk, alpha)
     plant, B = _batch_of(plant)
     qd0 = jnp.zeros_like(jnp.asarray(q0, dtype=jnp.result_type(float))) if qd0 is None else qd0
+    q0, qd0, _ = _state_axes(q0, qd0, B)
+    problem = _Problem(controller, plant, loss, q0, qd0, run, names, (), None, risk, float(alpha), B is not None)
+    dtype = jnp.result_type(float)
 
     def draw(k):
         out = {}
         for i, nme in enumerate(names):
             lo, hi = box[nme]
             shape = jnp.shape(getattr(controller, nme))
-            u = jax.random.uniform(jax.random.fold_in(k, i), shape, dtype=jnp.result_type(float))
-            out[nme] = jnp.exp(np.log(lo) + u * (np.log(hi) - np.log(lo)))
+            u = jax.random.uniform(jax.random.fold_in(k, i), shape, dtype=dtype)
+            out[nme] = jnp.exp(np.log(lo) + u * (np.log(hi) - np.log(lo))).astype(getattr(controller, nme).dtype)
         return out
 
-    def candidate_loss(values):
-        c = with_gains(controller, values)
-        per = batch_loss(c, plant, loss, q0, qd0, run)
-        return per if B is None else _reduce(per, risk, alpha)
-
-    @jax.jit
-    def evaluate(keys):
-        values = jax.vmap(draw)(keys)
-        return values, jax.vmap(candidate_loss)(values)
-
     keys = jax.vmap(lambda i: jax.random.fold_in(key, i))(jnp.arange(n))
+    candidates = jax.vmap(draw)(keys)  # every candidate, drawn before the (cached) evaluation
     n_batches = -(-n // batch_size)
     pad = n_batches * batch_size - n
-    keys = jnp.concatenate([keys, jnp.repeat(keys[-1:], pad, axis=0)]) if pad else keys
-    t_start = time.perf_counter()
-    compiled = evaluate.lower(keys[:batch_size]).compile()
-    compile_s = time.perf_counter() - t_start
+    if pad:
+        candidates = jax.tree.map(lambda v: jnp.concatenate([v, jnp.repeat(v[-1:], pad, axis=0)]), candidates)
+    first = jax.tree.map(lambda v: v[:batch_size], candidates)
+    evaluate, compile_s = _compiled(_candidate_losses, first, problem)
     runs = 1 if B is None else B
     best_loss, best_values = np.inf, None
-    history, rollouts = [], []
+    history, rollouts, best_history, clock = [], [], [], []
     t_start = time.perf_counter()
     for b in range(n_batches):
-        values, ls = compiled(keys[b * batch_size : (b + 1) * batch_size])
-        ls = np.asarray(ls)
+        values = jax.tree.map(lambda v, b=b: v[b * batch_size : (b + 1) * batch_size], candidates)
+        ls = np.asarray(evaluate(values, problem))
         valid = min(batch_size, n - b * batch_size)
         ls = np.where(np.isfinite(ls[:valid]), ls[:valid], np.inf)
         i = int(np.argmin(ls))
@@ -588,10 +890,15 @@ def random_search(
             best_values = {k: v[i] for k, v in values.items()}
         history.append(best_loss)
         rollouts.append(runs * (b * batch_size + valid))
+        best_history.append({k: np.asarray(v) for k, v in (best_values or {}).items()})
+        clock.append(time.perf_counter() - t_start)
     seconds = time.perf_counter() - t_start
     if best_values is None:
         raise ValueError("random_search: every candidate gave a non-finite loss")
-    initial = float(eqx.filter_jit(candidate_loss)(gains_of(controller, names)))
+    # the initial gains' loss, from the same compiled evaluation (the gains repeated over a
+    # batch: no second compilation; not counted among the search's rollouts)
+    start = jax.tree.map(lambda v: jnp.broadcast_to(v, (batch_size, *jnp.shape(v))), gains_of(controller, names))
+    initial = float(np.asarray(evaluate(start, problem))[0])
     return TuneResult(
         controller=with_gains(controller, best_values),
         gains=best_values,
@@ -604,4 +911,6 @@ def random_search(
         seconds=seconds,
         compile_seconds=compile_s,
         method="random_search",
+        gains_history=tuple(best_history),
+        seconds_history=np.asarray(clock),
     )

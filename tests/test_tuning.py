@@ -81,14 +81,14 @@ def test_gradient_matches_finite_differences(setup):
 
 def test_matrix_gain_parameterization_is_positive_definite():
     K = np.array([[40.0, 5.0], [5.0, 20.0]])
-    theta = tuning._to_theta(K, "K")
-    np.testing.assert_allclose(tuning._from_theta(theta), K, rtol=1e-13)
+    theta = tuning.to_theta(K, "K")
+    np.testing.assert_allclose(tuning.from_theta(theta), K, rtol=1e-13)
     for seed in range(5):
         t = jax.random.normal(jax.random.key(seed), (2, 2)) * 3
-        Kt = np.asarray(tuning._from_theta(t))
+        Kt = np.asarray(tuning.from_theta(t))
         assert np.allclose(Kt, Kt.T) and np.all(np.linalg.eigvalsh(Kt) > 0)
     with pytest.raises(ValueError, match="positive definite"):
-        tuning._to_theta(np.array([[1.0, 2.0], [2.0, 1.0]]), "K")
+        tuning.to_theta(np.array([[1.0, 2.0], [2.0, 1.0]]), "K")
 
 
 @pytest.mark.slow  # long: kept in the slow set
@@ -196,3 +196,57 @@ def test_bad_input(setup):
         tuning.random_search(
             c["ComputedTorque"], p, LOSS, {"Kp": (0.0, 1.0)}, 4, jax.random.key(0), t1=T1, dt=DT, q0=jnp.zeros(2)
         )
+
+
+def test_a_second_call_with_the_same_structure_does_not_retrace(setup, caplog):
+    # the structure of test_tuning_lowers_the_loss_and_keeps_gains_positive (one arm): in the
+    # same process its compiled step is reused here
+    p, a, ref = setup
+    kw = dict(steps=2, t1=T1, dt=DT, q0=jnp.zeros(2), save_every=SAVE)
+    p_b = p.replace(m2=p.m2 * 1.3, D1=p.D1 * 0.7)
+    c_a = controllers(a, ref)["ComputedTorque"]
+    c_b = sj.ComputedTorque(ref, 1.1 * a, Kp=jnp.array([40.0, 30.0]), Kd=jnp.array([6.0, 5.0]))
+    r1 = tuning.tune(c_a, p, LOSS, optax.adam(0.1), **kw)
+    traces = dict(tuning.TRACES)
+    # another plant, gains, model and a new optimizer object of the same kind: nothing compiled
+    with jax.log_compiles(), caplog.at_level("WARNING"):
+        caplog.clear()
+        r2 = tuning.tune(c_b, p_b, LOSS, optax.adam(0.1), **kw)
+        compiled = [r.getMessage() for r in caplog.records if "ompil" in r.getMessage()]
+    assert compiled == [] and r2.compile_seconds == 0.0
+    assert dict(tuning.TRACES) == traces
+    # ... and the cached step computes the new problem, not the old one
+    direct = tuning.batch_loss(c_b, p_b, LOSS, jnp.zeros(2), jnp.zeros(2), t1=T1, dt=DT, save_every=SAVE)
+    assert r2.initial_loss == pytest.approx(float(direct), rel=1e-12)
+    # the first call's inputs again: the same history, bit for bit
+    r3 = tuning.tune(c_a, p, LOSS, optax.adam(0.1), **kw)
+    np.testing.assert_array_equal(r3.loss_history, r1.loss_history)
+    # another learning rate is another optimizer: only its update is compiled, and it is used
+    r4 = tuning.tune(c_a, p, LOSS, optax.adam(0.3), **kw)
+    assert tuning.TRACES["gradient"] == traces["gradient"] and r4.compile_seconds > 0
+    assert r4.loss_history[0] == r1.loss_history[0] and r4.loss_history[1] != r1.loss_history[1]
+
+
+def test_fingerprint_tells_optimizers_apart():
+    fp = tuning._fingerprint
+    assert fp(optax.adam(0.1)) == fp(optax.adam(0.1))
+    for other in (optax.adam(0.2), optax.sgd(0.1), optax.adam(0.1, b1=0.8), optax.lbfgs()):
+        assert fp(optax.adam(0.1)) != fp(other)
+    sched = [optax.exponential_decay(0.1, 10, r) for r in (0.5, 0.5, 0.6)]
+    assert fp(optax.adam(sched[0])) == fp(optax.adam(sched[1])) != fp(optax.adam(sched[2]))
+
+
+@pytest.mark.slow  # compiles the line-search step
+def test_lbfgs_through_tune_counts_its_line_search(setup):
+    p, a, ref = setup
+    c = controllers(a, ref)["ComputedTorque"]
+    plants = jax.vmap(lambda s: p.replace(m2=p.m2 * s))(jnp.array([0.8, 1.2]))
+    r = tuning.tune(c, plants, LOSS, optax.lbfgs(), steps=3, t1=T1, dt=DT, q0=jnp.zeros(2), save_every=SAVE)
+    assert r.final_loss < 0.9 * r.initial_loss
+    # every loss-and-gradient the line search evaluated is counted, 2 plants each
+    steps = np.diff(r.rollouts_history)
+    assert r.rollouts_history[0] == 2 and np.all(steps >= 2) and np.all(steps % 2 == 0)
+    per = tuning.batch_loss(r.controller, plants, LOSS, jnp.zeros(2), jnp.zeros(2), t1=T1, dt=DT, save_every=SAVE)
+    assert r.final_loss == pytest.approx(float(jnp.mean(per)), rel=1e-10)
+    with pytest.raises(ValueError, match="clip_norm"):
+        tuning.tune(c, plants, LOSS, optax.lbfgs(), steps=1, clip_norm=1.0, t1=T1, dt=DT, q0=jnp.zeros(2))

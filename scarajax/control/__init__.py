@@ -5,6 +5,7 @@ from .adaptive import SelfTuning as SelfTuning
 from .adaptive import SelfTuningState as SelfTuningState
 from .base import Controller as Controller
 from .base import Target as Target
+from .feedforward import FourierFeedforward as FourierFeedforward
 from .joint import AbstractJointTracking as AbstractJointTracking
 from .joint import AbstractPD as AbstractPD
 from .joint import ComputedTorque as ComputedTorque

@@ -1,0 +1,97 @@
+"""Tuning speed through the public API: compilation of the first and of a second `sj.tune`,
+and optimizer steps per second.
+
+    python experiments/bench_tuning.py [--quick] [--out DIR]
+
+The case: computed torque (diagonal Kp, Kd; the model 10 % off) tuned by Adam over B = 16
+perturbed arms (+-20 % on every physical parameter, up to 0.5 kg of payload), 1000 RK4 steps
+of 1 ms saved every 5, torque saturation (80, 40) N m, loss ISE + 1e-6 effort + 10
+overshoot^2, float64.
+
+- first call: `sj.tune` in a fresh cache (`scarajax.tuning.clear_cache()`): its compile
+  seconds (`TuneResult.compile_seconds`), its wall time and its steps per second;
+- second call, the same structure with new data (other plants drawn with another key, other
+  starting gains, a new `optax.adam` object): its compile seconds, the traces it made
+  (`scarajax.tuning.TRACES`, expected 0), its steps per second;
+- third call, the first call's inputs again: the loss history must equal the first's.
+
+quick=True: B = 4 arms, 200 steps of 5 ms, 5 optimizer steps. The machine is shared: the
+figures are one run's.
+"""
+
+from __future__ import annotations
+
+import platform
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import _bench  # noqa: E402, F401 - first: float64 before scarajax is imported
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+import optax  # noqa: E402
+from _common import cli, out_dir, write_json  # noqa: E402
+
+import scarajax as sj  # noqa: E402
+from scarajax import tuning  # noqa: E402
+
+LOSS = sj.TrackingError() + 1e-6 * sj.Effort() + 10.0 * sj.Overshoot()
+TAU_MAX = (80.0, 40.0)
+
+
+def case(B: int, key: int, omega: float):
+    p = sj.default_arm()
+    plants = sj.sample_plants(p, sj.Uncertainty.all(0.2, payload_max=0.5), jax.random.key(key), B)
+    ref = sj.Quintic(jnp.zeros(2), jnp.array([0.8, -0.6]), 0.5)
+    Kp, Kd = sj.ComputedTorque.critically_damped(omega)
+    return sj.ComputedTorque(ref, 1.1 * sj.base_parameters(p), Kp=Kp, Kd=Kd), plants
+
+
+def timed_tune(c, plants, run, steps):
+    traces = dict(tuning.TRACES)
+    t = time.perf_counter()
+    r = sj.tune(c, plants, LOSS, optax.adam(0.25), steps=steps, q0=jnp.zeros(2), run=run)
+    wall = time.perf_counter() - t
+    traced = {k: v - traces.get(k, 0) for k, v in tuning.TRACES.items() if v != traces.get(k, 0)}
+    return r, dict(
+        compile_s=r.compile_seconds,
+        wall_s=wall,
+        steps_per_s=steps / r.seconds,
+        traces=traced,
+        final_loss=r.final_loss,
+    )
+
+
+def main(quick: bool = False, out: str | None = None) -> dict:
+    path = out_dir("bench_tuning", out)
+    B, t1, dt, steps = (4, 1.0, 5e-3, 5) if quick else (16, 1.0, 1e-3, 30)
+    run = sj.RunConfig(t1=t1, dt=dt, save_every=5, tau_max=jnp.asarray(TAU_MAX))
+    tuning.clear_cache()
+    c1, plants1 = case(B, 1, 4.0)
+    r1, first = timed_tune(c1, plants1, run, steps)
+    c2, plants2 = case(B, 2, 6.0)
+    _, second = timed_tune(c2, plants2, run, steps)
+    r3, third = timed_tune(c1, plants1, run, steps)
+    same = bool(np.array_equal(r1.loss_history, r3.loss_history))
+    results = dict(
+        config=dict(B=B, t1=t1, dt=dt, save_every=5, steps=steps, tau_max=TAU_MAX, optimizer="adam(0.25)"),
+        first_call=first,
+        second_call=second,
+        third_call_same_inputs=third,
+        repeat_identical=same,
+        machine=dict(platform=platform.platform(), threads=_bench.threads(), jax=jax.__version__),
+    )
+    write_json(path / "bench_tuning.json", results)
+    print(f"sj.tune, computed torque, B = {B} arms x {int(round(t1 / dt))} RK4 steps of {dt * 1e3:g} ms, float64")
+    print(f"{'call':28s} {'compile s':>10s} {'wall s':>8s} {'steps/s':>8s}  traces")
+    for name, r in (("first (empty cache)", first), ("second (new data)", second), ("third (first's inputs)", third)):
+        print(f"{name:28s} {r['compile_s']:10.2f} {r['wall_s']:8.2f} {r['steps_per_s']:8.1f}  {r['traces']}")
+    print(f"third call's loss history equals the first's: {same}")
+    print(f"results in {path}")
+    return results
+
+
+if __name__ == "__main__":
+    cli(main)
