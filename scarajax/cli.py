@@ -178,7 +178,10 @@ def _cmd_identify(args: argparse.Namespace) -> int:
     if args.out:
         out = r.as_dict()
         out.update(data=str(path), samples=ds.n, finite=finite)
-        out["provenance"] = _provenance(args, {"--data": args.data}, method=args.method, options=kw)
+        data = {"--data": args.data}
+        if args.data is not None and path.is_dir():  # a ROS 2 bag directory: the hash of each of its files
+            data = {f"--data {f.name}": f for f in sorted(path.iterdir()) if f.is_file()}
+        out["provenance"] = _provenance(args, data, method=args.method, options=kw)
         _write_json(args.out, out)
     return 0 if finite else EXIT_DIVERGED
 

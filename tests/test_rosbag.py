@@ -364,11 +364,18 @@ def test_cli_identify_from_bag(tmp_path, measured):
         assert rc == 0, err
         assert out == csv_out
     results = {}
-    for kind, path in (("csv", tmp_path / "run.csv"), ("bag", next(mcap.glob("*.mcap")))):
+    for kind, path in (("csv", tmp_path / "run.csv"), ("mcap", next(mcap.glob("*.mcap"))), ("dir", db3)):
         out = tmp_path / f"{kind}.json"
-        assert _run([*common, "--data", str(path), "--out", str(out)])[0] == 0
-        results[kind] = np.array(list(json.loads(out.read_text())["a"].values()))
-    assert np.all(np.abs(results["bag"] - results["csv"]) <= _RTOL_ESTIMATE * np.abs(results["csv"]))
+        joints = [] if kind == "csv" else ["--joints", "a,b"]
+        rc, _, err = _run([*common, "--data", str(path), *joints, "--out", str(out)])
+        assert rc == 0, err
+        results[kind] = json.loads(out.read_text())
+    for kind in ("mcap", "dir"):
+        a, a_csv = (np.array(list(results[k]["a"].values())) for k in (kind, "csv"))
+        assert np.all(np.abs(a - a_csv) <= _RTOL_ESTIMATE * np.abs(a_csv))
+    # the provenance hashes the bag directory's files
+    files = results["dir"]["provenance"]["inputs"]
+    assert sorted(files) == sorted(f"--data {f.name}" for f in db3.iterdir()), files
 
 
 @pytest.mark.parametrize("with_velocity", [True, False])
