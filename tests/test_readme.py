@@ -4,8 +4,9 @@ and in an empty working directory (a file a block reads was written by an earlie
 is the one the parser gives; and the documentation site builds with `mkdocs build --strict`.
 
 The default run executes the first block of the tour; the whole README in order is slow
-(`pytest -m slow tests/test_readme.py`, a few minutes on a 2-core CPU: each block compiles
-its own simulations).
+(`python -m pytest -q -n 0 -m slow tests/test_readme.py -k blocks_run_in_order`: 595 s in one
+run on the shared 2-core CPU, most of it compiling each block's simulations, tuning and Monte
+Carlo).
 """
 
 import importlib.util
