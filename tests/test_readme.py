@@ -191,6 +191,13 @@ def test_readme_first_block_runs(tmp_path):
     _check(_run_blocks(blocks[:1], tmp_path), 1)
 
 
+def test_docs_pages_python_blocks_run(tmp_path):
+    # the site's own pages (the tour is README's, included, and runs above)
+    blocks = [b for page in sorted((ROOT / "docs").glob("*.md")) for b in python_blocks(page.read_text("utf-8"))]
+    assert blocks
+    _check(_run_blocks(blocks, tmp_path), len(blocks))
+
+
 def test_block_runner_reports_a_failing_block(tmp_path):
     proc = _run_blocks(["x = 1", "y = undefined_name"], tmp_path)
     assert proc.returncode != 0 and "block 1 ran" in proc.stdout and "README.md python block 2" in proc.stderr
