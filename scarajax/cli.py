@@ -518,7 +518,7 @@ def _quick_horizon(args, t1: float = 0.5, dt: float = 2e-3) -> None:
 def _cmd_demo(args: argparse.Namespace) -> int:
     from pathlib import Path
 
-    from .pipeline import run_demo
+    from .pipeline import number, percent, rate, run_demo
 
     out = Path(args.out or ("scarajax_demo_quick" if args.quick else "scarajax_demo"))
     _guard(
@@ -528,23 +528,28 @@ def _cmd_demo(args: argparse.Namespace) -> int:
             "--out": (out, "dir"),
             "--out results.json": (out / "results.json", "json"),
             "--out report.md": (out / "report.md", "text"),
+            "--out report.html": (out / "report.html", "text"),
+            "--out arm.gif": (out / "arm.gif", "figure"),
         },
     )
-    r = run_demo(out, quick=args.quick, seed=args.seed, quiet=args.quiet, command=args.command_line)
+    r = run_demo(
+        out, quick=args.quick, seed=args.seed, quiet=args.quiet, command=args.command_line, started=args.started
+    )
     mc = r["monte_carlo"]
-    print(f"scarajax demo ({r['mode']}): {r['timing']['total_s']:.1f} s")
+    print(f"scarajax demo ({r['mode']}): {r['timing']['total_s']:.1f} s (compiling {r['timing']['compile_s']:.1f} s)")
     ident = r["identification"]
     print(
-        f"  identification: worst relative error LS {ident['least_squares']['max_rel_error']:.2%}, "
-        f"OE {ident['output_error']['max_rel_error']:.2%}"
+        f"  identification: worst relative error LS {percent(ident['least_squares']['max_rel_error'])}, "
+        f"OE {percent(ident['output_error']['max_rel_error'])}"
     )
     tu = r["tuning"]
-    print(f"  tuning: loss {tu['initial_loss_models']:.4g} -> {tu['final_loss_models']:.4g} over the identified models")
     print(
-        f"  Monte Carlo ({mc['n']} arms): success untuned {mc['untuned']['success_rate']:.1%}, "
-        f"tuned {mc['tuned']['success_rate']:.1%}"
+        f"  tuning: loss {number(tu['initial_loss_models'])} -> {number(tu['final_loss_models'])} over the "
+        f"identified models; on the true arm {number(tu['loss_on_true_arm']['untuned'])} -> "
+        f"{number(tu['loss_on_true_arm']['tuned'])} (see the report)"
     )
-    print(f"report: {out / 'report.md'}\nresults: {out / 'results.json'}")
+    print(f"  Monte Carlo ({mc['n']} arms): success untuned {rate(mc['untuned'])}, tuned {rate(mc['tuned'])}")
+    print(f"report: {out / 'report.md'} (and {out / 'report.html'}, self-contained)\nresults: {out / 'results.json'}")
     print("figures: " + ", ".join(str(out / f) for f in r["figures"]))
     return 0
 
@@ -1214,8 +1219,29 @@ def _parse(parser: argparse.ArgumentParser, argv: Sequence[str] | None) -> argpa
     return args
 
 
+def _process_start() -> float:
+    """The `time.perf_counter()` value at which this process started, read from Linux's /proc
+    (the start time in clock ticks since boot, against the uptime); elsewhere, now."""
+    import os
+    import time
+
+    now = time.perf_counter()
+    try:
+        with open("/proc/self/stat") as f:
+            ticks = float(f.read().rsplit(")", 1)[1].split()[19])  # field 22, starttime
+        with open("/proc/uptime") as f:
+            uptime = float(f.read().split()[0])
+        age = uptime - ticks / os.sysconf("SC_CLK_TCK")
+    except (OSError, ValueError, IndexError):
+        return now
+    return now - max(age, 0.0)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Run `scarajax ARGS`; returns the exit status (0 done, 1 a run diverged, 2 invalid input)."""
+    import time
+
+    started = time.perf_counter()  # the demo's timing table counts the start-up from here
     parser = build_parser()
     import jax
 
@@ -1228,6 +1254,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             args = _apply_config(parser, argv, args)
         _check_args(args)
         args.command_line = list(sys.argv) if argv is None else ["scarajax", *argv]  # for the provenance
+        args.started = _process_start() if argv is None else started  # the program's start, or this call's
         _enable_precision(args)
         return int(args.func(args) or 0)
     except _UsageError as err:

@@ -271,15 +271,29 @@ def sweep(
 
 
 _LABELS = {
-    "rms_error": "RMS tracking error",
-    "max_error": "max tracking error",
-    "final_error": "final tracking error",
+    "rms_error": "RMS tracking error (rad)",
+    "max_error": "max tracking error (rad)",
+    "final_error": "final tracking error (rad)",
     "peak_torque": "peak torque (N m)",
-    "diverged": "diverged",
-    "success": "success",
-    "solver_ok": "solver ok",
+    "diverged": "diverged (1 = yes)",
+    "success": "success (1 = yes)",
+    "solver_ok": "solver ok (1 = yes)",
     "t_diverged": "time of divergence (s)",
 }
+
+# Units of the grid axes in the heat map's labels: the plant's fields, and the gains of the
+# controllers whose gains have one unit (computed torque's Kp, Kd act on the acceleration).
+_PLANT_UNITS = dict(
+    l1="m", l2="m", d1="m", d2="m", m1="kg", m2="kg", I1="kg m^2", I2="kg m^2", D1="N m s/rad", D2="N m s/rad",
+    g="m/s^2",
+)  # fmt: skip
+_GAIN_UNITS = {
+    "ComputedTorque": dict(Kp="1/s^2", Kd="1/s"),
+    "GravityPD": dict(Kp="N m/rad", Kd="N m s/rad"),
+    "SlidingMode": dict(Lambda="1/s"),
+    "Adaptive": dict(Lambda="1/s", K_D="N m s/rad"),
+}
+_MAX_LOG_TICKS = 6  # labelled ticks on a log axis: more overlap at the figure's width
 
 
 def plot_heatmap(
@@ -315,7 +329,26 @@ def plot_heatmap(
     label = _LABELS.get(metric, metric)
 
     def axis_label(name):
-        return f"{name} (x nominal)" if name in result.relative else name
+        if name in result.relative:
+            return f"{name} (x nominal)"
+        field = name.split(".", 1)[1] if name.startswith(("plant.", "controller.")) else name
+        units = {**_GAIN_UNITS.get(result.config.get("controller", ""), {}), "reference.T": "s", **_PLANT_UNITS}
+        unit = units.get(field)
+        return f"{name} ({unit})" if unit else name
+
+    def plain(x):  # 3 significant digits, without an exponent between 1e-3 and 1e5 (1590, not 1.59e+03)
+        if x == 0 or not 1e-3 <= abs(x) < 1e5:
+            return f"{x:.3g}"
+        return np.format_float_positional(x, precision=3, unique=False, fractional=False, trim="-")
+
+    def log_ticks(axis, v):  # the grid's own values as ticks, plain numbers, no crowded minor labels
+        from matplotlib.ticker import FixedLocator, FuncFormatter, NullFormatter
+
+        v = np.asarray(v, np.float64)
+        step = -(-(v.size - 1) // (_MAX_LOG_TICKS - 1)) if v.size > _MAX_LOG_TICKS else 1  # ceil
+        axis.set_major_locator(FixedLocator(v[::step]))
+        axis.set_major_formatter(FuncFormatter(lambda x, _: plain(x)))
+        axis.set_minor_formatter(NullFormatter())
 
     def geometric(v):  # positive values evenly spaced on a log scale over a decade or more
         v = np.asarray(v, np.float64)
@@ -346,8 +379,10 @@ def plot_heatmap(
         ax.set_ylabel(axis_label(names[0]))
         if geometric(x):
             ax.set_xscale("log")
+            log_ticks(ax.xaxis, x)
         if geometric(y):
             ax.set_yscale("log")
+            log_ticks(ax.yaxis, y)
     else:
         x = result.axes[names[0]]
         ax.plot(x, np.where(diverged, np.nan, z), "o-", label=label)
@@ -359,11 +394,13 @@ def plot_heatmap(
             ax.set_yscale("log")
         if geometric(x):
             ax.set_xscale("log")
+            log_ticks(ax.xaxis, x)
         ax.set_xlabel(axis_label(names[0]))
         ax.set_ylabel(label)
         ax.legend(loc="best")
         ax.grid(True, alpha=0.3)
-    ax.set_title(title if title is not None else f"{label} ({result.config.get('controller', '')})")
+    controller = result.config.get("controller", "")
+    ax.set_title(title if title is not None else f"{label}{': ' + controller if controller else ''}")
     path = Path(path)
     fig.savefig(path, dpi=110)
     return path
