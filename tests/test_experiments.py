@@ -238,6 +238,23 @@ def test_control_robust_adaptive(tmp_path):
         assert runs[name]["max_error_late_rad"] < fixed["max_error_late_rad"] / 2, name
 
 
+@pytest.mark.slow  # three controllers on random arms, one compile: about 80 s
+def test_mrac_comparison(tmp_path):
+    result = _run("mrac_comparison", tmp_path)
+    _figures_written(result, tmp_path, 2)
+    s = result["summary"]
+    mrac, sl, st = s["MRAC"], s["Slotine-Li adaptive"], s["self-tuning (RLS + CT)"]
+    assert all(r["n_diverged"] == 0 for r in s.values())
+    assert mrac["V_max_rise_rel"]["max"] <= 1e-6  # V never grows (to RK4's error)
+    assert mrac["q_m_vs_q_des_late_rad"]["max"] < 1e-6  # the model settles on the others' reference
+    # the model starts where the arm starts: no start-up error to its own reference, and a
+    # smaller excursion of the estimate and of the torque than Slotine-Li's on the same arms
+    for other in (sl, st):
+        assert mrac["rms_error_own_rad"]["max"] < other["rms_error_own_rad"]["median"] / 5
+    assert mrac["param_rel_error_max"]["max"] < sl["param_rel_error_max"]["median"]
+    assert mrac["peak_torque_start_Nm"]["max"] < sl["peak_torque_start_Nm"]["max"]
+
+
 @pytest.mark.slow
 def test_gain_tuning(tmp_path):
     result = _run("gain_tuning", tmp_path)
