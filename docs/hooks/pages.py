@@ -1,11 +1,11 @@
 """MkDocs hook: the API reference and the experiment pages, generated at build time, so that a
 new public name, module or experiment script appears on the site without editing it.
 
-- API reference: one page per module that defines a name re-exported by `scarajax/__init__.py`
-  or `scarajax/control/__init__.py` (read from the source: each `from .x import name as name`,
-  followed through sub-packages), rendered by mkdocstrings (`::: scarajax.module`), and an
-  index page linking every public name to its entry (a name with no entry fails the strict
-  build).
+- API reference: one page per public module (no leading underscore), rendered by mkdocstrings
+  (`::: scarajax.module`): first the modules that define the names re-exported by
+  `scarajax/__init__.py` and `scarajax/control/__init__.py` (read from the source: each
+  `from .x import name as name`, followed through sub-packages), then the others; and an index
+  page linking every public name to its entry (a name with no entry fails the strict build).
 - Experiments: one page per script `experiments/<name>.py` (not `_*.py`), from the script's
   module docstring, with how to run it and the figures committed under
   `docs/figures/<name>/` (if any), each with the caption in the `.txt` file of its name.
@@ -120,12 +120,13 @@ def _api_index() -> str:
     for facade, names in public_names().items():
         lines += ["", f"## `{facade}`", "", "| name | defined in |", "| --- | --- |"]
         for name, module in names:
-            lines.append(f"| [`{name}`][{module}.{name}] | [`{module}`]({_api_path(module)[4:]}) |")
+            page = Path(_api_path(module)).name  # a sibling of the index
+            lines.append(f"| [`{name}`][{module}.{name}] | [`{module}`]({page}) |")
     return "\n".join(lines) + "\n"
 
 
 def _api_path(module: str) -> str:
-    return f"api/{module.removeprefix('scarajax.') if module != 'scarajax' else 'scarajax'}.md"
+    return f"api/{module.removeprefix('scarajax.')}.md"
 
 
 def _doc(script: str) -> str:
@@ -145,6 +146,8 @@ def experiment_page(script: str, docs_dir: Path) -> str:
         f"python experiments/{script}.py",
         f"python experiments/{script}.py --quick",
         "```",
+        "",
+        "What the experiments measured, where the README reports it, is on the [results](../results.md) page.",
         "",
     ]
     if rest.strip():
