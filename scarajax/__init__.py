@@ -1,5 +1,9 @@
 """scarajax: a differentiable JAX toolkit for the 2-DOF planar (SCARA-type) arm."""
 
+from .animation import ArmAnimation as ArmAnimation
+from .animation import animate as animate
+from .animation import arm_animation as arm_animation
+from .cache import enable_compilation_cache as enable_compilation_cache
 from .control import Adaptive as Adaptive
 from .control import ComputedTorque as ComputedTorque
 from .control import Controller as Controller
@@ -99,6 +103,7 @@ from .params import stack_params as stack_params
 from .params import unstack_params as unstack_params
 from .params import validate_params as validate_params
 from .pipeline import run_demo as run_demo
+from .provenance import provenance as provenance
 from .reaction_forces import inverse_dynamics_reaction_forces as inverse_dynamics_reaction_forces
 from .regressor import regressor as regressor
 from .sequential import identify_sequential as identify_sequential

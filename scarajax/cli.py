@@ -49,6 +49,22 @@ def _enable_precision(args: argparse.Namespace) -> None:
     jax.config.update("jax_enable_x64", not getattr(args, "float32", False))
 
 
+def _enable_cache(args: argparse.Namespace) -> None:
+    """The persistent compilation cache (`scarajax.cache`), unless `--no-cache`,
+    `SCARAJAX_CACHE=off`, or a cache is already configured (JAX's own setting is kept). A cache
+    directory that cannot be made is a note, not a failure: the run compiles as usual."""
+    import jax
+
+    from .cache import enable_compilation_cache
+
+    if getattr(args, "no_cache", False) or jax.config.jax_compilation_cache_dir:
+        return
+    try:
+        enable_compilation_cache()
+    except OSError as err:
+        print(f"scarajax: note: no compilation cache ({err})", file=sys.stderr)
+
+
 def _cmd_info(args: argparse.Namespace) -> int:
     import numpy as np
 
@@ -554,30 +570,11 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     return 0
 
 
-def _divergence(tr, *, max_state: float = 1e4) -> str | None:
-    """Why and when one run failed (`None` if it did not): the first saved time at which the
-    state was non-finite or left `|q|, |qd| <= max_state` (the bound of `simulate`)."""
-    import numpy as np
-
-    if not bool(tr.diverged) and bool(tr.solver_ok):
-        return None
-    q, qd, t = np.asarray(tr.q), np.asarray(tr.qd), np.asarray(tr.t)
-    finite = np.all(np.isfinite(q), -1) & np.all(np.isfinite(qd), -1)
-    bounded = finite & (np.max(np.abs(q), -1) <= max_state) & (np.max(np.abs(qd), -1) <= max_state)
-    if not bounded.all():
-        k = int(np.argmax(~bounded))
-        why = "the state became non-finite" if not finite[k] else f"the state left the bound |q|, |qd| <= {max_state:g}"
-        return f"diverged at t = {float(t[k]):.6g} s: {why}"
-    if bool(tr.diverged):
-        return "diverged between saved samples (the state or the controller's state left the bound)"
-    return "the ODE solver failed"
-
-
 def _cmd_simulate(args: argparse.Namespace) -> int:
     import jax.numpy as jnp
     import numpy as np
 
-    from .metrics import trajectory_metrics
+    from .metrics import failure_reason, trajectory_metrics
     from .params import default_arm
     from .simulation import Sensor, simulate
 
@@ -641,7 +638,7 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
         tr = simulate(
             p, c, q0, jnp.zeros(2), t1=args.t1, dt=args.dt, save_every=args.save_every, tau_max=tau_max, sensor=sensor
         )
-    failure = _divergence(tr)
+    failure = failure_reason(tr)
     result = dict(
         controller=args.controller,
         t1=args.t1,
@@ -1026,6 +1023,12 @@ def build_parser() -> argparse.ArgumentParser:
         epilog="exit status: 0 done; 1 the run diverged or its result is not finite (reported, metrics NaN); "
         "2 invalid arguments or input files (one line naming the flag, file, key or line; nothing written)",
     )
+    parser.add_argument(
+        "--no-cache",
+        action="store_true",
+        help="do not keep compiled programs in the persistent cache (default: on, in ~/.cache/scarajax/jax; "
+        "SCARAJAX_CACHE=off also turns it off, SCARAJAX_CACHE=DIR moves it)",
+    )
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     sub.required = True
 
@@ -1256,6 +1259,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         args.command_line = list(sys.argv) if argv is None else ["scarajax", *argv]  # for the provenance
         args.started = _process_start() if argv is None else started  # the program's start, or this call's
         _enable_precision(args)
+        _enable_cache(args)
         return int(args.func(args) or 0)
     except _UsageError as err:
         print(err, file=sys.stderr)

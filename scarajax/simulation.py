@@ -504,9 +504,24 @@ def _post(plant, controller, tau_max, t, y):
     return _saturate(tau, tau_max), controller.diagnostics(t, q, qd, z)
 
 
-def _solve_continuous(
-    vf, y0, n_steps, n_saves, save_every, dt, solver, stepsize_controller, max_steps, adjoint, t_start=0.0
-):
+class _Integration(NamedTuple):
+    """The diffrax pieces of a run, its defaults filled in (see [`RunConfig`][])."""
+
+    solver: diffrax.AbstractSolver
+    stepsize_controller: diffrax.AbstractStepSizeController
+    adjoint: diffrax.AbstractAdjoint
+
+
+def _integration(run: RunConfig) -> _Integration:
+    solver = RK4() if run.solver is None else run.solver
+    stepsize_controller = diffrax.ConstantStepSize() if run.stepsize_controller is None else run.stepsize_controller
+    if type(stepsize_controller) is diffrax.ConstantStepSize:
+        stepsize_controller = _ConstantSteps()  # the intended fixed-step grid (see the class)
+    adjoint = diffrax.RecursiveCheckpointAdjoint() if run.adjoint is None else run.adjoint
+    return _Integration(solver, stepsize_controller, adjoint)
+
+
+def _solve_continuous(vf, y0, run: RunConfig, how: _Integration, t_start=0.0):
     """Integrate save interval by save interval: a `lax.scan` over the intervals, one diffrax
     solve per interval ending in `SaveAt(t1=True)`.
 
@@ -516,6 +531,9 @@ def _solve_continuous(
     while final-state gradients were always right. The scan stores the saved states, which the
     backward pass needs anyway, and checkpointing runs within each interval.
     """
+    _, n_saves, _, dt = run.horizon
+    save_every, max_steps = run.save_every, run.max_steps
+    solver, stepsize_controller, adjoint = how
     dtype = jax.tree.leaves(y0)[0].dtype
     span = save_every * dt
     t_start = jnp.asarray(t_start, dtype)
@@ -656,35 +674,41 @@ def simulate_batch(
 def _simulate(plant, controller, q0, qd0, batch, run: RunConfig, t0=0.0, z0=None) -> Trajectory:
     # `t0` (may be traced) shifts the time axis: the run covers [t0, t0 + t1]; `z0` replaces
     # the controller's initial state (see `simulate`).
-    n_steps, n_saves, t1, dt = run.horizon
-    save_every, solver, stepsize_controller, adjoint = run.save_every, run.solver, run.stepsize_controller, run.adjoint
-    tau_max, sensor, max_state, max_steps = run.tau_max, run.sensor, run.max_state, run.max_steps
     controller = _ZeroTorque() if controller is None else controller
     if not isinstance(controller, Controller):
         raise ValueError(f"simulate: controller must be a scarajax Controller or None; got {type(controller).__name__}")
-    solver = RK4() if solver is None else solver
-    stepsize_controller = diffrax.ConstantStepSize() if stepsize_controller is None else stepsize_controller
-    if type(stepsize_controller) is diffrax.ConstantStepSize:
-        stepsize_controller = _ConstantSteps()  # the intended fixed-step grid (see the class)
-    adjoint = diffrax.RecursiveCheckpointAdjoint() if adjoint is None else adjoint
-    if sensor is not None and not isinstance(sensor, Sensor):
-        raise ValueError(f"simulate: sensor must be a Sensor or None; got {type(sensor).__name__}")
-
+    how = _integration(run)
+    if run.sensor is not None and not isinstance(run.sensor, Sensor):
+        raise ValueError(f"simulate: sensor must be a Sensor or None; got {type(run.sensor).__name__}")
     if batch is None:
-        ax_p = ax_c = ax_q = ax_qd = None
-        B = None
         q0, qd0 = _state(q0, "q0"), _state(qd0, "qd0")
     else:
         (ax_p, ax_c, ax_q, ax_qd), B = batch
         q0 = _state(q0, "q0", "simulate_batch", (B, 2) if ax_q is not None else (2,))
         qd0 = _state(qd0, "qd0", "simulate_batch", (B, 2) if ax_qd is not None else (2,)).astype(q0.dtype)
-        if sensor is None and not isinstance(stepsize_controller, (diffrax.ConstantStepSize, diffrax.StepTo)):
+        if run.sensor is None and not isinstance(how.stepsize_controller, (diffrax.ConstantStepSize, diffrax.StepTo)):
             # adaptive steps: every member its own solve (module docstring, "Batches")
             def one(p, c, a, b):
                 return _simulate(p, c, a, b, None, run, t0, z0)
 
             traj = jax.vmap(one, in_axes=(ax_p, ax_c, ax_q, ax_qd), axis_size=B)(plant, controller, q0, qd0)
             return eqx.tree_at(lambda tr: tr.t, traj, traj.t[0])  # the time axis is shared
+    y0 = _initial_state(controller, q0, qd0, batch, z0)
+    if run.sensor is None:
+        ts, ys, tau, info, solver_ok = _run_continuous(plant, controller, y0, batch, run, how, t0)
+    else:
+        t0_value = concrete_or_none(t0)
+        if t0_value is None or np.ndim(t0_value) != 0 or float(t0_value) != 0:
+            raise ValueError(
+                "simulate: a sampled-data run (with a sensor) starts at t0 = 0; resuming at another or a traced "
+                f"t0 is supported in continuous mode only; got t0={t0!r}"
+            )
+        ts, ys, tau, info, solver_ok = _solve_sampled(plant, controller, y0, batch, run, how)
+    return _trajectory(plant, controller, batch, run, ts, ys, tau, info, solver_ok)
+
+
+def _initial_state(controller, q0, qd0, batch, z0):
+    """`(q0, qd0, z0)`, the controller's initial state from its `init_state` unless `z0` is given."""
 
     def init(c, a, b):
         return (a, b, c.init_state(a, b))
@@ -692,6 +716,7 @@ def _simulate(plant, controller, q0, qd0, batch, run: RunConfig, t0=0.0, z0=None
     if batch is None:
         y0 = init(controller, q0, qd0)
     else:
+        (_, ax_c, ax_q, ax_qd), B = batch
         y0 = jax.vmap(init, in_axes=(ax_c, ax_q, ax_qd), axis_size=B)(controller, q0, qd0)
     if z0 is not None:
         if jax.tree.structure(z0) != jax.tree.structure(y0[2]):
@@ -701,57 +726,44 @@ def _simulate(plant, controller, q0, qd0, batch, run: RunConfig, t0=0.0, z0=None
         if want != got:
             raise ValueError(f"simulate: z0 must have the shapes of the controller's init_state {want}; got {got}")
         y0 = (y0[0], y0[1], jax.tree.map(lambda a, b: jnp.asarray(b, a.dtype), y0[2], z0))
+    return y0
 
-    if sensor is None:
-        lead = () if batch is None else (B,)
-        layout = _Layout.of(y0, len(lead))
 
-        def vf_single(t, cols, p, c):
-            return _continuous_field(p, c, tau_max, max_state, layout)(t, cols)
+def _run_continuous(plant, controller, y0, batch, run: RunConfig, how: _Integration, t0):
+    """Continuous-time control: one diffrax solve of the arm (or the whole batch) and the
+    controller's state; the torque and diagnostics recomputed at the saved states."""
+    tau_max, max_state = run.tau_max, run.max_state
+    lead = () if batch is None else (batch[1],)
+    layout = _Layout.of(y0, len(lead))
 
-        if batch is None:
-            vf = lambda t, y, args: vf_single(t, y, plant, controller)  # noqa: E731
-        else:
-            vmapped = jax.vmap(vf_single, in_axes=(None, 0, ax_p, ax_c))
-            vf = lambda t, y, args: vmapped(t, y, plant, controller)  # noqa: E731
-        cols0 = layout.split(y0, lead)
-        ts, ys, solver_ok = _solve_continuous(
-            vf, cols0, n_steps, n_saves, save_every, dt, solver, stepsize_controller, max_steps, adjoint, t0
-        )
-        ys = layout.merge(ys, (n_saves + 1, *lead))
+    def vf_single(t, cols, p, c):
+        return _continuous_field(p, c, tau_max, max_state, layout)(t, cols)
 
-        def post(p, c, yy):
-            return jax.vmap(lambda t, y: _post(p, c, tau_max, t, y))(ts, yy)
-
-        if batch is None:
-            tau, info = post(plant, controller, ys)
-        else:
-            ys = jax.tree.map(lambda a: jnp.swapaxes(a, 0, 1), ys)  # (time, batch) -> (batch, time)
-            tau, info = jax.vmap(post, in_axes=(ax_p, ax_c, 0))(plant, controller, ys)
-            solver_ok = jnp.broadcast_to(solver_ok, (B,))
+    if batch is None:
+        vf = lambda t, y, args: vf_single(t, y, plant, controller)  # noqa: E731
     else:
-        t0_value = concrete_or_none(t0)
-        if t0_value is None or np.ndim(t0_value) != 0 or float(t0_value) != 0:
-            raise ValueError(
-                "simulate: a sampled-data run (with a sensor) starts at t0 = 0; resuming at another or a traced "
-                f"t0 is supported in continuous mode only; got t0={t0!r}"
-            )
-        ts, ys, tau, info, solver_ok = _solve_sampled(
-            plant,
-            controller,
-            sensor,
-            y0,
-            batch,
-            n_saves,
-            save_every,
-            dt,
-            solver,
-            stepsize_controller,
-            tau_max,
-            max_state,
-            adjoint,
-            max_steps,
-        )
+        (ax_p, ax_c, _, _), B = batch
+        vmapped = jax.vmap(vf_single, in_axes=(None, 0, ax_p, ax_c))
+        vf = lambda t, y, args: vmapped(t, y, plant, controller)  # noqa: E731
+    ts, ys, solver_ok = _solve_continuous(vf, layout.split(y0, lead), run, how, t0)
+    ys = layout.merge(ys, (run.horizon.n_saves + 1, *lead))
+
+    def post(p, c, yy):
+        return jax.vmap(lambda t, y: _post(p, c, tau_max, t, y))(ts, yy)
+
+    if batch is None:
+        tau, info = post(plant, controller, ys)
+    else:
+        ys = jax.tree.map(lambda a: jnp.swapaxes(a, 0, 1), ys)  # (time, batch) -> (batch, time)
+        tau, info = jax.vmap(post, in_axes=(ax_p, ax_c, 0))(plant, controller, ys)
+        solver_ok = jnp.broadcast_to(solver_ok, (B,))
+    return ts, ys, tau, info, solver_ok
+
+
+def _trajectory(plant, controller, batch, run: RunConfig, ts, ys, tau, info, solver_ok) -> Trajectory:
+    """The `Trajectory` of a solved run: divergence flags, the torque convention, the target
+    and the tracking errors (true and measured) at the saved times."""
+    sensor, save_every, max_state = run.sensor, run.save_every, run.max_state
 
     def diverged_of(yy, tt):
         # a non-finite applied torque (a NaN target or gain) also counts: the run means nothing
@@ -782,6 +794,7 @@ def _simulate(plant, controller, q0, qd0, batch, run: RunConfig, t0=0.0, z0=None
     if batch is None:
         target, e, e_m = tracked(plant, controller, q, 0)
     else:
+        (ax_p, ax_c, _, _), B = batch
         target, e, e_m = jax.vmap(tracked, in_axes=(ax_p, ax_c, 0, 0))(plant, controller, q, jnp.arange(B))
     return Trajectory(
         t=ts,
@@ -799,23 +812,12 @@ def _simulate(plant, controller, q0, qd0, batch, run: RunConfig, t0=0.0, z0=None
     )
 
 
-def _solve_sampled(
-    plant,
-    controller,
-    sensor,
-    y0,
-    batch,
-    n_saves,
-    save_every,
-    dt,
-    solver,
-    stepsize_controller,
-    tau_max,
-    max_state,
-    adjoint,
-    max_steps=None,
-):
+def _solve_sampled(plant, controller, y0, batch, run: RunConfig, how: _Integration):
     """Digital control with zero-order hold: scan over samples, diffrax over each interval."""
+    _, n_saves, _, dt = run.horizon
+    sensor, save_every, tau_max, max_state = run.sensor, run.save_every, run.tau_max, run.max_state
+    max_steps = run.max_steps
+    solver, stepsize_controller, adjoint = how
     dtype = jax.tree.leaves(y0)[0].dtype
     if max_steps is not None:
         max_steps_sampled = max_steps  # per sample interval

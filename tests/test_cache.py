@@ -1,0 +1,76 @@
+"""The persistent compilation cache of the command line and `enable_compilation_cache`."""
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import jax
+import pytest
+
+from scarajax.cache import default_cache_dir, enable_compilation_cache
+
+
+def test_default_dir_follows_the_environment(monkeypatch, tmp_path):
+    monkeypatch.delenv("SCARAJAX_CACHE", raising=False)
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
+    assert default_cache_dir() == tmp_path / "scarajax" / "jax"
+    monkeypatch.setenv("SCARAJAX_CACHE", str(tmp_path / "elsewhere"))
+    assert default_cache_dir() == tmp_path / "elsewhere"
+    for off in ("off", "OFF", "0", "no", "false"):
+        monkeypatch.setenv("SCARAJAX_CACHE", off)
+        assert default_cache_dir() is None
+
+
+def test_enable_sets_jax_and_restores(monkeypatch, tmp_path):
+    before = (jax.config.jax_compilation_cache_dir, jax.config.jax_persistent_cache_min_compile_time_secs)
+    try:
+        monkeypatch.setenv("SCARAJAX_CACHE", "off")
+        assert enable_compilation_cache() is None
+        assert jax.config.jax_compilation_cache_dir == before[0]  # off: nothing changed
+        where = enable_compilation_cache(tmp_path / "c", min_compile_time_s=0.25)
+        assert where == tmp_path / "c" and where.is_dir()
+        assert jax.config.jax_compilation_cache_dir == str(where)
+        assert jax.config.jax_persistent_cache_min_compile_time_secs == 0.25
+    finally:
+        jax.config.update("jax_compilation_cache_dir", before[0])
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", before[1])
+
+
+def test_bad_arguments_are_named(tmp_path):
+    with pytest.raises(ValueError, match=r"min_compile_time_s must be >= 0; got -1"):
+        enable_compilation_cache(tmp_path, min_compile_time_s=-1)
+    with pytest.raises(ValueError, match=r"min_compile_time_s must be a number; got True"):
+        enable_compilation_cache(tmp_path, min_compile_time_s=True)
+    blocker = tmp_path / "file"
+    blocker.write_text("x")
+    with pytest.raises(OSError, match=r"cannot create the cache directory .*file/sub"):
+        enable_compilation_cache(blocker / "sub")
+
+
+def _cli(args, home: Path, **env):
+    exe = Path(sys.executable).with_name("scarajax")
+    clean = {k: v for k, v in os.environ.items() if not k.startswith(("JAX_", "SCARAJAX_"))}
+    return subprocess.run(
+        [str(exe), *args], capture_output=True, text=True, env={**clean, "HOME": str(home), **env}, timeout=600
+    )
+
+
+@pytest.mark.slow
+def test_the_command_line_keeps_its_programs_in_the_user_cache(tmp_path):
+    """A fresh HOME: the first run fills ~/.cache/scarajax/jax; `--no-cache` and
+    `SCARAJAX_CACHE=off` leave it untouched; an unusable cache directory is a note, not a failure."""
+    args = ["simulate", "--controller", "gravity_pd", "--t1", "0.05"]
+    r = _cli(["--no-cache", *args], tmp_path)
+    assert r.returncode == 0, r.stderr
+    assert not (tmp_path / ".cache" / "scarajax").exists()
+    r = _cli(args, tmp_path, SCARAJAX_CACHE="off")
+    assert r.returncode == 0, r.stderr
+    assert not (tmp_path / ".cache" / "scarajax").exists()
+    r = _cli(args, tmp_path)
+    assert r.returncode == 0, r.stderr
+    entries = list((tmp_path / ".cache" / "scarajax" / "jax").iterdir())
+    assert len(entries) > 5, entries
+    (tmp_path / "blocked").write_text("x")
+    r = _cli(args, tmp_path, SCARAJAX_CACHE=str(tmp_path / "blocked" / "c"))
+    assert r.returncode == 0 and "note: no compilation cache" in r.stderr, r.stderr
