@@ -44,6 +44,7 @@ exclude_docs: |
 
 markdown_extensions:
   - admonition
+  - mdx_breakless_lists  # a list right after a line of text, as the docstrings (and GitHub) write it
   - attr_list
   - tables
   - toc:
