@@ -37,11 +37,13 @@ def require_single(p, func: str) -> None:
         )
 
 
-def as_float(x: ArrayLike) -> Array:
+def as_float(x: ArrayLike, *, strong: bool = False) -> Array:
     """`x` as a JAX array of a floating dtype: floats keep theirs, integers and booleans become
-    the default float (float64 with x64 enabled, else float32)."""
+    the default float (float64 with x64 enabled, else float32). `strong=True` also drops JAX's
+    weak typing of a Python scalar, so the value keeps its dtype in arithmetic with others."""
     x = jnp.asarray(x)
-    return x if jnp.issubdtype(x.dtype, jnp.floating) else x.astype(jnp.result_type(float))
+    x = x if jnp.issubdtype(x.dtype, jnp.floating) else x.astype(jnp.result_type(float))
+    return jnp.asarray(x, x.dtype) if strong else x
 
 
 def check_key(key, func: str) -> None:

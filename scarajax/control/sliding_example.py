@@ -63,13 +63,11 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Bool, Complex, Float
 
-from .._checks import concrete_or_none
+from .._checks import as_float, concrete_or_none
 
 
-def _float(x) -> Array:
-    x = jnp.asarray(x)
-    dtype = x.dtype if jnp.issubdtype(x.dtype, jnp.floating) else jnp.result_type(float)
-    return jnp.asarray(x, dtype)  # an explicit dtype: not weakly typed
+def _strong_float(x) -> Array:
+    return as_float(x, strong=True)  # an explicit dtype: not weakly typed
 
 
 class SlidingEigen(NamedTuple):
@@ -113,10 +111,10 @@ class SecondOrderSlidingExample(eqx.Module):
     `alpha <= 0` or `boundary_layer < 0`.
     """
 
-    a: Float[Array, ""] = eqx.field(converter=_float)
-    k: Float[Array, ""] = eqx.field(converter=_float)
-    alpha: Float[Array, ""] = eqx.field(converter=_float)
-    boundary_layer: Float[Array, ""] = eqx.field(converter=_float, default=0.0)
+    a: Float[Array, ""] = eqx.field(converter=_strong_float)
+    k: Float[Array, ""] = eqx.field(converter=_strong_float)
+    alpha: Float[Array, ""] = eqx.field(converter=_strong_float)
+    boundary_layer: Float[Array, ""] = eqx.field(converter=_strong_float, default=0.0)
 
     def __check_init__(self):
         for name in ("a", "k", "alpha", "boundary_layer"):
