@@ -44,7 +44,6 @@ exclude_docs: |
 
 markdown_extensions:
   - admonition
-  - mdx_breakless_lists  # a list right after a line of text, as the docstrings (and GitHub) write it
   - attr_list
   - tables
   - toc:
@@ -72,6 +71,8 @@ plugins:
         python:
           paths: ["."]
           options:
+            extensions:
+              - docs/hooks/docstring_lists.py:DocstringLists
             docstring_style: null
             show_root_heading: false
             show_root_toc_entry: false

@@ -293,3 +293,22 @@ def test_every_experiment_has_a_page_and_figures_are_small():
     page = pages.experiment_page("kinematics", ROOT / "docs")
     assert "python experiments/kinematics.py --quick" in page
     assert all(f"figures/kinematics/{f.name}" in page for f in figures if f.parent.name == "kinematics")
+
+
+@pytest.mark.parametrize(
+    ("text", "expected"),
+    [
+        ("**Arguments:**\n- `a`: x\n  more\n- `b`: y", "**Arguments:**\n\n- `a`: x\n  more\n- `b`: y"),
+        ("tracked by\n- `x`: y", "tracked by\n\n- `x`: y"),
+        ("L\\,\\dot q\n- \\partial_q L + D\\dot q$", "L\\,\\dot q\n- \\partial_q L + D\\dot q$"),  # a wrapped formula
+        ("$$a = b\nc:\n- d$$", "$$a = b\nc:\n- d$$"),
+        ("```\nx:\n- y\n```", "```\nx:\n- y\n```"),
+        ("Text.\n\n- `a`: x", "Text.\n\n- `a`: x"),
+    ],
+)
+def test_docstring_lists_become_lists_and_formulas_stay(text, expected):
+    pytest.importorskip("griffe", reason="the docs extra")
+    spec = importlib.util.spec_from_file_location("docstring_lists", ROOT / "docs" / "hooks" / "docstring_lists.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    assert mod.separate_lists(text) == expected
