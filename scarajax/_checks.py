@@ -62,3 +62,23 @@ def check_count(x, name: str, func: str, *, minimum: int = 1) -> int:
     if isinstance(x, bool) or not isinstance(x, (int, np.integer)) or x < minimum:
         raise ValueError(f"{func}: {name} must be an integer >= {minimum}; got {name}={x!r}")
     return int(x)
+
+
+def given_settings(cls: type, obj, keywords: dict, func: str, *, arg: str, allowed, what: str):
+    """The pattern "a settings object, or its fields as keywords" (`simulate(run=...)` or
+    `simulate(t1=..., dt=...)`): unknown keywords are a `TypeError`; `obj` given is checked to
+    be a `cls` and returned (giving keywords too is an error); `None` means: build one from
+    `keywords`. `arg` names the argument, `what` the settings in the messages."""
+    unknown = sorted(set(keywords) - set(allowed))
+    if unknown:
+        raise TypeError(f"{func}: unexpected keyword argument(s) {unknown}; {what} are {list(allowed)}")
+    if obj is None:
+        return None
+    if not isinstance(obj, cls):
+        article = "an" if cls.__name__[0] in "AEIOU" else "a"
+        raise ValueError(f"{func}: {arg} must be {article} {cls.__name__}; got {type(obj).__name__}")
+    if keywords:
+        raise ValueError(
+            f"{func}: give the {what} as {arg}={cls.__name__}(...) or as keywords, not both; got {sorted(keywords)}"
+        )
+    return obj

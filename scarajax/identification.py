@@ -99,7 +99,7 @@ import numpy as np
 import optax
 from jaxtyping import Array, ArrayLike, Float
 
-from ._checks import concrete_or_none
+from ._checks import concrete_or_none, given_settings
 from .dataset import Dataset
 from .diagnostics import (
     EXCITED_SNR,
@@ -910,17 +910,8 @@ def _output_error_options(options, settings: dict, func: str) -> OutputErrorOpti
     """`options` itself, or an `OutputErrorOptions` from the keywords `settings` (window 51 by
     default), named `func` in the messages."""
     fields = tuple(OutputErrorOptions.__dataclass_fields__)
-    unknown = sorted(set(settings) - set(fields))
-    if unknown:
-        raise TypeError(f"{func}: unexpected keyword argument(s) {unknown}; output-error settings are {list(fields)}")
-    if options is not None:
-        if not isinstance(options, OutputErrorOptions):
-            raise ValueError(f"{func}: options must be an OutputErrorOptions; got {type(options).__name__}")
-        if settings:
-            raise ValueError(
-                f"{func}: give the settings as options=OutputErrorOptions(...) or as keywords, not both; "
-                f"got {sorted(settings)}"
-            )
+    kw = dict(arg="options", allowed=fields, what="output-error settings")
+    if given_settings(OutputErrorOptions, options, settings, func, **kw) is not None:
         return options
     _check_steps(settings.get("steps"), func)
     if "residual_model" in settings:

@@ -56,7 +56,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Bool, Float, Int, PyTree
 
-from ._checks import as_float, concrete_or_none
+from ._checks import as_float, concrete_or_none, given_settings
 from .control.base import Controller, Target
 from .dynamics import forward_dynamics
 from .params import ArmParams
@@ -376,16 +376,7 @@ def as_run(run: RunConfig | None, options: dict[str, Any], func: str) -> RunConf
     """The run options of `func`: `run` itself, or a `RunConfig` built from the keywords
     `options` (checked with `func` named in the messages). Giving both, unknown keywords or
     neither `run` nor `t1`, `dt` is a clear error."""
-    unknown = sorted(set(options) - set(RUN_OPTIONS))
-    if unknown:
-        raise TypeError(f"{func}: unexpected keyword argument(s) {unknown}; run options are {list(RUN_OPTIONS)}")
-    if run is not None:
-        if not isinstance(run, RunConfig):
-            raise ValueError(f"{func}: run must be a RunConfig; got {type(run).__name__}")
-        if options:
-            raise ValueError(
-                f"{func}: give the run options as run=RunConfig(...) or as keywords, not both; got {sorted(options)}"
-            )
+    if given_settings(RunConfig, run, options, func, arg="run", allowed=RUN_OPTIONS, what="run options") is not None:
         return run
     missing = [k for k in ("t1", "dt") if k not in options]
     if missing:

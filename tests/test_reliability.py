@@ -322,7 +322,8 @@ def test_output_error_settings_are_checked_naming_the_function(short_log, settin
 
 
 def test_output_error_options_or_keywords_not_both(short_log):
-    with pytest.raises(ValueError, match=r"fit_output_error: give the settings as .* not both; got \['steps'\]"):
+    both = r"fit_output_error: give the output-error settings as options=OutputErrorOptions.* not both; got \['steps'\]"
+    with pytest.raises(ValueError, match=both):
         sj.fit_output_error(short_log, np.ones(7), dt=1e-2, options=sj.OutputErrorOptions(), steps=3)
     with pytest.raises(TypeError, match=r"fit_output_error: unexpected keyword argument\(s\) \['windw'\]"):
         sj.fit_output_error(short_log, np.ones(7), dt=1e-2, windw=41)
