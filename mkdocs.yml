@@ -1,6 +1,5 @@
 site_name: scarajax
 site_description: A differentiable JAX toolkit for the 2-DOF planar (SCARA-type) arm
-repo_name: scarajax
 docs_dir: docs
 strict: true
 
