@@ -225,6 +225,13 @@ def test_a_second_call_with_the_same_structure_does_not_retrace(setup, caplog):
     r4 = tuning.tune(c_a, p, LOSS, optax.adam(0.3), **kw)
     assert tuning.TRACES["gradient"] == traces["gradient"] and r4.compile_seconds > 0
     assert r4.loss_history[0] == r1.loss_history[0] and r4.loss_history[1] != r1.loss_history[1]
+    # a budget of rollouts stops early; every entry keeps its gains and its time
+    r5 = tuning.tune(c_a, p, LOSS, optax.adam(0.1), **{**kw, "steps": 10}, max_rollouts=3)
+    assert r5.rollouts == 3 and r5.rollouts_history.tolist() == [1, 2, 3]
+    np.testing.assert_array_equal(r5.loss_history, r3.loss_history)  # the same first two steps
+    assert len(r5.gains_history) == 3 and len(r5.seconds_history) == 3
+    np.testing.assert_allclose(r5.gains_history[0]["Kp"], c_a.Kp, rtol=1e-14)
+    assert np.all(np.diff(r5.seconds_history) >= 0)
 
 
 def test_fingerprint_tells_optimizers_apart():
@@ -250,3 +257,21 @@ def test_lbfgs_through_tune_counts_its_line_search(setup):
     assert r.final_loss == pytest.approx(float(jnp.mean(per)), rel=1e-10)
     with pytest.raises(ValueError, match="clip_norm"):
         tuning.tune(c, plants, LOSS, optax.lbfgs(), steps=1, clip_norm=1.0, t1=T1, dt=DT, q0=jnp.zeros(2))
+
+
+@pytest.mark.slow  # compiles a population evaluation and a plain rollout
+def test_population_loss_is_the_batch_loss_of_each_candidate(setup):
+    p, a, ref = setup
+    c = sj.ComputedTorque(ref, 0.9 * a, Kp=jnp.array([[25.0, 3.0], [3.0, 20.0]]), Kd=jnp.array([4.0, 4.0]))
+    plants = jax.vmap(lambda s: p.replace(m2=p.m2 * s, I2=p.I2 * s))(jnp.array([0.7, 1.0, 1.4]))
+    rng = np.random.default_rng(5)
+    Kp = [np.asarray(tuning.from_theta(jnp.asarray(np.tril(rng.normal(size=(2, 2)) + 3.0)))) for _ in range(3)]
+    values = {"Kp": np.stack(Kp), "Kd": np.exp(rng.uniform(0.5, 2.5, (3, 2)))}
+    kw = dict(t1=T1, dt=DT, save_every=SAVE)
+    got = tuning.population_loss(c, plants, LOSS, values, q0=jnp.zeros(2), risk="max", **kw)
+    for i in range(3):
+        ci = tuning.with_gains(c, {"Kp": values["Kp"][i], "Kd": values["Kd"][i]})
+        per = tuning.batch_loss(ci, plants, LOSS, jnp.zeros(2), jnp.zeros(2), **kw)
+        assert got[i] == pytest.approx(float(jnp.max(per)), rel=1e-12)
+    with pytest.raises(ValueError, match="shape"):
+        tuning.population_loss(c, plants, LOSS, {"Kp": np.ones((3, 2))}, q0=jnp.zeros(2), **kw)
