@@ -90,7 +90,7 @@ def arm_animation(
     r"""The animation of one run of `plant`, not yet written (see [`animate`][]).
 
     **Arguments:**
-    - `traj`: one run of [`simulate`][] (not a batch).
+    - `traj`: one run of [`scarajax.simulation.simulate`][] (not a batch).
     - `plant`: the simulated arm, an `ArmParams` (its link lengths draw the links).
     - `fps`: frames per second of simulated time; `max_frames`: at most this many frames.
     - `title`: the figure's title (default none); a diverged or failed run gets

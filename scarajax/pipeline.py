@@ -126,18 +126,33 @@ COMPILE_EVENTS = (
 )
 
 
-class _Stages:
-    """Wall time and compile time of each stage of the demo. Compile time is the sum of JAX's
-    `COMPILE_EVENTS` (from `jax.monitoring`) while the stage ran, so it is measured wherever
-    the compilation happens (inside `tune`, `identify` or `monte_carlo`), not estimated."""
+class StageClock:
+    """Wall time and compile time of each stage of the demo. Compile time is the time covered by
+    JAX's `COMPILE_EVENTS` (from `jax.monitoring`) while the stage ran, so it is measured wherever
+    the compilation happens (inside `tune`, `identify` or `monte_carlo`), not estimated. Events
+    nest (tracing a function traces the functions it calls, each reported), so the time is the
+    length of the union of the events' intervals, never their sum."""
 
     def __init__(self):
         self.rows: list[dict[str, Any]] = []
-        self.compile_s = 0.0
+        self.intervals: list[tuple[float, float]] = []
 
     def _listen(self, event: str, duration: float, **_) -> None:
         if event in COMPILE_EVENTS:
-            self.compile_s += duration
+            end = time.perf_counter()  # an event is reported when it ends
+            self.intervals.append((end - duration, end))
+
+    def compile_s(self, lo: float = -math.inf, hi: float = math.inf) -> float:
+        """Seconds within `[lo, hi]` covered by at least one compile event."""
+        total, reach = 0.0, -math.inf
+        for a, b in sorted((max(a, lo), min(b, hi)) for a, b in self.intervals):
+            if b <= a:
+                continue
+            if a > reach:
+                total, reach = total + (b - a), b
+            elif b > reach:
+                total, reach = total + (b - reach), b
+        return total
 
     @contextlib.contextmanager
     def listening(self):
@@ -149,9 +164,10 @@ class _Stages:
 
     @contextlib.contextmanager
     def stage(self, name: str):
-        t0, c0 = time.perf_counter(), self.compile_s
+        t0 = time.perf_counter()
         yield
-        self.rows.append(dict(stage=name, seconds=time.perf_counter() - t0, compile_s=self.compile_s - c0))
+        t1 = time.perf_counter()
+        self.rows.append(dict(stage=name, seconds=t1 - t0, span=(t0, t1)))
 
 
 def excitation_experiment(seconds: float, k_exc: Array, k_meas: Array):
@@ -210,12 +226,12 @@ def run_demo(
     """
     if not jax.config.jax_enable_x64:
         raise ValueError("run_demo: needs float64; call jax.config.update('jax_enable_x64', True) first")
-    stages = _Stages()
+    stages = StageClock()
     with stages.listening():
         return _run(Path(out), quick, seed, quiet, command, started, stages)
 
 
-def _run(out: Path, quick, seed, quiet, command, started, stages: _Stages) -> dict:
+def _run(out: Path, quick, seed, quiet, command, started, stages: StageClock) -> dict:
     t_start = time.perf_counter()
     out.mkdir(parents=True, exist_ok=True)
     mode = "quick" if quick else "full"
@@ -391,19 +407,20 @@ def _run(out: Path, quick, seed, quiet, command, started, stages: _Stages) -> di
         )
         figures.append("arm.gif")
     t_end = time.perf_counter()
-    rows = list(stages.rows)
+    rows = [dict(stage=r["stage"], seconds=r["seconds"], compile_s=stages.compile_s(*r["span"])) for r in stages.rows]
     if started is not None:
         up = dict(stage="start-up (JAX and the package imported, arguments checked)", seconds=t_start - started)
-        rows.insert(0, dict(up, compile_s=0.0))
+        rows.insert(0, dict(up, compile_s=stages.compile_s(hi=t_start)))
     total = t_end - (t_start if started is None else started)
+    compile_total = stages.compile_s(hi=t_end)
     rest = dict(
-        seconds=total - sum(r["seconds"] for r in rows), compile_s=stages.compile_s - sum(r["compile_s"] for r in rows)
+        seconds=total - sum(r["seconds"] for r in rows), compile_s=compile_total - sum(r["compile_s"] for r in rows)
     )
     rows.append(dict(stage="other (small computations between the stages)", **rest))
     timing = dict(
         stages=rows,
         total_s=total,
-        compile_s=stages.compile_s,
+        compile_s=compile_total,
         note="compile_s: time JAX spent tracing, lowering and compiling (jax.monitoring's compile events) "
         "within each stage's seconds; writing report.md, report.html and results.json follows the total",
     )

@@ -216,3 +216,28 @@ def test_heatmap_units_and_readable_log_ticks(monkeypatch, tmp_path, n):
     assert not any(t.get_text() for t in ax.get_xticklabels(minor=True))
     values = [float(t.get_text()) for t in labels]  # plain numbers at grid values
     assert all(np.min(np.abs(Kp - v) / v) < 5e-3 for v in values)
+
+
+def test_stage_clock_counts_compile_time_once():
+    """The demo's compile time: the union of JAX's nested compile events, inside the stage's wall
+    time; synthetic overlapping intervals are merged, not summed."""
+    import jax
+    import jax.numpy as jnp
+
+    from scarajax.pipeline import StageClock
+
+    clock = StageClock()
+    clock.intervals = [(0.0, 2.0), (1.0, 3.0), (5.0, 6.0), (5.2, 5.5)]
+    assert clock.compile_s() == pytest.approx(4.0) and clock.compile_s(1.5, 5.5) == pytest.approx(2.0)
+
+    clock = StageClock()
+    inner = jax.jit(lambda x: jnp.sin(x) * x)
+    outer = jax.jit(lambda x: jax.lax.fori_loop(0, 3, lambda i, y: inner(y) + i, x))
+    with clock.listening(), clock.stage("compile"):
+        outer(jnp.arange(5.0)).block_until_ready()
+    with clock.listening(), clock.stage("cached"):
+        outer(jnp.arange(5.0)).block_until_ready()
+    (first, cached) = clock.rows
+    assert 0 < clock.compile_s(*first["span"]) <= first["seconds"]
+    assert clock.compile_s(*cached["span"]) == 0  # compiled once
+    assert len(clock.intervals) >= 3  # nested events were reported, and counted once
