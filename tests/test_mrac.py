@@ -2,7 +2,9 @@
 the reference model's output, the Lyapunov function of the docstring's proof is
 non-increasing and its closed-form derivative is the derivative along the run, the estimate
 stays in the ellipsoid the proof bounds it to; the reference model against scipy.signal;
-exact model following; batching, gradients, float32, the CLI and bad gains."""
+exact model following; batching, gradients, float32, tuning, the CLI and bad gains."""
+
+import json
 
 import equinox as eqx
 import jax
@@ -12,6 +14,7 @@ import pytest
 from scipy import signal
 
 import scarajax as sj
+from scarajax.cli import main
 from scarajax.control import mrac_V, mrac_Vdot
 from scarajax.tuning import default_gains
 
@@ -279,3 +282,33 @@ def test_bad_gains_raise_naming_the_argument(kw, match):
     a_hat0 = args.pop("a_hat0")
     with pytest.raises(ValueError, match=match):
         sj.ModelReferenceAdaptive(COMMAND, a_hat0, **args)
+
+
+@pytest.mark.parametrize(
+    "flag,value", [("--reference-omega", "-1"), ("--reference-zeta", "0"), ("--reference-omega", "x")]
+)
+def test_cli_refuses_a_bad_reference_model(flag, value, capsys):
+    assert main(["simulate", "--controller", "mrac", flag, value]) == 2
+    err = capsys.readouterr().err
+    assert flag in err and "Traceback" not in err
+
+
+@pytest.mark.slow  # four commands, each compiling its own closed loop
+def test_cli_commands_run_mrac(tmp_path):
+    base = ["--controller", "mrac", "--model-error", "0.3", "--t1", "0.4", "--quiet"]
+    assert main(["simulate", *base, "--reference-omega", "25", "--out", str(tmp_path / "sim.json")]) == 0
+    sim = json.loads((tmp_path / "sim.json").read_text())
+    assert sim["controller"] == "mrac" and not sim["diverged"] and np.isfinite(sim["metrics"]["rms_error"])
+    tune = ["tune", *base, "--steps", "2", "--models", "2", "--out", str(tmp_path / "tune.json")]
+    assert main(tune) == 0
+    tuned = json.loads((tmp_path / "tune.json").read_text())
+    assert set(tuned["gains"]) == {"Lambda", "K_D", "Gamma"} and tuned["finite"]
+    mc = ["montecarlo", *base, "--n", "4", "--gains", str(tmp_path / "tune.json"), "--out", str(tmp_path / "mc.json")]
+    assert main(mc) == 0
+    summary = json.loads((tmp_path / "mc.json").read_text())["summary"]
+    assert summary["n"] == 4 and summary["n_failed"] == 0
+    sweep = ["sweep", *base, "--param", "omega_m=5,20", "--out", str(tmp_path / "sweep")]
+    assert main(sweep) == 0
+    cells = json.loads((tmp_path / "sweep" / "sweep.json").read_text())
+    assert cells["axes"] == {"omega_m": [5.0, 20.0]} and not cells["failed_cells"]
+    assert cells["values"][1] < cells["values"][0]  # a faster reference model lags the command less
