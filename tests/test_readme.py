@@ -99,10 +99,15 @@ def _refusal(command: str) -> str | None:
     return None
 
 
-@pytest.mark.parametrize("command", sorted(set(scarajax_commands(_text()))))
+def _pages_text() -> str:
+    """README and the site's own pages."""
+    return "\n".join([_text()] + [p.read_text("utf-8") for p in sorted((ROOT / "docs").rglob("*.md"))])
+
+
+@pytest.mark.parametrize("command", sorted(set(scarajax_commands(_pages_text()))))
 def test_every_shown_command_parses(command):
     why = _refusal(command)
-    assert why is None, f"README shows `{command}`, which the parser refuses: {why}"
+    assert why is None, f"README or docs/ shows `{command}`, which the parser refuses: {why}"
 
 
 def test_parse_check_catches_a_wrong_flag():
