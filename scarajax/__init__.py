@@ -4,9 +4,6 @@ from .animation import ArmAnimation as ArmAnimation
 from .animation import animate as animate
 from .animation import arm_animation as arm_animation
 from .cache import enable_compilation_cache as enable_compilation_cache
-from .animation import ArmAnimation as ArmAnimation
-from .animation import animate as animate
-from .animation import arm_animation as arm_animation
 from .control import Adaptive as Adaptive
 from .control import ComputedTorque as ComputedTorque
 from .control import Controller as Controller
@@ -106,7 +103,6 @@ from .params import stack_params as stack_params
 from .params import unstack_params as unstack_params
 from .params import validate_params as validate_params
 from .pipeline import run_demo as run_demo
-from .provenance import provenance as provenance
 from .provenance import provenance as provenance
 from .reaction_forces import inverse_dynamics_reaction_forces as inverse_dynamics_reaction_forces
 from .regressor import regressor as regressor

@@ -570,6 +570,17 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     return 0
 
 
+def _run_of(args: argparse.Namespace, sensor=None):
+    """The run options of a command (`--t1`, `--dt`, `--save-every`, `--tau-max`) as one
+    `RunConfig`, the same for simulate, tune, montecarlo and sweep."""
+    import jax.numpy as jnp
+
+    from .simulation import RunConfig
+
+    tau_max = None if args.tau_max is None else jnp.asarray(_vector(args.tau_max, "tau_max"))
+    return RunConfig(t1=args.t1, dt=args.dt, save_every=args.save_every, tau_max=tau_max, sensor=sensor)
+
+
 def _cmd_simulate(args: argparse.Namespace) -> int:
     import jax.numpy as jnp
     import numpy as np
@@ -609,7 +620,6 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     c = _controller(args.controller, args, a_hat, ref)
     if c is not None and args.gains:
         c = _with_gains_file(c, args.gains)
-    tau_max = None if args.tau_max is None else jnp.asarray(_vector(args.tau_max, "tau_max"))
     sensor = None
     if args.counts or args.angle_noise:
         import jax
@@ -635,9 +645,7 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
             f"simulating {args.controller} on the default arm for {args.t1:g} s (dt = {args.dt:g} s) ...",
             file=sys.stderr,
         )
-        tr = simulate(
-            p, c, q0, jnp.zeros(2), t1=args.t1, dt=args.dt, save_every=args.save_every, tau_max=tau_max, sensor=sensor
-        )
+        tr = simulate(p, c, q0, jnp.zeros(2), _run_of(args, sensor))
     failure = failure_reason(tr)
     result = dict(
         controller=args.controller,
@@ -766,7 +774,6 @@ def _cmd_tune(args: argparse.Namespace) -> int:
     )
     loss = TrackingError() + args.effort * Effort() + args.overshoot * Overshoot()
     q0 = jnp.asarray(_vector(args.start, "start"))
-    tau_max = None if args.tau_max is None else jnp.asarray(_vector(args.tau_max, "tau_max"))
     nb = 1 if plants.ndim == 1 else plants.shape[0]
     print(
         f"tuning {args.controller} over {nb} model(s) for {args.steps} steps "
@@ -784,12 +791,9 @@ def _cmd_tune(args: argparse.Namespace) -> int:
         plants,
         loss,
         optax.adam(args.lr),
+        run=_run_of(args),
         steps=args.steps,
-        t1=args.t1,
-        dt=args.dt,
         q0=q0,
-        save_every=args.save_every,
-        tau_max=tau_max,
         risk=args.risk,
         alpha=args.alpha,
         truncate=args.truncate,
@@ -833,7 +837,6 @@ def _cmd_montecarlo(args: argparse.Namespace) -> int:
     if args.gains:
         c = _with_gains_file(c, args.gains)
     unc = Uncertainty.all(args.uncertainty, payload_max=args.payload)
-    tau_max = None if args.tau_max is None else jnp.asarray(_vector(args.tau_max, "tau_max"))
     q0 = jnp.asarray(_vector(args.start, "start"))
     print(f"Monte Carlo: {args.controller} on {args.n} perturbed default arms ...", file=sys.stderr)
     _note(args, "compiling the Monte Carlo batch (once, on the first chunk) ...")
@@ -843,20 +846,16 @@ def _cmd_montecarlo(args: argparse.Namespace) -> int:
         unc,
         args.n,
         jax.random.key(args.seed),
-        t1=args.t1,
-        dt=args.dt,
-        save_every=args.save_every,
+        _run_of(args),
         q0=q0,
         chunk_size=min(args.chunk, args.n),
-        tau_max=tau_max,
         tolerance=args.tolerance,
         progress=not args.quiet,
     )
     s = r.summary
-    print(
-        f"success {s['success_rate']:.1%} ({s['n_success']}/{s['n']}), diverged {s['n_diverged']}, "
-        f"solver failed {s.get('n_solver_failed', 0)}"
-    )
+    from .pipeline import rate  # the demo's format of a success rate: 0.39 % (1/256)
+
+    print(f"success {rate(s)}, diverged {s['n_diverged']}, solver failed {s.get('n_solver_failed', 0)}")
     for m, st in s["metrics"].items():
         if st["mean"] is not None:
             print(f"  {m:12s} median {st['q50']:.4g}  95 % {st['q95']:.4g}  max {st['max']:.4g}")
@@ -943,7 +942,6 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
     grid = {name: make() for name, _, make in axes}
     a_hat = _model_a(args)
     c = _controller(args.controller, args, a_hat, _reference(args))
-    tau_max = None if args.tau_max is None else jnp.asarray(_vector(args.tau_max, "tau_max"))
     q0 = jnp.asarray(_vector(args.start, "start"))
     print(f"sweeping {' x '.join(f'{k} ({len(v)})' for k, v in grid.items())} as one batch ...", file=sys.stderr)
     _note(args, "compiling the sweep's batch (once, for the whole grid) ...")
@@ -951,12 +949,9 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
         c,
         default_arm(),
         grid,
-        t1=args.t1,
-        dt=args.dt,
-        save_every=args.save_every,
+        _run_of(args),
         q0=q0,
         metric=args.metric,
-        tau_max=tau_max,
     )
     out.mkdir(parents=True, exist_ok=True)
     from .files import atomic_path
