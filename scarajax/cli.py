@@ -970,7 +970,9 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
     print(f"figure {fig}")
     d = r.as_dict()
     d["failed_cells"] = np.argwhere(failed).tolist()  # grid indices of the diverged or failed runs
-    d["provenance"] = _provenance(args, {"--model": args.model}, **_used(args, c, a_hat))
+    used = _used(args, c, a_hat)
+    used["swept"] = list(grid)  # these fields of the plant or gains take the grid's values in each cell
+    d["provenance"] = _provenance(args, {"--model": args.model}, **used)
     _write_json(out / "sweep.json", d)
     return 0 if measured.size else EXIT_DIVERGED
 

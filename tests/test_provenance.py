@@ -50,7 +50,7 @@ def test_unreadable_input_is_named(tmp_path):
 
 
 @pytest.mark.slow  # two compiled command-line runs (about a minute on 2 cores)
-def test_tune_then_montecarlo_round_trip(tmp_path):
+def test_tune_then_montecarlo_round_trip(tmp_path, capsys):
     """`tune --out g.json` then `montecarlo --gains g.json --model m.json`: the readers accept
     files with a provenance object, and mc.json records the gains and model it used."""
     names = sj.BASE_PARAMETER_NAMES
@@ -65,6 +65,7 @@ def test_tune_then_montecarlo_round_trip(tmp_path):
     common = ["--quick", "--quiet", "--config", str(cfg), "--model", str(model)]
     argv = ["tune", *common, "--steps", "1", "--models", "2", "--seed", "7", "--out", str(gains)]
     assert main(argv) == 0
+    assert "compiling" not in capsys.readouterr().err  # --quiet
     g = json.loads(gains.read_text())
     p = g["provenance"]
     assert p["command"] == ["scarajax", *argv] and p["seed"] == 7
@@ -78,7 +79,10 @@ def test_tune_then_montecarlo_round_trip(tmp_path):
 
     mc = tmp_path / "mc.json"
     argv = ["montecarlo", *common, "--gains", str(gains), "--n", "3", "--chunk", "3", "--out", str(mc)]
+    argv.remove("--quiet")
     assert main(argv) == 0
+    err = capsys.readouterr().err  # the compile notice comes before the progress bar
+    assert "compiling the Monte Carlo batch" in err and err.index("compiling") < err.index("monte_carlo [")
     p = json.loads(mc.read_text())["provenance"]
     assert p["inputs"]["--gains"] == {"path": str(gains), "sha256": hashlib.sha256(gains.read_bytes()).hexdigest()}
     assert p["used"]["gains_file"] == str(gains) and p["used"]["model"]["source"] == str(model)
@@ -102,3 +106,13 @@ def test_simulate_log_then_identify(tmp_path):
     assert p["inputs"]["--data"]["sha256"] == hashlib.sha256(log.read_bytes()).hexdigest()
     assert p["used"]["method"] == "least_squares"
     assert np.allclose(read_model(est), [json.loads(est.read_text())["a"][k] for k in sj.BASE_PARAMETER_NAMES])
+
+
+@pytest.mark.slow  # a compiled command-line run
+def test_sweep_records_what_it_swept(tmp_path):
+    out = tmp_path / "sw"
+    argv = ["sweep", "--quick", "--quiet", "--param", "Kp=25,100", "--t1", "0.1", "--dt", "0.01", "--out", str(out)]
+    assert main(argv) == 0
+    p = json.loads((out / "sweep.json").read_text())["provenance"]
+    assert p["used"]["swept"] == ["Kp"] and p["used"]["controller"] == "computed_torque"
+    assert p["used"]["gains"]["Kd"] == [20.0, 20.0] and p["command"] == ["scarajax", *argv]
