@@ -625,8 +625,8 @@ def report(results: dict) -> str:
         ),
         "## Timing",
         "",
-        "Wall time of each stage; *compiling* is the part JAX spent tracing and compiling "
-        "(its compile events), which a second call in the same process would not repeat.",
+        "Wall time of each stage; *compiling* is the part of it JAX spent tracing, lowering and compiling "
+        "(the time its compile events cover), the cost of a first call that later calls reuse.",
         "",
         "| stage | seconds | of which compiling |",
         "|---|---|---|",

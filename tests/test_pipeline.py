@@ -6,6 +6,7 @@ import base64
 import io
 import json
 import re
+from pathlib import Path
 
 import pytest
 from PIL import Image
@@ -241,3 +242,48 @@ def test_stage_clock_counts_compile_time_once():
     assert 0 < clock.compile_s(*first["span"]) <= first["seconds"]
     assert clock.compile_s(*cached["span"]) == 0  # compiled once
     assert len(clock.intervals) >= 3  # nested events were reported, and counted once
+
+
+# The results of a quick demo run (`scarajax demo --quick`, seed 0; histories cut to 3 entries):
+# the report is a function of them, tested here without running the pipeline.
+RECORDED = Path(__file__).parent / "data" / "demo_quick_results.json"
+
+
+def test_report_from_recorded_results(tmp_path):
+    from scarajax.pipeline import number, report
+
+    r = json.loads(RECORDED.read_text())
+    text = report(r)
+    for f in r["figures"]:  # each figure shown, with its caption right under it
+        i = text.index(f"]({f})")
+        assert text[i:].split("\n", 3)[2].startswith("*Figure: "), f
+    assert "## 4. Monte Carlo robustness on perturbed arms" in text
+    for name in ("untuned", "tuned"):
+        assert rate(r["monte_carlo"][name]) in text
+    tm = r["timing"]
+    for row in tm["stages"]:
+        assert f"| {row['stage']} | {row['seconds']:.1f} | {row['compile_s']:.1f} |" in text
+    assert f"| **total** | **{tm['total_s']:.1f}** |" in text
+    assert "fell from" in text and "rose slightly" not in text  # this run: the true-arm loss fell
+
+    # the same run with the tuned controller's effort on the true arm a little higher: explained
+    ev = r["tuning"]["loss_terms"]["tuned"]["true_arm"]
+    ev["effort"] += 3e-5
+    ev["total"] += 3e-5
+    r["tuning"]["loss_on_true_arm"]["tuned"] = ev["total"]
+    text = report(r)
+    assert "rose slightly after tuning" in text and "its effort term grew by" in text
+    assert f"{number(r['tuning']['loss_on_true_arm']['untuned'])} -> {number(ev['total'])}" in text
+
+    for f in r["figures"]:  # stand-in images: the HTML twin embeds every one
+        (tmp_path / f).write_bytes(_png("blue") if f.endswith(".png") else _gif())
+    page = markdown_html(text, tmp_path)
+    srcs = re.findall(r'src="([^"]*)"', page)
+    assert len(srcs) == len(r["figures"]) and all(s.startswith("data:image/") for s in srcs)
+    assert page.count("<table>") == text.count("\n|---|") and "](" not in page
+
+
+def _gif():
+    buf = io.BytesIO()
+    Image.new("P", (2, 2)).save(buf, format="GIF")
+    return buf.getvalue()
