@@ -1034,8 +1034,9 @@ def build_parser() -> argparse.ArgumentParser:
         help="the whole pipeline on the built-in default arm: simulate, identify, tune, Monte Carlo, report",
         description="Simulate an excitation experiment with sensor noise, identify the base parameters (least "
         "squares and output error), tune computed-torque gains on the identified model, run Monte Carlo "
-        "robustness of the tuned and the untuned controller, and write DIR/report.md, DIR/results.json and "
-        "PNG figures.",
+        "robustness of the tuned and the untuned controller, and write DIR/report.md (the report, showing its "
+        "figures), DIR/report.html (the same in one self-contained file), DIR/results.json (with the run's "
+        "provenance), PNG figures and DIR/arm.gif (the tuned controller on the true arm).",
     )
     _common(demo, out_help="output directory (default scarajax_demo or scarajax_demo_quick)")
     demo.set_defaults(func=_cmd_demo)

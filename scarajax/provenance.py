@@ -9,7 +9,7 @@ by [`provenance`][]:
 - `platform`: the operating system, the machine, and JAX's backend and device count;
 - `utc`: the time the file was written (ISO 8601, UTC);
 - `inputs`: every input file by its flag (`--data`, `--model`, `--gains`, `--config`), with
-  its path and the SHA-256 of its bytes;
+  its path and the SHA-256 of its bytes (of its files' hashes for a directory, see [`sha256`][]);
 - `used`: what the run actually used (the controller, its gains, the model and where it came
   from), so that a results file can be traced without the files it was made from.
 
@@ -26,6 +26,7 @@ import os
 import platform
 import sys
 from collections.abc import Mapping, Sequence
+from pathlib import Path
 from typing import Any
 
 from .files import jsonable
@@ -37,8 +38,15 @@ PACKAGES = ("scarajax", "jax", "jaxlib", "diffrax", "equinox", "optax", "numpy")
 
 
 def sha256(path: PathLike) -> str:
-    """The SHA-256 of the bytes of the file `path`, as 64 hexadecimal digits."""
-    with open(path, "rb") as f:
+    """The SHA-256 of the bytes of the file `path`, as 64 hexadecimal digits. For a directory
+    (a ROS 2 bag is one), the SHA-256 of the list of its files, each as its path relative to the
+    directory, a NUL byte, the SHA-256 of its bytes and a newline, sorted by path."""
+    p = Path(path)
+    if p.is_dir():
+        files = sorted(f for f in p.rglob("*") if f.is_file())
+        listing = "".join(f"{f.relative_to(p).as_posix()}\0{sha256(f)}\n" for f in files)
+        return hashlib.sha256(listing.encode("utf-8")).hexdigest()
+    with open(p, "rb") as f:
         return hashlib.file_digest(f, "sha256").hexdigest()
 
 

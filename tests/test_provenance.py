@@ -24,6 +24,27 @@ def test_sha256_is_that_of_the_bytes(tmp_path):
         assert sha256(f) == hashlib.sha256(data).hexdigest()
 
 
+def test_sha256_of_a_directory(tmp_path):
+    """A directory input (a ROS 2 bag): the hash of its sorted (relative path, file hash) list;
+    it changes when a file's bytes, or its name, change."""
+    bag = tmp_path / "bag"
+    (bag / "sub").mkdir(parents=True)
+    (bag / "metadata.yaml").write_text("a: 1\n")
+    (bag / "sub" / "x.mcap").write_bytes(b"\x00\x01")
+    listing = "".join(
+        f"{name}\0{hashlib.sha256(data).hexdigest()}\n"
+        for name, data in sorted([("metadata.yaml", b"a: 1\n"), ("sub/x.mcap", b"\x00\x01")])
+    )
+    assert sha256(bag) == hashlib.sha256(listing.encode()).hexdigest()
+    before = sha256(bag)
+    (bag / "sub" / "x.mcap").write_bytes(b"\x00\x02")
+    assert sha256(bag) != before
+    changed = sha256(bag)
+    (bag / "sub" / "x.mcap").rename(bag / "sub" / "y.mcap")
+    assert sha256(bag) != changed
+    assert provenance(inputs={"--data": bag})["inputs"]["--data"]["sha256"] == sha256(bag)
+
+
 def test_provenance_object(tmp_path):
     model = tmp_path / "m.json"
     model.write_text('{"a": {}}')
