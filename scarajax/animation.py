@@ -33,8 +33,9 @@ class ArmAnimation(NamedTuple):
     **Fields:** `figure` (a matplotlib `Figure`), `animation` (its `FuncAnimation`), `frames`
     (the sample index of each frame, shape `(k,)`), `update` (draws frame `i` and returns the
     artists it changed), and the artists: `links` (base, elbow, tip), `tip_path` (the tip's
-    positions up to the frame's sample), `desired` (the desired tip at that sample, empty when
-    the controller tracks nothing), `target` (the desired tip at the end of the run) and
+    positions up to the frame's sample), `desired` (the desired tip at that sample: the forward
+    kinematics of the joint target, or the tip target itself; empty when the controller tracks
+    nothing), `target` (the desired tip at the end of the run) and
     `clock` (the text showing the time).
     """
 
@@ -108,8 +109,11 @@ def arm_animation(
     frames = frame_samples(t, fps, max_frames)
     pts = np.asarray(jax.vmap(lambda q: joint_positions(plant, q))(traj.q))  # (n, 3, 2): base, elbow, tip
     tip = pts[:, 2]
-    qd = traj.target.q
-    desired = None if qd is None else np.asarray(jax.vmap(lambda q: forward_kinematics(plant, q))(qd))
+    qd, pd = traj.target.q, traj.target.p  # a joint target, or a tip target
+    if qd is not None:
+        desired = np.asarray(jax.vmap(lambda q: forward_kinematics(plant, q))(qd))
+    else:
+        desired = None if pd is None else np.asarray(pd, np.float64)
 
     fig = Figure(figsize=(size, size), constrained_layout=True)
     FigureCanvasAgg(fig)

@@ -64,6 +64,19 @@ def test_frames_draw_the_forward_kinematics(seed):
     np.testing.assert_allclose([tx[0], ty[0]], sj.forward_kinematics(p, tr.target.q[-1]), atol=_TOLERANCE)
 
 
+def test_a_tip_target_is_drawn_as_given():
+    key = jax.random.key(11)
+    p = sj.random_arm(key)
+    tr = _run(key, target=False)
+    tip_target = jax.vmap(lambda q: sj.forward_kinematics(p, q))(tr.q + 0.1)
+    a = arm_animation(tr.__class__(**{**vars(tr), "target": sj.Target(p=tip_target)}), p, fps=5.0)
+    for i in range(len(a.frames)):
+        a.update(i)
+        dx, dy = a.desired.get_data()
+        np.testing.assert_allclose([dx[0], dy[0]], tip_target[a.frames[i]], atol=_TOLERANCE)
+    np.testing.assert_allclose(np.ravel(a.target.get_data()), tip_target[-1], atol=_TOLERANCE)
+
+
 def test_frame_samples():
     t = np.linspace(0.0, 1.0, 501)  # 2 ms samples
     idx = frame_samples(t, 20.0)
