@@ -136,9 +136,10 @@ class StageClock:
     def __init__(self):
         self.rows: list[dict[str, Any]] = []
         self.intervals: list[tuple[float, float]] = []
+        self.active = False
 
     def _listen(self, event: str, duration: float, **_) -> None:
-        if event in COMPILE_EVENTS:
+        if self.active and event in COMPILE_EVENTS:
             end = time.perf_counter()  # an event is reported when it ends
             self.intervals.append((end - duration, end))
 
@@ -157,10 +158,14 @@ class StageClock:
     @contextlib.contextmanager
     def listening(self):
         jax.monitoring.register_event_duration_secs_listener(self._listen)
+        self.active = True
         try:
             yield self
         finally:
-            jax.monitoring.unregister_event_duration_listener(self._listen)
+            self.active = False  # a JAX without the public unregister keeps calling; it is ignored
+            unregister = getattr(jax.monitoring, "unregister_event_duration_listener", None)
+            if unregister is not None:
+                unregister(self._listen)
 
     @contextlib.contextmanager
     def stage(self, name: str):
