@@ -56,7 +56,7 @@ from .losses import Effort, Overshoot, TrackingError
 from .montecarlo import monte_carlo
 from .params import BASE_PARAMETER_NAMES, base_parameters, default_arm
 from .provenance import provenance
-from .simulation import simulate
+from .simulation import RunConfig, simulate
 from .tracking import tracking_error
 from .trajectories import Quintic
 from .tuning import tune
@@ -241,14 +241,67 @@ def _run(out: Path, quick, seed, quiet, command, started, stages: StageClock) ->
     out.mkdir(parents=True, exist_ok=True)
     mode = "quick" if quick else "full"
     cfg = SETTINGS[mode]
-    key = jax.random.key(seed)
-    k_exc, k_meas, k_mc, k_models = jax.random.split(key, 4)
+    k_exc, k_meas, k_mc, k_models = jax.random.split(jax.random.key(seed), 4)
     p = default_arm()
-    a_true = base_parameters(p)
+    ds, excitation = _excitation_stage(out, cfg, k_exc, k_meas, stages, quiet)
+    ident, a_hat = _identification_stage(ds, base_parameters(p), cfg, stages, quiet)
+    ct0, tr, runs, tuning = _tuning_stage(p, a_hat, cfg, k_models, stages, quiet)
+    mc, robustness = _monte_carlo_stage(p, {"untuned": ct0, "tuned": tr.controller}, cfg, k_mc, stages, quiet)
 
-    # 1. excitation experiment ------------------------------------------------------------------
-    _log(f"[1/4] excitation experiment: {cfg['log_seconds']:g} s at 1 kHz on the default arm", quiet)
+    _log("figures and the animation ...", quiet)
+    with stages.stage("figures and animation"):
+        one = {name: jax.tree.map(lambda x: x[0], r) for name, r in runs.items()}  # the true arm
+        on_heavy = {name: jax.tree.map(lambda x: x[1], r) for name, r in runs.items()}
+        figures = _figures(out, ds, ident, tr, on_heavy, mc)
+        animate(
+            one["tuned"],
+            p,
+            out / "arm.gif",
+            fps=ANIMATION_FPS,
+            title="tuned computed torque on the true arm",
+            size=4.5,
+            dpi=80,
+        )
+        figures.append("arm.gif")
+    timing = _timing(stages, started, t_start, time.perf_counter())
+
+    results = dict(
+        mode=mode,
+        seed=seed,
+        arm=dict(physical={k: float(v) for k, v in p.as_dict().items()}, base=_params(base_parameters(p))),
+        excitation=excitation,
+        identification=ident,
+        tuning=tuning,
+        monte_carlo=robustness,
+        timing=timing,
+        figures=figures,
+        jax=dict(version=jax.__version__, backend=jax.default_backend(), devices=len(jax.devices())),
+        provenance=provenance(
+            command=command,
+            seed=seed,
+            used=dict(
+                controller="computed_torque",
+                gains=tuning["tuned_gains"],
+                model=dict(source=f"identified by {ident['model_used']}", a=_params(a_hat)),
+            ),
+        ),
+    )
+    write_atomic(out / "results.json", json.dumps(_jsonable(results), indent=2))
+    text = report(results)
+    write_atomic(out / "report.md", text)
+    write_atomic(out / "report.html", markdown_html(text, out, title=f"scarajax demo report ({mode} run)"))
+    _log(
+        f"done in {timing['total_s']:.1f} s: {out / 'report.md'}, {out / 'report.html'}, {out / 'results.json'}, "
+        f"{len(figures)} figures",
+        quiet,
+    )
+    return results
+
+
+def _excitation_stage(out: Path, cfg: dict, k_exc, k_meas, stages: StageClock, quiet: bool):
+    """Stage 1: the excitation experiment, its log written to `excitation_log.csv`."""
     T = cfg["log_seconds"]
+    _log(f"[1/4] excitation experiment: {T:g} s at 1 kHz on the default arm", quiet)
     with stages.stage("excitation experiment"):
         exc, traj, ds = jax.block_until_ready(excitation_experiment(T, k_exc, k_meas))
         cond = float(regressor_condition(exc, traj.t))
@@ -264,8 +317,12 @@ def _run(out: Path, quick, seed, quiet, command, started, stages: StageClock) ->
         q_range=[[float(x) for x in np.asarray(traj.q).min(0)], [float(x) for x in np.asarray(traj.q).max(0)]],
         tau_rms=[float(x) for x in np.sqrt(np.mean(np.asarray(traj.tau) ** 2, 0))],
     )
+    return ds, excitation
 
-    # 2. identification ----------------------------------------------------------------------------
+
+def _identification_stage(ds, a_true, cfg: dict, stages: StageClock, quiet: bool):
+    """Stage 2: least squares, then output error from its estimate; the model tuning uses
+    (output error's when it is physically consistent and finite, else least squares')."""
     _log("[2/4] identification: least squares, then output error from the LS estimate", quiet)
     with stages.stage("least squares"):
         ls = jax.block_until_ready(identify(ds, "least_squares"))
@@ -284,17 +341,22 @@ def _run(out: Path, quick, seed, quiet, command, started, stages: StageClock) ->
         )
     a_hat = oe.a if bool(oe.consistent) and np.all(np.isfinite(np.asarray(oe.a))) else ls.a
     ident["model_used"] = "output_error" if a_hat is oe.a else "least_squares"
+    return ident, a_hat
 
-    # 3. tuning on the identified model ---------------------------------------------------------------
+
+def _tuning_stage(p, a_hat, cfg: dict, k_models, stages: StageClock, quiet: bool):
+    """Stage 3: computed-torque gains tuned over models around the estimate, then both
+    controllers evaluated on the true arm, a heavier arm and each model (one batch each)."""
     _log(
         f"[3/4] tuning computed-torque gains through rollouts of the identified model ({cfg['tune_steps']} steps)",
         quiet,
     )
+    a_true = base_parameters(p)
     move = Quintic(jnp.asarray(MOVE["q0"]), jnp.asarray(MOVE["q1"]), MOVE["T"])
     Kp0, Kd0 = ComputedTorque.critically_damped(UNTUNED_OMEGA)
     ct0 = ComputedTorque(move, a_hat, Kp=Kp0, Kd=Kd0)
     loss = TrackingError() + EFFORT_WEIGHT * Effort() + OVERSHOOT_WEIGHT * Overshoot()
-    sim_kw = dict(t1=HORIZON, dt=cfg["tune_dt"], save_every=cfg["tune_save_every"], tau_max=jnp.asarray(TAU_MAX))
+    run = RunConfig(t1=HORIZON, dt=cfg["tune_dt"], save_every=cfg["tune_save_every"], tau_max=jnp.asarray(TAU_MAX))
 
     def progress(k, value, gnorm):
         if not quiet and (k % 5 == 0 or k == cfg["tune_steps"]):
@@ -304,16 +366,8 @@ def _run(out: Path, quick, seed, quiet, command, started, stages: StageClock) ->
     _log("      compiling the tuning step (first run only) ...", quiet)
     with stages.stage("tuning"):
         models = models_around(a_hat, MODEL_SPREAD, cfg["tune_models"], k_models)
-        tr = tune(
-            ct0,
-            models,
-            loss,
-            optax.adam(LEARNING_RATE),
-            steps=cfg["tune_steps"],
-            q0=q_start,
-            progress=progress,
-            **sim_kw,
-        )
+        adam = optax.adam(LEARNING_RATE)
+        tr = tune(ct0, models, loss, adam, steps=cfg["tune_steps"], q0=q_start, progress=progress, run=run)
     ct1 = tr.controller
 
     # the loss and its terms on the true arm (which tuning never saw), on the heavier arm of the
@@ -321,8 +375,8 @@ def _run(out: Path, quick, seed, quiet, command, started, stages: StageClock) ->
     @eqx.filter_jit
     def evaluate(c):
         def one(a):
-            run = simulate(a, c, q_start, jnp.zeros(2), **sim_kw)
-            return run, _loss_terms(run)
+            traj = simulate(a, c, q_start, jnp.zeros(2), run)
+            return traj, _loss_terms(traj)
 
         return jax.vmap(one)(plants)
 
@@ -363,8 +417,11 @@ def _run(out: Path, quick, seed, quiet, command, started, stages: StageClock) ->
         compile_s=float(tr.compile_seconds),
         seconds=float(tr.seconds),
     )
+    return ct0, tr, runs, tuning
 
-    # 4. Monte Carlo -------------------------------------------------------------------------------------
+
+def _monte_carlo_stage(p, controllers: dict, cfg: dict, k_mc, stages: StageClock, quiet: bool):
+    """Stage 4: Monte Carlo of the untuned and the tuned controller on perturbed true arms."""
     _log(
         f"[4/4] Monte Carlo: {cfg['mc_n']} perturbed arms (+-{percent(UNCERTAINTY)}, payload up to {PAYLOAD_MAX} kg)",
         quiet,
@@ -373,16 +430,14 @@ def _run(out: Path, quick, seed, quiet, command, started, stages: StageClock) ->
     _log("      compiling the Monte Carlo batch (first chunk only) ...", quiet)
     with stages.stage("Monte Carlo"):
         mc = monte_carlo(
-            {"untuned": ct0, "tuned": ct1},
+            controllers,
             p,
             unc,
             cfg["mc_n"],
             k_mc,
-            t1=HORIZON,
-            dt=cfg["mc_dt"],
-            q0=q_start,
+            RunConfig(t1=HORIZON, dt=cfg["mc_dt"], tau_max=jnp.asarray(TAU_MAX)),
+            q0=jnp.asarray(MOVE["q0"]),
             chunk_size=cfg["mc_chunk"],
-            tau_max=jnp.asarray(TAU_MAX),
             tolerance=SUCCESS_TOLERANCE,
             progress=not quiet,
         )
@@ -395,23 +450,12 @@ def _run(out: Path, quick, seed, quiet, command, started, stages: StageClock) ->
         tolerance_rad=SUCCESS_TOLERANCE,
         **{name: r.as_dict()["summary"] for name, r in mc.items()},
     )
+    return mc, robustness
 
-    _log("figures and the animation ...", quiet)
-    with stages.stage("figures and animation"):
-        one = {name: jax.tree.map(lambda x: x[0], r) for name, r in runs.items()}  # the true arm
-        on_heavy = {name: jax.tree.map(lambda x: x[1], r) for name, r in runs.items()}
-        figures = _figures(out, ds, ident, tr, on_heavy, mc)
-        animate(
-            one["tuned"],
-            p,
-            out / "arm.gif",
-            fps=ANIMATION_FPS,
-            title="tuned computed torque on the true arm",
-            size=4.5,
-            dpi=80,
-        )
-        figures.append("arm.gif")
-    t_end = time.perf_counter()
+
+def _timing(stages: StageClock, started, t_start: float, t_end: float) -> dict:
+    """The timing table: each stage's wall and compile seconds, a start-up row (from the
+    program's start, when known) and an "other" row, so that the rows add up to the total."""
     rows = [dict(stage=r["stage"], seconds=r["seconds"], compile_s=stages.compile_s(*r["span"])) for r in stages.rows]
     if started is not None:
         up = dict(stage="start-up (JAX and the package imported, arguments checked)", seconds=t_start - started)
@@ -422,45 +466,13 @@ def _run(out: Path, quick, seed, quiet, command, started, stages: StageClock) ->
         seconds=total - sum(r["seconds"] for r in rows), compile_s=compile_total - sum(r["compile_s"] for r in rows)
     )
     rows.append(dict(stage="other (small computations between the stages)", **rest))
-    timing = dict(
+    return dict(
         stages=rows,
         total_s=total,
         compile_s=compile_total,
         note="compile_s: time JAX spent tracing, lowering and compiling (jax.monitoring's compile events) "
         "within each stage's seconds; writing report.md, report.html and results.json follows the total",
     )
-
-    results = dict(
-        mode=mode,
-        seed=seed,
-        arm=dict(physical={k: float(v) for k, v in p.as_dict().items()}, base=_params(a_true)),
-        excitation=excitation,
-        identification=ident,
-        tuning=tuning,
-        monte_carlo=robustness,
-        timing=timing,
-        figures=figures,
-        jax=dict(version=jax.__version__, backend=jax.default_backend(), devices=len(jax.devices())),
-        provenance=provenance(
-            command=command,
-            seed=seed,
-            used=dict(
-                controller="computed_torque",
-                gains=tuning["tuned_gains"],
-                model=dict(source=f"identified by {ident['model_used']}", a=_params(a_hat)),
-            ),
-        ),
-    )
-    write_atomic(out / "results.json", json.dumps(_jsonable(results), indent=2))
-    text = report(results)
-    write_atomic(out / "report.md", text)
-    write_atomic(out / "report.html", markdown_html(text, out, title=f"scarajax demo report ({mode} run)"))
-    _log(
-        f"done in {total:.1f} s: {out / 'report.md'}, {out / 'report.html'}, {out / 'results.json'}, "
-        f"{len(figures)} figures",
-        quiet,
-    )
-    return results
 
 
 # --- formats: one per kind of number, used by the report, the figures and the command line ---------
