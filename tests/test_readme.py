@@ -94,7 +94,7 @@ def _refusal(command: str) -> str | None:
         return str(err)
     if extra:
         return f"unrecognized arguments {extra}"
-    if args.command != argv[0]:
+    if args.command != next(w for w in argv if not w.startswith("-")):  # flags of `scarajax` come first
         return f"parsed as {args.command!r}"
     return None
 

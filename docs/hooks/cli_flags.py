@@ -34,7 +34,8 @@ def flag_table(parser: argparse.ArgumentParser | None = None) -> str:
     """The Markdown table of the flags of every subcommand of `parser` (default: the
     `scarajax` parser). Columns: each flag that more than half of the subcommands have, each
     named group of flags (as argparse groups them, e.g. "motion and controller") and the
-    subcommand's other flags; `yes` or `-` in each cell. Below it, the flags of each group."""
+    subcommand's other flags; `yes` or `-` in each cell. Below it, the flags of the command
+    itself (before the subcommand) and those of each group."""
     if parser is None:
         from scarajax.cli import build_parser
 
@@ -66,6 +67,8 @@ def flag_table(parser: argparse.ArgumentParser | None = None) -> str:
         rest = [f"`{f}`" for f in own[name] if f not in common]
         cells.append(", ".join(rest) if rest else "-")
         lines.append("| " + " | ".join(cells) + " |")
+    top = [_long(a) for a in parser._actions if a.option_strings]
+    lines += ["", f"Flags of `{parser.prog}` itself, before the subcommand: " + ", ".join(f"`{f}`" for f in top) + "."]
     for title, members in groups.items():
         variants = {tuple(flags) for flags in members.values()}
         for name, flags in members.items() if len(variants) > 1 else [(None, next(iter(members.values())))]:
