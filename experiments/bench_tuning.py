@@ -8,7 +8,8 @@ perturbed arms (+-20 % on every physical parameter, up to 0.5 kg of payload), 10
 of 1 ms saved every 5, torque saturation (80, 40) N m, loss ISE + 1e-6 effort + 10
 overshoot^2, float64.
 
-- first call: `sj.tune` in a fresh cache (`scarajax.tuning.clear_cache()`): its compile
+- first call: `sj.tune` in a fresh cache (`scarajax.tuning.clear_cache()`; in a process that
+  has not run the same structure before, so that JAX's own caches are cold too): its compile
   seconds (`TuneResult.compile_seconds`), its wall time and its steps per second;
 - second call, the same structure with new data (other plants drawn with another key, other
   starting gains, a new `optax.adam` object): its compile seconds, the traces it made

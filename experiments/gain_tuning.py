@@ -32,7 +32,7 @@ import optax  # noqa: E402
 from _common import cli, out_dir, write_json  # noqa: E402
 
 import scarajax as sj  # noqa: E402
-from scarajax.tuning import batch_loss  # noqa: E402
+from scarajax.tuning import default_gains, gains_of, population_loss  # noqa: E402
 
 MOVE = dict(q0=(0.0, 0.0), q1=(0.8, -0.6), T=0.5)
 HORIZON = 1.0
@@ -79,10 +79,12 @@ def main(quick: bool = False, out: str | None = None) -> dict:
         best_g = np.minimum.accumulate(g.loss_history)
         # the gradient's tuned gains checked on fresh plants (not those tuned on)
         fresh = sj.sample_plants(p, sj.Uncertainty.all(0.2, payload_max=0.5), jax.random.key(99), 4 * B)
-        held_out = {
-            k: float(jnp.mean(batch_loss(ctrl, fresh, LOSS, q0, jnp.zeros(2), **kw)))
-            for k, ctrl in (("initial", c), ("gradient", g.controller), ("random_search", rs.controller))
-        }
+        # one batched evaluation of the three gain sets, compiled once (a plain batch_loss per
+        # controller outside jit compiled the rollout anew for each)
+        ctrls = {"initial": c, "gradient": g.controller, "random_search": rs.controller}
+        values = {n: jnp.stack([gains_of(k, (n,))[n] for k in ctrls.values()]) for n in default_gains(c)}
+        held = population_loss(c, fresh, LOSS, values, q0=q0, **kw)
+        held_out = {k: float(v) for k, v in zip(ctrls, held, strict=True)}
         results[name] = dict(
             initial_loss=g.initial_loss,
             gradient=dict(

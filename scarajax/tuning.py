@@ -357,7 +357,8 @@ a step compiled again): `TRACES["gradient"]`, `TRACES["linesearch"]`, `TRACES["l
 
 
 def clear_cache() -> None:
-    """Forget the compiled tuning steps (the next `tune` or `random_search` compiles anew)."""
+    """Forget this module's compiled tuning steps (JAX's own caches may still hold their traces
+    and executables)."""
     _COMPILED.clear()
 
 

@@ -266,6 +266,32 @@ def test_gain_tuning(tmp_path):
     assert (tmp_path / "gain_tuning.png").stat().st_size > FIGURE_MIN_BYTES
 
 
+@pytest.mark.slow  # compiles a gradient, a line-search and a population step per problem
+def test_tuning_study(tmp_path):
+    result = _run("tuning_study", tmp_path)
+    budget = result["config"]["budget_rollouts"]
+    assert set(result["problems"]) == {"ct_diag", "feedforward"}
+    for name, r in result["problems"].items():
+        for m, s in r["summary"].items():
+            assert not s["any_diverged"], (name, m)
+            # every method improves on where it started, judged on arms it was not tuned on
+            assert s["held_out_final_mean"] < r["initial_held_out"], (name, m)
+        for m in ("adam", "random_search", "cma_es"):  # equal budgets (L-BFGS may end past it)
+            assert r["summary"][m]["rollouts_used_max"] <= budget, (name, m)
+        for entries in r["methods"].values():  # held out at the budget, never past it
+            assert all(e["held_out_rollouts"][-1] <= budget for e in entries), name
+    _figures_written(result, tmp_path, 1)
+
+
+@pytest.mark.slow  # compiles the tuning step once (about a minute on the 2-core CPU)
+def test_bench_tuning(tmp_path):
+    result = _run("bench_tuning", tmp_path)
+    # (the first call may find its trace in JAX's own cache: gain_tuning's quick run has the
+    # same structure) a second call with new plants, gains and optimizer object compiles and traces nothing
+    assert result["second_call"]["compile_s"] == 0.0 and result["second_call"]["traces"] == {}
+    assert result["repeat_identical"]
+
+
 @pytest.mark.slow
 def test_identification(tmp_path):
     result = _run("identification", tmp_path)

@@ -222,7 +222,7 @@ def test_a_second_call_with_the_same_structure_does_not_retrace(setup, caplog):
     r3 = tuning.tune(c_a, p, LOSS, optax.adam(0.1), **kw)
     np.testing.assert_array_equal(r3.loss_history, r1.loss_history)
     # another learning rate is another optimizer: only its update is compiled, and it is used
-    r4 = tuning.tune(c_a, p, LOSS, optax.adam(0.3), **kw)
+    r4 = tuning.tune(c_a, p, LOSS, optax.adam(0.37), **kw)
     assert tuning.TRACES["gradient"] == traces["gradient"] and r4.compile_seconds > 0
     assert r4.loss_history[0] == r1.loss_history[0] and r4.loss_history[1] != r1.loss_history[1]
     # a budget of rollouts stops early; every entry keeps its gains and its time

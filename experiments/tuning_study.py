@@ -1,0 +1,452 @@
+"""Where the gradient through rollouts wins: a tuning study across the number of parameters.
+
+    python experiments/tuning_study.py [--quick] [--out DIR]
+
+Four problems on the default arm, each tuned on the same B training arms (+-20 % on every
+physical parameter, up to 0.5 kg of payload, drawn per seed) and judged on held-out arms drawn
+with the same uncertainty (another key):
+
+- `ct_diag` (4 parameters): computed torque, diagonal Kp, Kd, the model 10 % off, a quintic
+  move and its settling (ISE + 1e-6 effort + 10 overshoot^2, torque limits (80, 40) N m);
+- `ct_full` (6): the same with full symmetric positive definite Kp, Kd (log-Cholesky);
+- `adaptive` (32): Slotine-Li adaptive control, diagonal Lambda, K_D and a full positive
+  definite 7x7 Gamma (log-Cholesky, 28), the initial estimate 50 % off, on the periodic task
+  below (on the move, whose torque limits bind, every good controller reaches the same floor);
+- `feedforward` (42): a Fourier feedforward (constant + 10 harmonics per joint) added to
+  computed torque on a model 20 % off, learning the correction of a repeated periodic task
+  (one period of the README's reference, ISE + 1e-6 effort), from rollouts of the task.
+
+Methods, at the same budget of closed-loop rollouts on the training arms (48 evaluations of
+the B = 16 arms, 768 rollouts): the gradient (optax Adam; L-BFGS with optax's zoom line
+search, every evaluation of its line search counted), random search (uniform in a box of the
+same unconstrained parameters: `Problem`'s box), and CMA-ES (`cma`, started at the same point
+as the gradient, in coordinates scaled by the box's half-widths). A gradient step counts as
+the B rollouts it simulates (forward and backward); wall times are reported beside. The
+gradient runs through the full horizon (1 s, or one period of pi s): these closed loops are
+stable, and `gain_tuning.py`'s diagnostic finds the gradient norm flat with the horizon, so
+no truncation is needed. Every method's parameters are kept along the run; the held-out
+loss is measured at a quarter, a half and all of the budget.
+
+Reported (figures and JSON): held-out loss against rollouts and against wall time per
+problem (mean over seeds), the winner at the full budget, and the compile times.
+quick=True: two problems (ct_diag, feedforward), 4 training and 8 held-out arms, short runs,
+one seed.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import _common  # noqa: E402, F401 - first: float64 before scarajax is imported
+import cma  # noqa: E402
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+import optax  # noqa: E402
+from _common import cli, out_dir, periodic_reference, write_json  # noqa: E402
+
+import scarajax as sj  # noqa: E402
+from scarajax.tuning import from_theta, population_loss, to_theta  # noqa: E402
+
+MOVE_LOSS = sj.TrackingError() + 1e-6 * sj.Effort() + 10.0 * sj.Overshoot()
+TASK_LOSS = sj.TrackingError() + 1e-6 * sj.Effort()
+TAU_MAX = (80.0, 40.0)
+POP = 8  # candidates per batched evaluation (random search, CMA-ES, held-out)
+METHODS = ("adam", "lbfgs", "random_search", "cma_es")
+UNCERTAINTY = sj.Uncertainty.all(0.2, payload_max=0.5)
+
+
+class Problem:
+    """A tuning problem: the controller, the tuned fields (and which are signed), the run,
+    the loss, Adam's step and the search box per field.
+
+    The box `(low, high)` bounds a gain's entries (a vector's, a matrix's diagonal) or a signed
+    field's; in the unconstrained parameters it is `[log low, log high]` for a vector gain,
+    half of it on the diagonal of a log-Cholesky factor (which holds `log sqrt(K_ii)`) and
+    `+-sqrt(high) / 2` on its off-diagonal entries."""
+
+    def __init__(self, name, controller, fields, free, run, loss, q0, lr, box):
+        self.name, self.controller, self.fields, self.free = name, controller, fields, free
+        self.run, self.loss, self.q0, self.lr = run, loss, q0, lr
+        theta0 = {n: self.to_theta(n, getattr(controller, n)) for n in fields}
+        self.shapes = {n: np.shape(v) for n, v in theta0.items()}
+        self.x0 = self.flat(theta0)
+        bounds = {n: self.bounds(n, box[n]) for n in fields}
+        self.lo = self.flat({n: b[0] for n, b in bounds.items()})
+        self.hi = self.flat({n: b[1] for n, b in bounds.items()})
+        if not np.all((self.lo <= self.x0) & (self.x0 <= self.hi)):
+            raise ValueError(f"{name}: the starting point lies outside the search box")
+
+    def is_matrix(self, n) -> bool:
+        """A matrix gain (log-Cholesky); a signed field of any shape is a plain array."""
+        return n not in self.free and len(self.shapes[n]) == 2
+
+    def bounds(self, n, box):
+        lo, hi = box
+        s = self.shapes[n]
+        if n in self.free:
+            return np.full(s, lo), np.full(s, hi)
+        if len(s) < 2:
+            return np.full(s, np.log(lo)), np.full(s, np.log(hi))
+        off = 0.5 * np.sqrt(hi)
+        low, high = np.full(s, -off), np.full(s, off)
+        np.fill_diagonal(low, 0.5 * np.log(lo))
+        np.fill_diagonal(high, 0.5 * np.log(hi))
+        return low, high
+
+    @property
+    def dim(self) -> int:
+        """The number of parameters (a symmetric matrix counts its lower triangle)."""
+        return int(self.x0.size)
+
+    def to_theta(self, n, v):
+        v = np.asarray(v, float)
+        return v if n in self.free else np.asarray(to_theta(v, n))
+
+    def flat(self, theta: dict) -> np.ndarray:
+        """The parameters as one vector: a matrix's lower triangle only (the log-Cholesky
+        parameterization ignores the upper one)."""
+        parts = []
+        for n, s in self.shapes.items():
+            th = np.asarray(theta[n])
+            parts.append(th[np.tril_indices(s[0])] if self.is_matrix(n) else np.ravel(th))
+        return np.concatenate(parts)
+
+    def values(self, x: np.ndarray) -> dict[str, np.ndarray]:
+        """The fields' values of a flat parameter vector `x`."""
+        out, i = {}, 0
+        for n, s in self.shapes.items():
+            if self.is_matrix(n):
+                k = s[0] * (s[0] + 1) // 2
+                th = np.zeros(s)
+                th[np.tril_indices(s[0])] = x[i : i + k]
+            else:
+                k = int(np.prod(s))
+                th = x[i : i + k].reshape(s)
+            i += k
+            out[n] = th if n in self.free else np.asarray(from_theta(jnp.asarray(th)))
+        return out
+
+    def population(self, xs: np.ndarray) -> dict[str, np.ndarray]:
+        vals = [self.values(x) for x in xs]
+        return {n: np.stack([v[n] for v in vals]) for n in self.fields}
+
+
+def matrix(K):
+    K = np.asarray(K, float)
+    return np.diag(K) if K.ndim == 1 else K
+
+
+def problems(quick: bool):
+    p = sj.default_arm()
+    a = sj.base_parameters(p)
+    dt = 5e-3 if quick else 1e-3
+    move_run = sj.RunConfig(t1=0.6 if quick else 1.0, dt=dt, save_every=5 if not quick else 2, tau_max=TAU_MAX)
+    ref = sj.Quintic(jnp.zeros(2), jnp.array([0.8, -0.6]), 0.5)
+    Kp, Kd = sj.ComputedTorque.critically_damped(4.0)
+    q0 = jnp.zeros(2)
+
+    ct_box = {"Kp": (4.0, 2500.0), "Kd": (1.0, 150.0)}  # gain_tuning's box (omega from 2 to 50 rad/s)
+    out = [
+        Problem(
+            "ct_diag",
+            sj.ComputedTorque(ref, 1.1 * a, Kp=Kp, Kd=Kd),
+            ("Kp", "Kd"),
+            (),
+            move_run,
+            MOVE_LOSS,
+            q0,
+            0.2,
+            ct_box,
+        )
+    ]
+    if not quick:
+        out += [
+            Problem(
+                "ct_full",
+                sj.ComputedTorque(ref, 1.1 * a, Kp=matrix(Kp), Kd=matrix(Kd)),
+                ("Kp", "Kd"),
+                (),
+                move_run,
+                MOVE_LOSS,
+                q0,
+                0.2,
+                ct_box,
+            ),
+        ]
+    task = periodic_reference()
+    task_run = sj.RunConfig(
+        t1=float(np.pi) / (4 if quick else 1), dt=5e-3 if quick else 2e-3, save_every=2, tau_max=TAU_MAX
+    )
+    if not quick:
+        # on the repeated task (the move above saturates the torque: every good controller
+        # reaches the same floor there), starting from an estimate 50 % off
+        out.append(
+            Problem(
+                "adaptive",
+                sj.Adaptive(task, 0.5 * a, Lambda=np.full(2, 5.0), K_D=np.full(2, 10.0), Gamma=0.2 * np.eye(7)),
+                ("Lambda", "K_D", "Gamma"),
+                (),
+                task_run,
+                TASK_LOSS,
+                task(0.0).q,
+                0.2,
+                {"Lambda": (1.0, 50.0), "K_D": (1.0, 200.0), "Gamma": (1e-3, 10.0)},
+            )
+        )
+    n_harm = 2 if quick else 10
+    Kp6, Kd6 = sj.ComputedTorque.critically_damped(6.0)
+    ff = sj.FourierFeedforward.zeros(sj.ComputedTorque(task, 0.8 * a, Kp=Kp6, Kd=Kd6), n_harm, task.omega)
+    out.append(
+        Problem(
+            "feedforward",
+            ff,
+            ("c", "a", "b"),
+            ("c", "a", "b"),
+            task_run,
+            TASK_LOSS,
+            task(0.0).q,
+            0.05,
+            {k: (-1.0, 1.0) for k in ("c", "a", "b")},  # N m per coefficient
+        )
+    )
+    return out
+
+
+# --------------------------------------------------------------------------------------------
+# The methods: each returns the parameters it holds along the run, with rollouts and seconds
+
+
+def run_gradient(pb, plants, optimizer, budget_evals, B):
+    r = sj.tune(
+        pb.controller,
+        plants,
+        pb.loss,
+        optimizer,
+        steps=budget_evals,
+        q0=pb.q0,
+        run=pb.run,
+        gains=pb.fields,
+        free=pb.free,
+        max_rollouts=budget_evals * B,
+    )
+    xs = [pb.flat({n: pb.to_theta(n, g[n]) for n in pb.fields}) for g in r.gains_history]
+    best = np.minimum.accumulate(np.where(np.isfinite(r.loss_history), r.loss_history, np.inf))
+    # the best iterate so far at each entry (what a user would keep)
+    finite = np.where(np.isfinite(r.loss_history), r.loss_history, np.inf)
+    idx = [int(np.argmin(finite[: i + 1])) for i in range(len(xs))]
+    return dict(
+        x=[xs[i] for i in idx],
+        train=best.tolist(),
+        rollouts=r.rollouts_history.tolist(),
+        seconds=r.seconds_history.tolist(),
+        compile_s=r.compile_seconds,
+    )
+
+
+def run_population(pb, plants, budget_evals, seed, kind):
+    rng = np.random.default_rng(seed)
+    B = plants.batch_shape[0]
+    kw = dict(q0=pb.q0, run=pb.run)
+    t0 = time.perf_counter()
+    population_loss(pb.controller, plants, pb.loss, pb.population(np.repeat(pb.x0[None], POP, 0)), **kw)  # compile
+    compile_s = time.perf_counter() - t0
+    best_x, best_l = pb.x0, np.inf
+    xs, train, rollouts, seconds = [], [], [], []
+    t0 = time.perf_counter()
+    if kind == "cma_es":
+        es = cma.CMAEvolutionStrategy(
+            np.zeros(pb.x0.size), 0.5, dict(popsize=POP, seed=seed + 1, verbose=-9, CMA_diagonal=False)
+        )
+    done = 0
+    while done + POP <= budget_evals:
+        if kind == "cma_es":
+            z = np.asarray(es.ask())
+        else:
+            z = rng.uniform(-1.0, 1.0, (POP, pb.x0.size))
+        # random search: uniform in the box; CMA-ES: from the starting point, in coordinates
+        # scaled by the box's half-widths
+        cand = pb.lo + 0.5 * (z + 1) * (pb.hi - pb.lo) if kind == "random_search" else pb.x0 + z * 0.5 * (pb.hi - pb.lo)
+        ls = population_loss(pb.controller, plants, pb.loss, pb.population(cand), **kw)
+        ls = np.where(np.isfinite(ls), ls, np.inf)  # a diverged candidate never wins
+        if kind == "cma_es":
+            es.tell(list(z), np.where(np.isfinite(ls), ls, 1e30).tolist())
+        done += POP
+        i = int(np.argmin(ls))
+        if ls[i] < best_l:
+            best_l, best_x = float(ls[i]), cand[i]
+        xs.append(best_x)
+        train.append(best_l)
+        rollouts.append(done * B)
+        seconds.append(time.perf_counter() - t0)
+    return dict(x=xs, train=train, rollouts=rollouts, seconds=seconds, compile_s=compile_s)
+
+
+def held_out(pb, test_plants, xs, B):
+    """Mean loss over the held-out arms of each parameter vector (chunks of the training
+    batch size and of POP candidates: the compiled evaluation of the training is reused)."""
+    n_test = test_plants.batch_shape[0]
+    out = []
+    for start in range(0, len(xs), POP):
+        chunk = list(xs[start : start + POP])
+        n = len(chunk)
+        chunk += [chunk[-1]] * (POP - n)
+        values = pb.population(np.stack(chunk))
+        per_chunk = [
+            population_loss(
+                pb.controller,
+                jax.tree.map(lambda x, i=i: x[i : i + B], test_plants),
+                pb.loss,
+                values,
+                q0=pb.q0,
+                run=pb.run,
+            )
+            for i in range(0, n_test, B)
+        ]
+        out += np.mean(per_chunk, axis=0)[:n].tolist()  # equal chunks: the mean over every held-out arm
+    return [float(v) if np.isfinite(v) else float("nan") for v in out]
+
+
+def main(quick: bool = False, out: str | None = None) -> dict:
+    path = out_dir("tuning_study", out)
+    B, n_test, budget, seeds = (4, 8, 8, [0]) if quick else (16, 64, 48, [0, 1, 2])
+    checkpoints = [budget // 4, budget // 2, budget]
+    p = sj.default_arm()
+    test_plants_all = sj.sample_plants(p, UNCERTAINTY, jax.random.key(1000), n_test)
+    results = dict(
+        config=dict(
+            B=B,
+            held_out=n_test,
+            budget_evaluations=budget,
+            budget_rollouts=budget * B,
+            seeds=seeds,
+            popsize=POP,
+            checkpoints_evaluations=checkpoints,
+        ),
+        problems={},
+    )
+    for pb in problems(quick):
+        print(f"--- {pb.name}: {pb.dim} parameters", flush=True)
+        rec = dict(dim=pb.dim, methods={m: [] for m in METHODS})
+        for seed in seeds:
+            plants = sj.sample_plants(p, UNCERTAINTY, jax.random.key(seed), B)
+            runs = {
+                "adam": run_gradient(pb, plants, optax.adam(pb.lr), budget, B),
+                "lbfgs": run_gradient(pb, plants, optax.lbfgs(), budget, B),
+                "random_search": run_population(pb, plants, budget, seed, "random_search"),
+                "cma_es": run_population(pb, plants, budget, seed, "cma_es"),
+            }
+            for m, r in runs.items():
+                # held-out loss of the parameters held at each checkpoint budget
+                at = []
+                for c in checkpoints:
+                    ok = [i for i, ro in enumerate(r["rollouts"]) if ro <= c * B]
+                    at.append(ok[-1] if ok else 0)
+                ho = held_out(pb, test_plants_all, [r["x"][i] for i in at], B)
+                entry = dict(
+                    seed=seed,
+                    held_out=ho,
+                    held_out_rollouts=[r["rollouts"][i] for i in at],
+                    held_out_seconds=[r["seconds"][i] for i in at],
+                    train_best=r["train"],
+                    rollouts=r["rollouts"],
+                    seconds=r["seconds"],
+                    rollouts_used=r["rollouts"][-1],
+                    wall_s=r["seconds"][-1],
+                    compile_s=r["compile_s"],
+                    diverged=not np.all(np.isfinite(ho)),
+                    final_values={k: np.asarray(v).tolist() for k, v in pb.values(r["x"][at[-1]]).items()},
+                )
+                rec["methods"][m].append(entry)
+                print(
+                    f"{pb.name:12s} seed {seed} {m:14s} held-out {ho[-1]:10.4g} train {r['train'][-1]:10.4g} "
+                    f"rollouts {r['rollouts'][-1]:5d} wall {r['seconds'][-1]:6.1f} s compile {r['compile_s']:5.1f} s",
+                    flush=True,
+                )
+        rec["initial_held_out"] = held_out(pb, test_plants_all, [pb.x0], B)[0]
+        summary = {}
+        for m, entries in rec["methods"].items():
+            ho = np.array([e["held_out"] for e in entries])
+            summary[m] = dict(
+                held_out_mean=np.mean(ho, axis=0).tolist(),
+                held_out_final_mean=float(np.mean(ho[:, -1])),
+                held_out_final_per_seed=ho[:, -1].tolist(),
+                wall_s_mean=float(np.mean([e["wall_s"] for e in entries])),
+                compile_s_first=float(entries[0]["compile_s"]),
+                rollouts_used_max=int(max(e["rollouts_used"] for e in entries)),
+                any_diverged=any(e["diverged"] for e in entries),
+            )
+        rec["summary"] = summary
+        grad_best = min(summary[m]["held_out_final_mean"] for m in ("adam", "lbfgs"))
+        base_best = min(summary[m]["held_out_final_mean"] for m in ("random_search", "cma_es"))
+        rec["winner"] = min(summary, key=lambda m: summary[m]["held_out_final_mean"])
+        rec["gradient_over_best_baseline"] = grad_best / base_best
+        rec["gradient_wins"] = bool(grad_best < base_best)
+        # per seed too: the best gradient method against the best baseline of the same seed
+        per_seed = [
+            min(summary[m]["held_out_final_per_seed"][i] for m in ("adam", "lbfgs"))
+            < min(summary[m]["held_out_final_per_seed"][i] for m in ("random_search", "cma_es"))
+            for i in range(len(seeds))
+        ]
+        rec["gradient_wins_per_seed"] = per_seed
+        results["problems"][pb.name] = rec
+
+    figures = plot(results, path, checkpoints, B)
+    results["figures"] = figures
+    results["gradient_wins_from_dim"] = min(
+        (r["dim"] for r in results["problems"].values() if r["gradient_wins"]), default=None
+    )
+    write_json(path / "tuning_study.json", results)
+    print(f"\nheld-out loss (mean over {len(seeds)} seeds, {n_test} held-out arms) at {budget * B} rollouts")
+    head = " ".join(f"{m:>14s}" for m in ("initial", *METHODS))
+    print(f"{'problem':12s} {'dim':>4s} {head}  winner   grad/best-baseline")
+    for name, r in results["problems"].items():
+        s = r["summary"]
+        cells = " ".join(f"{s[m]['held_out_final_mean']:14.4g}" for m in METHODS)
+        print(
+            f"{name:12s} {r['dim']:4d} {r['initial_held_out']:14.4g} {cells}  {r['winner']:8s} "
+            f"{r['gradient_over_best_baseline']:.3f}"
+        )
+    print(
+        f"{'wall s':32s} "
+        + " ".join(
+            f"{np.mean([r['summary'][m]['wall_s_mean'] for r in results['problems'].values()]):14.1f}" for m in METHODS
+        )
+        + "  (mean over problems, compilation excluded)"
+    )
+    print(f"results in {path}")
+    return results
+
+
+def plot(results, path, checkpoints, B):
+    probs = results["problems"]
+    fig, axes = plt.subplots(2, len(probs), figsize=(4.2 * len(probs), 7), squeeze=False)
+    for j, (name, r) in enumerate(probs.items()):
+        for m in METHODS:
+            entries = r["methods"][m]
+            ho = np.mean([e["held_out"] for e in entries], axis=0)
+            ro = np.mean([e["held_out_rollouts"] for e in entries], axis=0)
+            sec = np.mean([e["held_out_seconds"] for e in entries], axis=0)
+            axes[0, j].semilogy(ro, ho, "o-", label=m)
+            axes[1, j].semilogy(np.maximum(sec, 1e-2), ho, "o-", label=m)
+        axes[0, j].set_title(f"{name} ({r['dim']} parameters)")
+        axes[0, j].set_xlabel(f"closed-loop rollouts ({B} training arms each)")
+        axes[1, j].set_xlabel("wall time s (compilation excluded)")
+        axes[1, j].set_xscale("log")
+        for i in range(2):
+            axes[i, j].set_ylabel("held-out loss (mean)")
+            axes[i, j].grid(alpha=0.3)
+        axes[0, j].legend(fontsize=7)
+    fig.tight_layout()
+    f = path / "tuning_study.png"
+    fig.savefig(f, dpi=110)
+    plt.close(fig)
+    return [str(f)]
+
+
+if __name__ == "__main__":
+    cli(main)
