@@ -4,9 +4,9 @@ and in an empty working directory (a file a block reads was written by an earlie
 is the one the parser gives; and the documentation site builds with `mkdocs build --strict`.
 
 The default run executes the first block of the tour; the whole README in order is slow
-(`python -m pytest -q -n 0 -m slow tests/test_readme.py -k blocks_run_in_order`: 595 s in one
-run on the shared 2-core CPU, most of it compiling each block's simulations, tuning and Monte
-Carlo).
+(`python -m pytest -q -n 0 -m slow tests/test_readme.py -k blocks_run_in_order`: 236 s and 595 s
+in two runs on the shared 2-core CPU, the second under a heavy load; most of it compiles each
+block's simulations, tuning and Monte Carlo).
 """
 
 import importlib.util
