@@ -14,7 +14,9 @@ overshoot^2, float64.
 - second call, the same structure with new data (other plants drawn with another key, other
   starting gains, a new `optax.adam` object): its compile seconds, the traces it made
   (`scarajax.tuning.TRACES`, expected 0), its steps per second;
-- third call, the first call's inputs again: the loss history must equal the first's.
+- third call, the first call's inputs again: the loss history must equal the first's;
+- the first call's inputs with `mode="forward"` (forward-mode tangents, one per gain): its
+  own first compilation and steps per second, and its loss history against the first's.
 
 quick=True: B = 4 arms, 200 steps of 5 ms, 5 optimizer steps. The machine is shared: the
 figures are one run's.
@@ -50,10 +52,10 @@ def case(B: int, key: int, omega: float):
     return sj.ComputedTorque(ref, 1.1 * sj.base_parameters(p), Kp=Kp, Kd=Kd), plants
 
 
-def timed_tune(c, plants, run, steps):
+def timed_tune(c, plants, run, steps, mode="reverse"):
     traces = dict(tuning.TRACES)
     t = time.perf_counter()
-    r = sj.tune(c, plants, LOSS, optax.adam(0.25), steps=steps, q0=jnp.zeros(2), run=run)
+    r = sj.tune(c, plants, LOSS, optax.adam(0.25), steps=steps, q0=jnp.zeros(2), run=run, mode=mode)
     wall = time.perf_counter() - t
     traced = {k: v - traces.get(k, 0) for k, v in tuning.TRACES.items() if v != traces.get(k, 0)}
     return r, dict(
@@ -76,20 +78,31 @@ def main(quick: bool = False, out: str | None = None) -> dict:
     _, second = timed_tune(c2, plants2, run, steps)
     r3, third = timed_tune(c1, plants1, run, steps)
     same = bool(np.array_equal(r1.loss_history, r3.loss_history))
+    r4, forward = timed_tune(c1, plants1, run, steps, mode="forward")
+    forward_rel = float(np.max(np.abs(r4.loss_history - r1.loss_history) / np.abs(r1.loss_history)))
     results = dict(
         config=dict(B=B, t1=t1, dt=dt, save_every=5, steps=steps, tau_max=TAU_MAX, optimizer="adam(0.25)"),
         first_call=first,
         second_call=second,
         third_call_same_inputs=third,
         repeat_identical=same,
+        first_call_forward_mode=forward,
+        forward_vs_reverse_loss_max_rel=forward_rel,
         machine=dict(platform=platform.platform(), threads=_bench.threads(), jax=jax.__version__),
     )
     write_json(path / "bench_tuning.json", results)
     print(f"sj.tune, computed torque, B = {B} arms x {int(round(t1 / dt))} RK4 steps of {dt * 1e3:g} ms, float64")
     print(f"{'call':28s} {'compile s':>10s} {'wall s':>8s} {'steps/s':>8s}  traces")
-    for name, r in (("first (empty cache)", first), ("second (new data)", second), ("third (first's inputs)", third)):
+    calls = (
+        ("first (empty cache)", first),
+        ("second (new data)", second),
+        ("third (first's inputs)", third),
+        ("mode='forward' (first's)", forward),
+    )
+    for name, r in calls:
         print(f"{name:28s} {r['compile_s']:10.2f} {r['wall_s']:8.2f} {r['steps_per_s']:8.1f}  {r['traces']}")
     print(f"third call's loss history equals the first's: {same}")
+    print(f"forward mode's loss history against the first's: max relative difference {forward_rel:.1e}")
     print(f"results in {path}")
     return results
 

@@ -24,6 +24,12 @@ every step). Three remedies are offered:
 - [`gradient_norm_vs_horizon`][]: prints and returns the gradient norm for a list of
   horizons, the diagnostic that tells whether either is needed.
 
+**Forward or reverse.** By default the gradient is backpropagated through the rollouts
+(`mode="reverse"`, diffrax's checkpointed adjoint; its cost does not grow with the number of
+gains). `mode="forward"` pushes one forward-mode tangent per parameter through the run
+instead (diffrax's `ForwardMode`): the same gradient, nothing to transpose or checkpoint, so
+for a few gains it compiles in about half the time at the same step speed.
+
 A non-finite loss or gradient (a member of the batch diverging badly) skips the update
 (`optax.apply_if_finite`) instead of corrupting the gains.
 
@@ -59,8 +65,10 @@ import time
 import types
 from collections.abc import Callable, Sequence
 
+import diffrax
 import equinox as eqx
 import jax
+import jax.flatten_util
 import jax.numpy as jnp
 import numpy as np
 import optax
@@ -470,6 +478,7 @@ class _Problem(eqx.Module):
     risk: str = eqx.field(static=True)
     alpha: float = eqx.field(static=True)
     batched: bool = eqx.field(static=True)
+    mode: str = eqx.field(static=True, default="reverse")
 
 
 def _values(theta: dict[str, Array], free: Sequence[str]) -> dict[str, Array]:
@@ -484,7 +493,14 @@ def _objective(theta: dict[str, Array], problem: _Problem) -> Array:
 
 def _gradient(theta, problem):
     TRACES["gradient"] += 1
-    value, g = jax.value_and_grad(_objective)(theta, problem)
+    if problem.mode == "forward":
+        # one tangent per parameter, batched: no reverse pass to trace, checkpoint or transpose
+        flat, unravel = jax.flatten_util.ravel_pytree(theta)
+        basis = jnp.eye(flat.size, dtype=flat.dtype)
+        values, tangents = jax.vmap(lambda v: jax.jvp(lambda x: _objective(unravel(x), problem), (flat,), (v,)))(basis)
+        value, g = values[0], unravel(tangents)
+    else:
+        value, g = jax.value_and_grad(_objective)(theta, problem)
     return value, g, optax.tree.norm(g)
 
 
@@ -585,6 +601,7 @@ def tune(
     clip_norm: float | None = None,
     free: Sequence[str] | None = None,
     max_rollouts: int | None = None,
+    mode: str = "reverse",
     progress: Callable[[int, float, float], None] | None = None,
     **options,
 ) -> TuneResult:
@@ -608,6 +625,12 @@ def tune(
     - `clip_norm`: clip the gradient to this global norm.
     - `free`: the tuned fields optimized as they are, signed, without the positive
       parameterization (default [`signed_fields`][]: a feedforward's coefficients).
+    - `mode`: how the gradient is taken: `"reverse"` (backpropagation through the rollouts,
+      diffrax's checkpointed adjoint: cost independent of the number of parameters) or
+      `"forward"` (one forward-mode tangent per parameter, batched, with diffrax's
+      `ForwardMode` adjoint: the same gradient, no reverse pass to compile; for a few
+      parameters it compiles in about half the time at the same step speed, see
+      `experiments/bench_tuning.py`). A line-search optimizer's own evaluations stay reverse.
     - `max_rollouts`: stop early once this many closed-loop runs have been simulated (a
       line-search step may end past it: `rollouts` says how many were used).
     - `progress`: called as `progress(step, loss, grad_norm)` after every step.
@@ -623,6 +646,8 @@ def tune(
         raise ValueError(f"tune: clip_norm must be positive; got {clip_norm!r}")
     if not isinstance(optimizer, optax.GradientTransformation):
         raise ValueError(f"tune: optimizer must be an optax GradientTransformation; got {type(optimizer).__name__}")
+    if mode not in ("reverse", "forward"):
+        raise ValueError(f"tune: mode must be 'reverse' or 'forward'; got {mode!r}")
     if max_rollouts is not None and not (isinstance(max_rollouts, int | np.integer) and max_rollouts >= 1):
         raise ValueError(f"tune: max_rollouts must be a positive integer; got {max_rollouts!r}")
     plant, B = _batch_of(plant)
@@ -637,11 +662,21 @@ def tune(
         for n in gains
     }
     q0, qd0, _ = _state_axes(q0, qd0, B)  # checked (and cast) before compiling
-    problem = _Problem(controller, plant, loss, q0, qd0, run, gains, free, truncate, risk, float(alpha), B is not None)
+    if mode == "forward":
+        if run.adjoint is not None and not isinstance(run.adjoint, diffrax.ForwardMode):
+            raise ValueError(
+                f"tune: mode='forward' needs run.adjoint None or diffrax.ForwardMode(); got {run.adjoint!r}"
+            )
+        run = dataclasses.replace(run, adjoint=diffrax.ForwardMode())
+    problem = _Problem(
+        controller, plant, loss, q0, qd0, run, gains, free, truncate, risk, float(alpha), B is not None, mode
+    )
     runs = 1 if B is None else B
     theta = theta0
     opt_state = optimizer.init(theta0)
     linesearch = _has_linesearch(opt_state)
+    if linesearch and mode == "forward":
+        raise ValueError("tune: mode='forward' is not supported with a line-search optimizer (its search is reverse)")
     if linesearch and clip_norm is not None:
         raise ValueError("tune: clip_norm is not supported with a line-search optimizer (it scales its own steps)")
     grad_c, compile_s = _compiled(_gradient, theta, problem)

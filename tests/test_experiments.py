@@ -290,6 +290,7 @@ def test_bench_tuning(tmp_path):
     # same structure) a second call with new plants, gains and optimizer object compiles and traces nothing
     assert result["second_call"]["compile_s"] == 0.0 and result["second_call"]["traces"] == {}
     assert result["repeat_identical"]
+    assert result["forward_vs_reverse_loss_max_rel"] < 1e-9  # forward mode: the same gradient
 
 
 @pytest.mark.slow

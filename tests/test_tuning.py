@@ -275,3 +275,17 @@ def test_population_loss_is_the_batch_loss_of_each_candidate(setup):
         assert got[i] == pytest.approx(float(jnp.max(per)), rel=1e-12)
     with pytest.raises(ValueError, match="shape"):
         tuning.population_loss(c, plants, LOSS, {"Kp": np.ones((3, 2))}, q0=jnp.zeros(2), **kw)
+
+
+def test_forward_mode_gives_the_reverse_gradient(setup):
+    p, a, ref = setup
+    c = controllers(a, ref)["ComputedTorque"]
+    kw = dict(steps=2, t1=T1, dt=DT, q0=jnp.zeros(2), save_every=SAVE)
+    rev = tuning.tune(c, p, LOSS, optax.adam(0.2), **kw)
+    fwd = tuning.tune(c, p, LOSS, optax.adam(0.2), mode="forward", **kw)
+    np.testing.assert_allclose(fwd.loss_history, rev.loss_history, rtol=1e-10)
+    np.testing.assert_allclose(fwd.grad_norm_history, rev.grad_norm_history, rtol=1e-8)
+    with pytest.raises(ValueError, match="mode"):
+        tuning.tune(c, p, LOSS, optax.adam(0.2), mode="central", **kw)
+    with pytest.raises(ValueError, match="line-search"):
+        tuning.tune(c, p, LOSS, optax.lbfgs(), mode="forward", **kw)
