@@ -110,6 +110,8 @@ def summarize(a_true, est, std, warned) -> dict:
     est, std, warned = np.asarray(est), np.asarray(std), np.asarray(warned, bool)
     err = est / a_true - 1
     within = np.abs(est - a_true) <= 2 * std
+    with np.errstate(divide="ignore", invalid="ignore"):
+        z = (est - a_true) / std
     clean = ~warned
     return dict(
         median_abs_error_pct={k: float(100 * np.median(np.abs(err[:, i]))) for i, k in enumerate(NAMES)},
@@ -119,7 +121,16 @@ def summarize(a_true, est, std, warned) -> dict:
             k: (float(within[clean, i].mean()) if clean.any() else None) for i, k in enumerate(NAMES)
         },
         coverage_2std_all={k: float(within[:, i].mean()) for i, k in enumerate(NAMES)},
+        # the errors in units of the reported std, over the unwarned seeds: a mean away from 0 is
+        # a bias, a spread above 1 a standard error that is too small (1.18: 18 % too small)
+        z_mean={k: _stat(np.mean, z[clean, i]) for i, k in enumerate(NAMES)},
+        z_spread={k: _stat(lambda x: np.std(x, ddof=1), z[clean, i]) for i, k in enumerate(NAMES)},
     )
+
+
+def _stat(f, x) -> float | None:
+    x = x[np.isfinite(x)]
+    return float(f(x)) if x.size > 1 else None
 
 
 def main(
