@@ -53,6 +53,17 @@ The optimizer's own update is compiled apart (it is small) and cached by the opt
 object. An optimizer with a line search (`optax.lbfgs`) evaluates the loss inside its
 update, so its step is compiled whole, once per optimizer object and structure; every loss
 and gradient its line search evaluates is counted in `rollouts_history`.
+
+A loss function is part of the structure: two function objects with the same code are the
+same loss only if the closure values, defaults and the module-level data they read (a weight
+`W` in `W * jnp.mean(...)`) are equal too, so a loss rebuilt with another weight compiles anew.
+As with `jax.jit`, one and the same function or object is compiled as it was when first seen:
+changing a global it reads, or an attribute of it, afterwards is not seen (build a new loss, or
+call [`clear_cache`][] and `jax.clear_caches()`).
+
+**Failed runs.** A member whose run diverged or whose solver failed has a NaN loss and
+gradient ([`batch_loss`][]): the step skips the update, and the gains kept are the best
+finite entry, never those of a diverged run.
 """
 
 from __future__ import annotations
@@ -337,13 +348,21 @@ def batch_loss(
 ) -> Float[Array, "*B"]:
     """The loss of every plant of a batch (or of one plant) under `controller`: shape `(B,)`
     or `()`. Differentiable w.r.t. the controller; `run` (or its fields as keywords) as for
-    `simulate`."""
+    `simulate`.
+
+    A run that diverged or whose solver failed has a NaN loss, and a NaN gradient: the
+    simulator freezes a diverged state where it left off, so the loss of what was saved is
+    finite and often small, and would read as a good run (an optimizer would walk into the
+    divergence). NaN, as in [`trajectory_metrics`][scarajax.metrics.trajectory_metrics], makes
+    [`tune`][] skip the update and never pick those gains."""
     run = as_run(run, options, "batch_loss")
     plant, B = _batch_of(plant)
     q0, qd0, (ax_q, ax_qd) = _state_axes(q0, qd0, B)
 
     def one(p, x, v):
-        return loss(rollout(p, controller, x, v, run, truncate=truncate))
+        traj = rollout(p, controller, x, v, run, truncate=truncate)
+        failed = jnp.asarray(traj.diverged) | ~jnp.asarray(traj.solver_ok)
+        return loss(traj) * jnp.where(failed, jnp.nan, 1.0)  # NaN value and NaN gradient
 
     if B is None:
         return one(plant, q0, qd0)
@@ -407,10 +426,19 @@ def _fingerprint(x, seen: frozenset = frozenset()):
                 cells.append(_fingerprint(cell.cell_contents, seen))
             except ValueError:  # an empty cell
                 cells.append(("empty",))
+        glb = x.__globals__
+        # the values of the data it reads from its module (a module-level function or class read
+        # there is itself: compared by identity, not walked)
+        read = tuple(
+            (n, _Same(glb[n]) if callable(glb[n]) else _fingerprint(glb[n], seen))
+            for n in _global_names(x.__code__)
+            if n in glb
+        )
         return (
             "function",
             x.__code__,
-            _Same(x.__globals__),
+            _Same(glb),
+            read,
             _fingerprint(x.__defaults__, seen),
             _fingerprint(x.__kwdefaults__, seen),
             tuple(cells),
@@ -424,11 +452,27 @@ def _fingerprint(x, seen: frozenset = frozenset()):
     if isinstance(x, np.ndarray | jax.Array) and not isinstance(x, jax.core.Tracer) and x.size <= 10_000:
         a = np.asarray(x)
         return ("array", type(x), a.shape, a.dtype, a.tobytes())
+    if isinstance(x, types.ModuleType | types.BuiltinFunctionType):
+        return _Same(x)
     try:
         hash(x)
     except TypeError:
         return _Same(x)
-    return (type(x), _Same(x)) if type(x).__eq__ is object.__eq__ else (type(x), x)
+    if type(x).__eq__ is object.__eq__:
+        # compared by identity: its attributes too, so an object changed in place is not the
+        # one that was compiled
+        attrs = getattr(x, "__dict__", None)
+        return (type(x), _Same(x), None if attrs is None else _fingerprint(dict(attrs), seen))
+    return (type(x), x)
+
+
+def _global_names(code: types.CodeType) -> tuple[str, ...]:
+    """The global names a code object and the code nested in it (lambdas, comprehensions) read."""
+    names = list(code.co_names)
+    for c in code.co_consts:
+        if isinstance(c, types.CodeType):
+            names.extend(_global_names(c))
+    return tuple(dict.fromkeys(names))
 
 
 def _signature(fn: Callable, args: tuple):
@@ -630,7 +674,7 @@ def tune(
       `"forward"` (one forward-mode tangent per parameter, batched, with diffrax's
       `ForwardMode` adjoint: the same gradient, no reverse pass to compile; for a few
       parameters it compiles in about half the time at the same step speed, see
-      `experiments/bench_tuning.py`). A line-search optimizer's own evaluations stay reverse.
+      `experiments/bench_tuning.py`). Not with a line-search optimizer (its search is reverse).
     - `max_rollouts`: stop early once this many closed-loop runs have been simulated (a
       line-search step may end past it: `rollouts` says how many were used).
     - `progress`: called as `progress(step, loss, grad_norm)` after every step.
@@ -648,9 +692,15 @@ def tune(
         raise ValueError(f"tune: optimizer must be an optax GradientTransformation; got {type(optimizer).__name__}")
     if mode not in ("reverse", "forward"):
         raise ValueError(f"tune: mode must be 'reverse' or 'forward'; got {mode!r}")
-    if max_rollouts is not None and not (isinstance(max_rollouts, int | np.integer) and max_rollouts >= 1):
+    if max_rollouts is not None and (
+        isinstance(max_rollouts, bool) or not (isinstance(max_rollouts, int | np.integer) and max_rollouts >= 1)
+    ):
         raise ValueError(f"tune: max_rollouts must be a positive integer; got {max_rollouts!r}")
     plant, B = _batch_of(plant)
+    if max_rollouts is not None and max_rollouts < (1 if B is None else B):
+        raise ValueError(
+            f"tune: max_rollouts={max_rollouts} is below one evaluation of the batch ({B} runs): nothing could be tuned"
+        )
     qd0 = jnp.zeros_like(jnp.asarray(q0, dtype=jnp.result_type(float))) if qd0 is None else qd0
     run = as_run(run, options, "tune")  # validated before compiling
 
@@ -828,7 +878,8 @@ def population_loss(
     own, CMA-ES) and for judging tuned controllers on held-out arms. `run` (or its fields as
     keywords) as for [`tune`][].
 
-    **Returns:** `(n,)` NumPy losses; a non-finite loss (a diverged run) is returned as it is.
+    **Returns:** `(n,)` NumPy losses; NaN for a candidate with a diverged or failed run (see
+    [`batch_loss`][]).
     """
     run = as_run(run, options, "population_loss")
     if not isinstance(values, dict) or not values:

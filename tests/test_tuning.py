@@ -289,3 +289,52 @@ def test_forward_mode_gives_the_reverse_gradient(setup):
         tuning.tune(c, p, LOSS, optax.adam(0.2), mode="central", **kw)
     with pytest.raises(ValueError, match="line-search"):
         tuning.tune(c, p, LOSS, optax.lbfgs(), mode="forward", **kw)
+
+
+# --- diverged runs and the compiled-step cache (found by review) -------------------------------
+
+
+def _hold_problem():
+    P = sj.default_arm()
+    c = sj.ComputedTorque(
+        sj.SetPoint(jnp.array([0.6, -0.4])), sj.base_parameters(P), Kp=jnp.full(2, 25.0), Kd=jnp.full(2, 10.0)
+    )
+    return c, sj.models_around(sj.base_parameters(P), 0.1, 2, jax.random.key(0))
+
+
+def test_a_diverged_candidate_is_nan_never_a_small_loss():
+    """The simulator freezes a diverged state, so the loss of what was saved used to be finite
+    (often 0): diverged gains read as the best ones."""
+    c, plants = _hold_problem()
+    cand = {"Kp": jnp.array([[25.0, 25.0], [1e9, 1e9]]), "Kd": jnp.array([[10.0, 10.0], [1e5, 1e5]])}
+    r = tuning.population_loss(c, plants, sj.TrackingError(), cand, q0=jnp.zeros(2), t1=0.3, dt=1e-2)
+    assert np.isfinite(r[0]) and np.isnan(r[1]), r
+    res = sj.tune(c, plants, sj.TrackingError(), optax.adam(800.0), steps=3, q0=jnp.zeros(2), t1=0.3, dt=1e-2)
+    assert np.isnan(res.loss_history[1:]).all()  # the first step already diverges
+    assert res.final_loss == pytest.approx(res.loss_history[0])  # the gains kept: the initial ones
+    kept = sj.simulate(sj.default_arm(), res.controller, np.zeros(2), np.zeros(2), t1=0.3, dt=1e-2)
+    assert not bool(kept.diverged) and np.all(np.isfinite([np.asarray(v) for v in res.gains.values()]))
+
+
+def test_a_loss_rebuilt_with_another_weight_is_compiled_anew():
+    c, plants = _hold_problem()
+    out = []
+    for w in (1.0, 1000.0):
+        globals()["_W"] = w
+
+        def loss(traj):
+            return _W * jnp.mean(traj.e**2)  # noqa: F821  (a module-level weight, read at trace time)
+
+        out.append(
+            tuning.population_loss(c, plants, loss, {"Kp": jnp.array([[25.0, 25.0]])}, q0=jnp.zeros(2), t1=0.3, dt=1e-2)
+        )
+    np.testing.assert_allclose(out[1], 1000.0 * out[0], rtol=1e-12)
+
+
+def test_max_rollouts_below_one_evaluation_is_refused():
+    c, plants = _hold_problem()
+    kw = dict(steps=3, q0=jnp.zeros(2), t1=0.3, dt=1e-2)
+    with pytest.raises(ValueError, match=r"max_rollouts=1 is below one evaluation of the batch \(2 runs\)"):
+        sj.tune(c, plants, sj.TrackingError(), optax.adam(0.1), max_rollouts=1, **kw)
+    with pytest.raises(ValueError, match=r"max_rollouts must be a positive integer; got True"):
+        sj.tune(c, plants, sj.TrackingError(), optax.adam(0.1), max_rollouts=True, **kw)
