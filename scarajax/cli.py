@@ -482,24 +482,33 @@ def _controller(name: str, args, a_hat, ref):
     raise ValueError(f"--controller must be one of {CONTROLLERS}; got {name!r}")
 
 
-def _with_gains_file(controller, path):
+def _with_gains_file(controller, path, name: str):
     """Replace the controller's gains by those of a `scarajax tune --out` JSON (validated by
-    `scarajax.files.read_gains`: finite, positive, of the controller's shapes)."""
+    `scarajax.files.read_gains`: finite, positive, of the controller's shapes) tuned for the
+    controller `name` (`--controller`)."""
     import jax.numpy as jnp
 
     from .tuning import with_gains
 
-    gains = _gains_for(controller, path)
+    gains = _gains_for(controller, path, name)
     return with_gains(controller, {k: jnp.asarray(v) for k, v in gains.items()})
 
 
-def _gains_for(controller, path):
-    """The gains of `path` that `controller` has, each of the shape of its field."""
+def _gains_for(controller, path, name: str):
+    """The gains of `path` that `controller` (`--controller name`) has, each of the shape of its
+    field; a file that says it was tuned for another controller is refused (adaptive and mrac,
+    computed_torque and ffpd share field names, so the names alone do not tell)."""
     import numpy as np
 
-    from .files import read_gains
+    from .files import read_gains, read_json
 
     gains = read_gains(path, flag="--gains")
+    made = read_json(path, flag="--gains", expected="the JSON object of `scarajax tune --out`").get("controller")
+    if isinstance(made, str) and made != name:
+        raise ValueError(
+            f"--gains {path}: key 'controller' is {made!r}: these gains were tuned for {made}, not for "
+            f"--controller {name}"
+        )
     for k, v in gains.items():
         cur = getattr(controller, k, None)
         if not hasattr(cur, "shape"):
@@ -619,7 +628,7 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     a_hat = _model_a(args)
     c = _controller(args.controller, args, a_hat, ref)
     if c is not None and args.gains:
-        c = _with_gains_file(c, args.gains)
+        c = _with_gains_file(c, args.gains, args.controller)
     sensor = None
     if args.counts or args.angle_noise:
         import jax
@@ -835,7 +844,7 @@ def _cmd_montecarlo(args: argparse.Namespace) -> int:
     ref = _reference(args)
     c = _controller(args.controller, args, a_hat, ref)
     if args.gains:
-        c = _with_gains_file(c, args.gains)
+        c = _with_gains_file(c, args.gains, args.controller)
     unc = Uncertainty.all(args.uncertainty, payload_max=args.payload)
     q0 = jnp.asarray(_vector(args.start, "start"))
     print(f"Monte Carlo: {args.controller} on {args.n} perturbed default arms ...", file=sys.stderr)

@@ -41,7 +41,9 @@ def failure_reason(traj: Trajectory, *, max_state: float = 1e4) -> str | None:
     saved time at which the state (or the controller's state) was non-finite or left
     `|q|, |qd| <= max_state` (the bound of [`simulate`][scarajax.simulation.simulate]), a
     divergence between saved samples, or a failed ODE solve. The same test as
-    [`trajectory_metrics`][]' `diverged` and `t_diverged`, for a message (passive runs too)."""
+    [`trajectory_metrics`][]' `diverged` and `t_diverged`, for a message (passive runs too).
+    The trajectory does not record the bound it ran with: for a run simulated with another
+    `max_state`, pass the same one here (and to `trajectory_metrics`) to get the time."""
     if not bool(traj.diverged) and bool(traj.solver_ok):
         return None
     q, qd = np.asarray(traj.q), np.asarray(traj.qd)
@@ -52,7 +54,11 @@ def failure_reason(traj: Trajectory, *, max_state: float = 1e4) -> str | None:
         why = "the state became non-finite" if not finite[k] else f"the state left the bound |q|, |qd| <= {max_state:g}"
         return f"diverged at t = {float(np.asarray(traj.t)[k]):.6g} s: {why}"
     if bool(traj.diverged):
-        return "diverged between saved samples (the state or the controller's state left the bound)"
+        return (
+            "diverged: the run flagged it, with no saved state beyond |q|, |qd| <= "
+            f"{max_state:g} (the state or the controller's state left the run's bound between saved "
+            "samples, or a bound tighter than this one: pass the run's max_state to date it)"
+        )
     return "the ODE solver failed"
 
 

@@ -487,10 +487,18 @@ def percent(x: float | None) -> str:
     if v == 0:
         return "0 %"
     if abs(v) >= 10:
-        return f"{v:.1f} %"
+        text = f"{v:.1f}"
+        d = 1
+        while abs(x) < 1 and abs(float(text)) >= 100 and d < 12:  # 2559/2560 is not "100.0 %"
+            d += 1
+            text = f"{v:.{d}f}"
+        return f"{text} %"
     if abs(v) >= 0.1:
         return f"{v:.2f} %"
-    return f"{v:.2g} %"
+    text = f"{v:.2g}"
+    if abs(float(text)) >= 0.1:  # 0.000999 rounds up into the next decade: keep two digits there
+        text = f"{v:.2f}"
+    return f"{text} %"
 
 
 def number(x: float | None, spec: str = ".4g") -> str:

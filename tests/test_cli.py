@@ -306,6 +306,13 @@ def test_config_with_bom_and_a_single_param_string(tmp_path, capsys):
         ("g.json", '{"gains": [1, 2]}', "--gains", ["g.json", "gains", "[1, 2]"]),
         ("g.json", '{"gains": {"Kp": null}}', "--gains", ["g.json", "gains.Kp", "None"]),
         ("g.json", b'{"gains": "\xff"}', "--gains", ["g.json", "not UTF-8"]),
+        # gains tuned for another controller with the same field names (ffpd: Kp, Kd)
+        (
+            "g.json",
+            '{"controller": "ffpd", "gains": {"Kp": [100, 100], "Kd": [20, 20]}}',
+            "--gains",
+            ["g.json", "key 'controller' is 'ffpd'", "not for --controller computed_torque"],
+        ),
     ],
 )
 def test_invalid_model_and_gains_files_exit_2(tmp_path, capsys, name, content, flag, words):

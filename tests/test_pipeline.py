@@ -129,6 +129,9 @@ def test_percent_keeps_two_digits():
     assert percent(1 / 256) == "0.39 %" and percent(0.0123) == "1.23 %" and percent(0.75) == "75.0 %"
     assert percent(0.0) == "0 %" and percent(None) == "n/a" and percent(float("nan")) == "n/a"
     assert percent(1.2e-5) == "0.0012 %" and percent(-0.02) == "-2.00 %"
+    # a share short of 1 never reads 100 %, and two digits stay two across a decade
+    assert percent(2559 / 2560) == "99.96 %" and percent(9999 / 10000) == "99.99 %" and percent(1.0) == "100.0 %"
+    assert percent(0.000999) == "0.10 %" and percent(0.00995) == "1.00 %"
     assert rate(dict(success_rate=1 / 256, n_success=1, n=256)) == "0.39 % (1/256)"
 
 

@@ -261,7 +261,11 @@ def test_failure_reason_says_when_and_why_as_the_metrics_do():
     assert sj.failure_reason(good) is None and not bool(trajectory_metrics(good)["diverged"])
     assert sj.failure_reason(eqx.tree_at(lambda t: t.solver_ok, good, jnp.asarray(False))) == "the ODE solver failed"
     blown = eqx.tree_at(lambda t: t.diverged, good, jnp.asarray(True))
-    assert sj.failure_reason(blown).startswith("diverged between saved samples")
+    assert sj.failure_reason(blown).startswith("diverged: the run flagged it, with no saved state beyond")
+    tight = sj.simulate(sj.default_arm(), _ct(Kp=400.0), np.zeros(2), np.zeros(2), t1=T1, dt=DT, max_state=0.5)
+    assert bool(tight.diverged)  # the bound of the run, not the default one
+    assert sj.failure_reason(tight).startswith("diverged: the run flagged it")
+    assert sj.failure_reason(tight, max_state=0.5).startswith("diverged at t = ")
     passive = sj.simulate(sj.default_arm(), None, np.zeros(2), np.zeros(2), t1=T1, dt=DT)
     assert sj.failure_reason(passive) is None
 
