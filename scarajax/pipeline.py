@@ -203,12 +203,15 @@ LOSS_TERMS = ("tracking", "effort", "overshoot")
 
 
 def _loss_terms(traj) -> dict[str, Array]:
-    """The three weighted terms of the demo's loss for one run (their sum is the loss)."""
-    return dict(
+    """The three weighted terms of the demo's loss for one run (their sum is the loss); NaN
+    for a run that diverged or whose solver failed (its frozen state would give a number)."""
+    failed = traj.diverged | ~traj.solver_ok
+    terms = dict(
         tracking=TrackingError()(traj),
         effort=EFFORT_WEIGHT * Effort()(traj),
         overshoot=OVERSHOOT_WEIGHT * Overshoot()(traj),
     )
+    return {k: jnp.where(failed, jnp.nan, v) for k, v in terms.items()}
 
 
 def run_demo(
