@@ -57,8 +57,10 @@ def frame_samples(t: np.ndarray, fps: float, max_frames: int | None = None) -> n
     t = np.asarray(t, np.float64)
     if t.ndim != 1 or t.size < 1:
         raise ValueError(f"frame_samples: t must be a non-empty vector of times; got shape {t.shape}")
-    if not (np.isfinite(fps) and fps > 0):
-        raise ValueError(f"frame_samples: fps must be positive; got {fps!r}")
+    if isinstance(fps, bool) or not isinstance(fps, int | float | np.integer | np.floating) or not (
+        np.isfinite(fps) and fps > 0
+    ):
+        raise ValueError(f"frame_samples: fps must be a positive number (frames per second); got {fps!r}")
     if max_frames is not None and not (isinstance(max_frames, int | np.integer) and max_frames >= 1):
         raise ValueError(f"frame_samples: max_frames must be a positive integer; got {max_frames!r}")
     times = np.arange(t[0], t[-1], 1.0 / fps)

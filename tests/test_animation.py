@@ -84,8 +84,9 @@ def test_frame_samples():
     np.testing.assert_allclose(t[idx], np.linspace(0.0, 1.0, 21), atol=1e-12)  # every 50 ms, on the samples
     assert frame_samples(t, 20.0, max_frames=5).size == 5
     assert frame_samples(t, 1e6).size == 501  # never more frames than samples
-    with pytest.raises(ValueError, match="fps"):
-        frame_samples(t, 0.0)
+    for bad in (0.0, -1.0, float("nan"), "20", True):
+        with pytest.raises(ValueError, match=r"fps must be a positive number \(frames per second\); got"):
+            frame_samples(t, bad)
 
 
 def test_gif_written_with_the_frames(tmp_path):
