@@ -221,19 +221,22 @@ def choose_band(
     fs = 1.0 / float(uniform_spacing(t, rtol=1e-3, func="identify"))
     T = (n - 1) / fs
     order = DEFAULT_ORDER if order is None else int(order)
+    # the smallest window this order can use: odd and above the order (a window of 7 cannot
+    # fit a polynomial of degree 9: its gain is undefined and would cap the band at 0)
+    w_min = max(_MIN_WINDOW, order + 1 + order % 2)
     derived = dataset.qd is not None and dataset.qdd is not None  # the log's own derivatives
     floor = noise_floor(dataset)
     q = np.asarray(dataset.q, dtype=np.float64)
-    f_m = _motion_band(q, floor.sigma_q, fs) if n > 4 * _MIN_WINDOW else fs / 4
+    f_m = _motion_band(q, floor.sigma_q, fs) if n > 4 * w_min else fs / 4
     if isinstance(cutoff, str):
         if cutoff != "auto":
             raise ValueError(f"identify: cutoff must be 'auto', None or a frequency in Hz; got {cutoff!r}")
-        caps = [0.4 * fs, resolved_fraction(_MIN_WINDOW, order) * fs]
+        caps = [0.4 * fs, resolved_fraction(w_min, order) * fs]
         if window is not None:
             caps.append(resolved_fraction(window, order) * fs)
         sq = float(np.max(floor.sigma_q))
         if not derived and sq > 0:
-            w_m = _widest_window(f_m / fs, order, n) or _MIN_WINDOW
+            w_m = _widest_window(f_m / fs, order, n) or w_min
             qdd = np.asarray(differentiate(t, q, window=w_m, order=order, uniform_rtol=1e-3)[2])
             rms = float(np.sqrt(np.mean(qdd**2)))
             if rms > 0:
@@ -252,9 +255,14 @@ def choose_band(
             # resolve the motion's whole band (products of fast components reach low frequencies)
             # and the parallel filter's
             need = max(f_m, f_p or 0.0) / fs
-            window = _widest_window(need, order, n) or _MIN_WINDOW
+            window = _widest_window(need, order, n) or w_min
     if not derived and (window % 2 == 0 or window <= order or window > n):
         raise ValueError(f"identify: window must be odd, > order={order} and <= the log's {n} samples; got {window}")
+    if f_p is not None and not f_p > 0:
+        raise ValueError(
+            f"identify: no band is left for the regression with window={window}, order={order} on this log "
+            f"({n} samples at {fs:g} Hz): lower the order or log longer"
+        )
     rows = n - (0 if derived else 2 * (window // 2))
     settle = 0 if f_p is None else min(int(math.ceil(_SETTLE_CYCLES * fs / f_p)), rows // 10)
     hac = 1 if f_p is None else int(math.ceil(_HAC_CYCLES * fs / f_p))

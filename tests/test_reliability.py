@@ -339,6 +339,18 @@ def test_output_error_options_or_keywords_not_both(short_log):
         sj.fit_output_error(short_log, np.ones(7), dt=1e-2, steps=0)
 
 
+@pytest.mark.parametrize("order", [7, 9, 11])
+def test_a_high_differentiation_order_gets_a_band_or_a_clear_error(short_log, order):
+    """`identify --order 9` divided by zero: the band's cap used a window of 7, too short for
+    the order (found by the command-line fuzzer)."""
+    try:
+        band = sj.choose_band(short_log.replace(qd=None, qdd=None), order=order)
+    except ValueError as err:
+        assert f"order={order}" in str(err)
+    else:
+        assert band.cutoff is not None and band.cutoff > 0 and band.window > order
+
+
 def test_identify_refuses_a_log_too_short(short_log):
     three = sj.Dataset(
         t=short_log.t[:3], q=short_log.q[:3], tau=short_log.tau[:3], qd=short_log.qd[:3], qdd=short_log.qdd[:3]
