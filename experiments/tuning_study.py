@@ -151,33 +151,14 @@ def problems(quick: bool):
     q0 = jnp.zeros(2)
 
     ct_box = {"Kp": (4.0, 2500.0), "Kd": (1.0, 150.0)}  # gain_tuning's box (omega from 2 to 50 rad/s)
+    # computed torque with diagonal gains, and (full run) the same gains as full matrices
+    gains = [("ct_diag", Kp, Kd)] + ([] if quick else [("ct_full", matrix(Kp), matrix(Kd))])
     out = [
         Problem(
-            "ct_diag",
-            sj.ComputedTorque(ref, 1.1 * a, Kp=Kp, Kd=Kd),
-            ("Kp", "Kd"),
-            (),
-            move_run,
-            MOVE_LOSS,
-            q0,
-            0.2,
-            ct_box,
+            name, sj.ComputedTorque(ref, 1.1 * a, Kp=P, Kd=D), ("Kp", "Kd"), (), move_run, MOVE_LOSS, q0, 0.2, ct_box
         )
+        for name, P, D in gains
     ]
-    if not quick:
-        out += [
-            Problem(
-                "ct_full",
-                sj.ComputedTorque(ref, 1.1 * a, Kp=matrix(Kp), Kd=matrix(Kd)),
-                ("Kp", "Kd"),
-                (),
-                move_run,
-                MOVE_LOSS,
-                q0,
-                0.2,
-                ct_box,
-            ),
-        ]
     task = periodic_reference()
     task_run = sj.RunConfig(
         t1=float(np.pi) / (4 if quick else 1), dt=5e-3 if quick else 2e-3, save_every=2, tau_max=TAU_MAX

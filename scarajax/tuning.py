@@ -856,6 +856,17 @@ def _candidate_losses(values: dict[str, Array], problem: _Problem) -> Array:
     return jax.vmap(one)(values)
 
 
+def _population_problem(controller, plant, loss, q0, qd0, run, names, risk, alpha) -> tuple[_Problem, int | None]:
+    """The `_Problem` of a population method (`population_loss`, `random_search`) and the
+    plant batch size: the fields `names` evaluated as they are, the batch reduced by `risk`;
+    inputs checked."""
+    _check_risk(risk, alpha)
+    plant, B = _batch_of(plant)
+    qd0 = jnp.zeros_like(jnp.asarray(q0, dtype=jnp.result_type(float))) if qd0 is None else qd0
+    q0, qd0, _ = _state_axes(q0, qd0, B)
+    return _Problem(controller, plant, loss, q0, qd0, run, names, (), None, risk, float(alpha), B is not None), B
+
+
 def population_loss(
     controller: Controller,
     plant: ArmParams | Float[ArrayLike, "*B 7"],
@@ -894,11 +905,7 @@ def population_loss(
         sizes.add(v.shape[0])
     if len(sizes) != 1:
         raise ValueError(f"population_loss: every value must have the same n; got {sorted(sizes)}")
-    _check_risk(risk, alpha)
-    plant, B = _batch_of(plant)
-    qd0 = jnp.zeros_like(jnp.asarray(q0, dtype=jnp.result_type(float))) if qd0 is None else qd0
-    q0, qd0, _ = _state_axes(q0, qd0, B)
-    problem = _Problem(controller, plant, loss, q0, qd0, run, names, (), None, risk, float(alpha), B is not None)
+    problem, _ = _population_problem(controller, plant, loss, q0, qd0, run, names, risk, alpha)
     evaluate, _ = _compiled(_candidate_losses, values, problem)
     return np.asarray(evaluate(values, problem))
 
@@ -938,11 +945,7 @@ def random_search(
         raise ValueError(f"random_search: n must be a positive integer; got {n!r}")
     if not (isinstance(batch_size, int | np.integer) and batch_size >= 1):
         raise ValueError(f"random_search: batch_size must be a positive integer; got {batch_size!r}")
-    _check_risk(risk, alpha)
-    plant, B = _batch_of(plant)
-    qd0 = jnp.zeros_like(jnp.asarray(q0, dtype=jnp.result_type(float))) if qd0 is None else qd0
-    q0, qd0, _ = _state_axes(q0, qd0, B)
-    problem = _Problem(controller, plant, loss, q0, qd0, run, names, (), None, risk, float(alpha), B is not None)
+    problem, B = _population_problem(controller, plant, loss, q0, qd0, run, names, risk, alpha)
     dtype = jnp.result_type(float)
 
     def draw(k):
