@@ -21,8 +21,9 @@ the file, the key (or line) and the offending value:
 
 Writing: [`check_outputs`][] refuses, before any work is done, an output path that resolves
 (symlinks and `./x` followed, hard links by `os.path.samefile`) to an input or to another
-output of the same command, an output that is an existing directory, and an existing file
-that is not of the kind that would be written there (a log where a JSON result would go).
+output of the same command or lies inside an input directory (a ROS 2 bag), an output that
+is an existing directory, and an existing file that is not of the kind that would be written
+there (a log where a JSON result would go).
 [`atomic_path`][] and [`write_atomic`][] write every output to a temporary file in the same
 directory and move it into place with `os.replace`, so an interrupted run leaves either the
 old file or the new one, never half of one. [`jsonable`][] turns results into JSON values
@@ -462,6 +463,20 @@ def _same(a: PathLike, b: PathLike) -> bool:
         return False
 
 
+def _inside(path: PathLike, directory: PathLike) -> bool:
+    """Whether `path` lies inside the existing directory `directory` (symlinks followed), or is a
+    hard link to one of the files directly in it (those of a ROS 2 bag)."""
+    d = Path(directory)
+    if not d.is_dir():
+        return False
+    if Path(_real_path(path)).is_relative_to(_real_path(d)):
+        return True
+    p = Path(path)
+    if not p.is_file():
+        return False
+    return any(f.is_file() and _same(p, f) for f in d.iterdir())
+
+
 _SUFFIXES = {
     "json": (".json",),
     "mjcf": (".xml", ".mjcf"),
@@ -527,7 +542,8 @@ _KIND_NAMES = {
 
 def check_outputs(*, inputs: Mapping[str, PathLike | None], outputs: Mapping[str, tuple[PathLike | None, str]]) -> None:
     """Refuse, with a `ValueError` naming both flags, an output that resolves to an input or to
-    another output; refuse an output that is a directory, whose parent directory does not exist
+    another output, or that lies inside an input directory (a ROS 2 bag: a file written there
+    changes the bag); refuse an output that is a directory, whose parent directory does not exist
     (kind `"dir"` outputs are directories and may be created), or an existing file that is not
     of the kind that would be written there (see the module docstring).
 
@@ -542,6 +558,11 @@ def check_outputs(*, inputs: Mapping[str, PathLike | None], outputs: Mapping[str
             if _same(path, ipath):
                 raise ValueError(
                     f"{flag} {os.fspath(path)}: is the input {iflag} {os.fspath(ipath)}; refusing to overwrite an input"
+                )
+            if _inside(path, ipath):
+                raise ValueError(
+                    f"{flag} {os.fspath(path)}: is inside the input {iflag} {os.fspath(ipath)} (a directory, e.g. a "
+                    "ROS 2 bag: writing into it changes the input); give a path outside it"
                 )
     items = list(given_out.items())
     for i, (flag, (path, _)) in enumerate(items):
