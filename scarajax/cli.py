@@ -141,7 +141,7 @@ def _cmd_identify(args: argparse.Namespace) -> int:
 
     _guard(args, inputs={"--data": args.data}, outputs={"--out": (args.out, "json")})
     if args.data is None and (args.topic is not None or args.joints is not None):
-        raise ValueError("--topic and --joints choose what to read from a ROS 2 bag: give the bag with --data")
+        raise ValueError("--topic and --joints choose what to read from a ROS bag: give the bag with --data")
     if args.data is None:
         seconds = 2.0 if args.quick else args.seconds
         _check_size("--seconds", 1, int(seconds / 1e-3))
@@ -1089,21 +1089,21 @@ def build_parser() -> argparse.ArgumentParser:
 
     ident = sub.add_parser(
         "identify",
-        help="estimate the base parameters from a measured log (CSV, NPZ or ROS 2 bag)",
+        help="estimate the base parameters from a measured log (CSV, NPZ, ROS 2 or ROS 1 bag)",
         description="Estimate a = [M12, m11, m22, D1, D2, g1, g2] from a log with columns "
         "t,q1,q2,tau1,tau2 (optional qd1,qd2,qdd1,qdd2), as CSV or NPZ, or from the "
-        "sensor_msgs/msg/JointState messages of a ROS 2 bag (a bag directory, .mcap or .db3). Without "
-        "--data, a simulated excitation log of the default arm is used.",
+        "sensor_msgs/msg/JointState messages of a ROS 2 bag (a bag directory, .mcap or .db3) or a ROS 1 .bag. "
+        "Without --data, a simulated excitation log of the default arm is used.",
     )
     _common(ident, out_help="write the estimate and its uncertainty as JSON")
     ident.add_argument(
         "--data",
         metavar="FILE",
-        help="the log (.csv, .npz, or a ROS 2 bag: .mcap, .db3, a bag directory); default: a simulated log",
+        help="the log (.csv, .npz, a ROS 2 bag: .mcap, .db3, a bag directory, or a ROS 1 .bag); default: simulated",
     )
-    ident.add_argument("--topic", metavar="NAME", help="ROS 2 bag: the JointState topic (default: the only one)")
+    ident.add_argument("--topic", metavar="NAME", help="ROS bag: the JointState topic (default: the only one)")
     ident.add_argument(
-        "--joints", metavar="J1,J2", help="ROS 2 bag: the two joints' names (default: the first message's first two)"
+        "--joints", metavar="J1,J2", help="ROS bag: the two joints' names (default: the first message's first two)"
     )
     ident.add_argument("--seconds", type=_real_arg, default=10.0, help="length of the simulated log without --data")
     ident.add_argument("--method", choices=["least_squares", "gradient", "output_error"], default="least_squares")

@@ -36,9 +36,10 @@ regression as absurd estimates. Times are only required to be finite and strictl
   `q`, `tau` and optionally `qd`, `qdd`, and optionally `torque_hold`, a 0-d string array
   (`np.array("zoh")` or `np.array("sample")`, readable without pickle); other keys are
   ignored. Errors name the file, the key and the 0-based row (and column) index.
-- **ROS 2 bags** ([`Dataset.from_rosbag`][], [`Dataset.to_rosbag`][]): the
-  `sensor_msgs/msg/JointState` messages of one topic of a bag directory (sqlite3 or MCAP
-  storage) or of a single `.mcap` or `.db3` file, through the optional package `rosbags`
+- **ROS bags** ([`Dataset.from_rosbag`][], [`Dataset.to_rosbag`][]): the
+  `sensor_msgs/msg/JointState` messages of one topic of a ROS 2 bag directory (sqlite3 or MCAP
+  storage), of a single `.mcap` or `.db3` file, or of a ROS 1 `.bag` file, through the optional
+  package `rosbags`
   (`pip install "scarajax[ros]"`); the two joints chosen by name, the times from the header
   stamps. Errors name the file, the topic, the 0-based message index and the joint. The
   writer makes a single `.mcap` file; a bag keeps no `qdd` and no `torque_hold`.
@@ -463,7 +464,9 @@ class Dataset(eqx.Module):
     ) -> Dataset:
         r"""Read the `sensor_msgs/msg/JointState` messages of a ROS 2 bag: a bag directory
         (with its `metadata.yaml`, sqlite3 or MCAP storage), or a single `.mcap` or `.db3`
-        file, through the `rosbags` package (`pip install "scarajax[ros]"`).
+        file; or of a ROS 1 bag (a `.bag` file, format 2.0, the message definitions it stores);
+        through the `rosbags` package (`pip install "scarajax[ros]"`). Both kinds are read,
+        checked and reported alike: the messages below are the same for either.
 
         **Arguments:**
         - `path`: the bag.
@@ -513,16 +516,18 @@ class Dataset(eqx.Module):
         if p.is_dir():
             if not (p / "metadata.yaml").is_file():
                 raise ValueError(f"{name}: a directory without metadata.yaml, not a ROS 2 bag")
-        elif p.suffix.lower() not in (".mcap", ".db3"):
+        elif p.suffix.lower() not in (".mcap", ".db3", ".bag"):
             raise ValueError(
-                f"{name}: expected a ROS 2 bag (a directory, an .mcap or a .db3 file); got the suffix "
-                f"{p.suffix or '(none)'!r}"
+                f"{name}: expected a ROS 2 bag (a directory, an .mcap or a .db3 file) or a ROS 1 .bag file; got "
+                f"the suffix {p.suffix or '(none)'!r}"
             )
         # rosbags raises many kinds of exceptions for a damaged bag (its own reader errors, YAML,
         # sqlite, struct and decompression errors), as numpy does for a damaged NPZ; each `try`
         # below holds nothing but rosbags calls, so every exception there is the file's
-        unreadable = f"{name}: not a readable ROS 2 bag"
+        unreadable = f"{name}: not a readable ROS {1 if p.suffix.lower() == '.bag' else 2} bag"
         try:
+            # AnyReader takes a `.bag` path for ROS 1 (its rosbag1 reader), anything else for ROS 2;
+            # a ROS 1 bag stores its message definitions, the typestore serves bags that do not
             reader = AnyReader([p], default_typestore=get_typestore(Stores.ROS2_HUMBLE))
             reader.open()
         except Exception as err:  # (see above)
@@ -742,7 +747,7 @@ def _parse_cell(cell: str, name: str, line: int, col: str, j: int) -> float:
 
 
 # --------------------------------------------------------------------------------------------
-# ROS 2 bags (Dataset.from_rosbag)
+# ROS 2 and ROS 1 bags (Dataset.from_rosbag)
 
 _JOINT_STATE = "sensor_msgs/msg/JointState"
 _MAX_STAMP_S = 9.2e9  # s: int64 nanoseconds reach 9.22e18

@@ -12,7 +12,7 @@ the file, the key (or line) and the offending value:
   (an `ArmParams` from a mapping of its eleven fields).
 - [`read_config`][]: a TOML file of options, each value checked against the option's kind
   (booleans must be booleans, numbers must not be booleans, integers must be integers).
-- [`read_log`][]: a CSV or NPZ log or a ROS 2 bag ([`Dataset.from_csv`][],
+- [`read_log`][]: a CSV or NPZ log or a ROS 2 or ROS 1 bag ([`Dataset.from_csv`][],
   [`Dataset.from_npz`][], [`Dataset.from_rosbag`][]), checked
   to be uniformly sampled at a usable step, a bad step named by its file line or row.
 - [`parse_number`][]: the one strict grammar of a number in a text cell or flag
@@ -377,8 +377,8 @@ def read_log(
 ):
     """A log for identification: [`Dataset.from_csv`][] for `.csv`, [`Dataset.from_npz`][] for
     `.npz`, [`Dataset.from_rosbag`][] (with `topic` and `joints`, which only a bag takes) for a
-    ROS 2 bag directory (one with a `metadata.yaml`), an `.mcap` or a `.db3` file; then checked
-    to be uniformly sampled at a step of at least `MIN_SAMPLE_STEP`.
+    ROS 2 bag directory (one with a `metadata.yaml`), an `.mcap` or a `.db3` file, or a ROS 1
+    `.bag` file; then checked to be uniformly sampled at a step of at least `MIN_SAMPLE_STEP`.
 
     A step off the log's median step by more than `rtol` (the package's `UNIFORM_RTOL`) is
     named by its file line (CSV), row (NPZ) or message (bag, 0-based). `ValueError` naming
@@ -393,13 +393,13 @@ def read_log(
     if not p.exists():
         raise ValueError(f"{source}: no such file")
     suffix = p.suffix.lower()
-    bag = p.is_dir() or suffix in (".mcap", ".db3")
+    bag = p.is_dir() or suffix in (".mcap", ".db3", ".bag")
     if p.is_dir() and not (p / "metadata.yaml").is_file():
         raise ValueError(f"{source}: is a directory, not a file (nor a ROS 2 bag: it has no metadata.yaml)")
     if not bag and (topic is not None or joints is not None):
         raise ValueError(
-            f"{source}: --topic and --joints apply only to a ROS 2 bag (a bag directory, .mcap or .db3); "
-            f"this is a {suffix or 'suffix-less'} file"
+            f"{source}: --topic and --joints apply only to a ROS bag (a ROS 2 bag directory, .mcap or .db3, or a "
+            f"ROS 1 .bag); this is a {suffix or 'suffix-less'} file"
         )
     if bag:
         try:
@@ -424,8 +424,8 @@ def read_log(
             return f"key 't', row {i}"
     else:
         raise ValueError(
-            f"{source}: expected a .csv or .npz file or a ROS 2 bag (a directory, .mcap or .db3); got the suffix "
-            f"{p.suffix or '(none)'!r}"
+            f"{source}: expected a .csv or .npz file, a ROS 2 bag (a directory, .mcap or .db3) or a ROS 1 .bag; got "
+            f"the suffix {p.suffix or '(none)'!r}"
         )
     t = np.asarray(ds.t, dtype=np.float64)
     steps = np.diff(t)

@@ -263,7 +263,7 @@ def test_bad_paths_and_arguments(tmp_path):
     with pytest.raises(ValueError, match="a directory without metadata.yaml, not a ROS 2 bag"):
         sj.Dataset.from_rosbag(tmp_path)
     (tmp_path / "run.csv").write_text("t,q1,q2,tau1,tau2\n")
-    with pytest.raises(ValueError, match=r"expected a ROS 2 bag \(a directory, an .mcap or a .db3 file\); got the s"):
+    with pytest.raises(ValueError, match=r"a ROS 2 bag \(a directory, an .mcap or a .db3 file\) or a ROS 1 .bag"):
         sj.Dataset.from_rosbag(tmp_path / "run.csv")
     storage = next(bag.glob("*.mcap"))
     damaged = [(tmp_path / "empty.mcap", b""), (tmp_path / "cut.mcap", storage.read_bytes()[:200]),
@@ -336,7 +336,7 @@ def test_cli_bag_arguments(tmp_path):
     rc, _, err = _run([*common, "--data", str(mcap), "--topic", "/joint_states"])
     assert rc == 2 and "no topic '/joint_states' in the bag (its topics: '/arm/joint_states'" in err
     rc, _, err = _run([*common, "--data", str(tmp_path / "run.csv"), "--topic", "/x"])
-    assert rc == 2 and "--topic and --joints apply only to a ROS 2 bag" in err
+    assert rc == 2 and "--topic and --joints apply only to a ROS bag" in err
     rc, _, err = _run([*common, "--topic", "/x"])
     assert rc == 2 and "give the bag with --data" in err
     rc, _, err = _run([*common, "--data", str(tmp_path)])
