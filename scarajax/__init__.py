@@ -32,6 +32,7 @@ from .dynamics import METHODS as METHODS
 from .dynamics import coriolis_centrifugal as coriolis_centrifugal
 from .dynamics import coriolis_matrix as coriolis_matrix
 from .dynamics import forward_dynamics as forward_dynamics
+from .dynamics import forward_dynamics_components as forward_dynamics_components
 from .dynamics import friction_torque as friction_torque
 from .dynamics import gravity_torque as gravity_torque
 from .dynamics import inverse_dynamics as inverse_dynamics

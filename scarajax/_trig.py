@@ -8,8 +8,9 @@ argument reduction with plain multiply-adds and selects, which XLA fuses with th
 arithmetic and vectorizes.
 
 The algorithm is fdlibm's (as in FreeBSD's `k_sin.c`, `k_cos.c`, `e_rem_pio2.c`):
-Cody-Waite reduction $x = n\pi/2 + r$, $|r| \le \pi/4$, with $\pi/2$ split in three 33-bit
-parts (each product $n\cdot$part is exact for $|n| < 2^{20}$), the reduced argument kept as a
+Cody-Waite reduction $x = n\pi/2 + r$, $|r| \le \pi/4$, with $\pi/2$ split in two 33-bit
+parts and a 53-bit tail (each product $n\cdot$part is exact for $|n| < 2^{20}$; fdlibm's third
+round after a large cancellation is left out, see the function), the reduced argument kept as a
 double-double $r = y_0 + y_1$, then the minimax kernels on $[-\pi/4, \pi/4]$ and the quadrant
 of $n$. Accuracy: within 1 ulp of the exact value for $|x| < 2^{19}\pi/2 \approx 8\cdot10^5$
 (checked against libm in the tests); beyond that (fdlibm switches to Payne-Hanek there) the
@@ -32,8 +33,6 @@ _INVPIO2 = 6.36619772367581382433e-01  # 2/pi
 _PIO2_1 = 1.57079632673412561417e00  # first 33 bits of pi/2
 _PIO2_2 = 6.07710050630396597660e-11  # second 33 bits of pi/2
 _PIO2_2T = 2.02226624879595063154e-21  # pi/2 - (_PIO2_1 + _PIO2_2)
-_PIO2_3 = 2.02226624871116645580e-21  # third 33 bits of pi/2
-_PIO2_3T = 8.47842766036889956997e-32  # pi/2 - (_PIO2_1 + _PIO2_2 + _PIO2_3)
 
 # Minimax kernels on [-pi/4, pi/4] (fdlibm k_sin.c, k_cos.c).
 _S1, _S2, _S3 = -1.66666666666666324348e-01, 8.33333333332248946124e-03, -1.98412698298579493134e-04
@@ -44,20 +43,17 @@ _C4, _C5, _C6 = -2.75573143513906633035e-07, 2.08757232129817482790e-09, -1.1359
 
 def _sincos_f64(x: Array) -> tuple[Array, Array]:
     fn = jnp.round(x * _INVPIO2)  # nearest multiple of pi/2 (ties to even: either is fine)
-    # Cody-Waite in rounds, each subtracting the next 33-bit part of pi/2 (fdlibm's medium
-    # case). r1 is exact; round 2 keeps its rounding error in w2, so (r2, w2) is good to
-    # ~118 bits. fdlibm's branches become selects: round 3 is taken only after a large
-    # cancellation (r2 ~ 2^-49 |x|), where r2 itself was exact, as fdlibm requires.
+    # Cody-Waite in two rounds, each subtracting the next 33-bit part of pi/2. r1 is exact;
+    # round 2 keeps its rounding error in w2, so (r2, w2) carries pi/2 to 33 + 33 + 53 bits:
+    # for |n| < 2^20 the reduced argument's absolute error is below 2^-99, and no double lies
+    # closer to a multiple of pi/2 than about 2^-61 |x| (the Kahan-McDonald bound), so its
+    # relative error stays below 2^-57 even in the worst cancellation, within the 1 ulp the
+    # tests check. (fdlibm adds a third round after a large cancellation, for its last ulp;
+    # dropped here, as a select costs both branches: 13 of ~85 operations per call.)
     r1 = x - fn * _PIO2_1
     w = fn * _PIO2_2
-    r2 = r1 - w
-    w2 = fn * _PIO2_2T - ((r1 - r2) - w)
-    w = fn * _PIO2_3
-    r3 = r2 - w
-    w3 = fn * _PIO2_3T - ((r2 - r3) - w)
-    deep = jnp.abs(r2 - w2) < 2.0**-49 * jnp.abs(x)
-    r = jnp.where(deep, r3, r2)
-    w = jnp.where(deep, w3, w2)
+    r = r1 - w
+    w = fn * _PIO2_2T - ((r1 - r) - w)
     y0 = r - w  # the reduced argument as a double-double y0 + y1, |y0| <= pi/4
     y1 = (r - y0) - w
 

@@ -206,6 +206,21 @@ def solve2(M: Float[Array, "2 2"], b: Float[Array, "2"]) -> Float[Array, "2"]:
     return jnp.stack([M[1, 1] * b[0] - M[0, 1] * b[1], M[0, 0] * b[1] - M[1, 0] * b[0]]) / det
 
 
+def _accelerations(a: Array, q1, q2, v1, v2, t1, t2) -> tuple[Array, Array]:
+    """The two joint accelerations from scalar components (see `forward_dynamics`)."""
+    s1, c1 = sincos(q1)
+    s2, c2 = sincos(q2)
+    trig = (s1, c1, s2, c2, c1 * c2 - s1 * s2)
+    m11, m12, m22 = _mass_entries(a, c2)
+    b1, b2 = _bias_entries(a, trig, jnp.stack([v1, v2]))
+    r1, r2 = t1 - b1, t2 - b2
+    det = m11 * m22 - m12 * m12
+    # each acceleration divided by det, not multiplied by 1/det: XLA's CPU backend duplicates
+    # cheap producers (the trigonometry) into every consumer loop, but never an expensive one
+    # such as a division; each acceleration thus becomes one loop that later stages read
+    return (m22 * r1 - m12 * r2) / det, (m11 * r2 - m12 * r1) / det
+
+
 def forward_dynamics(
     p: ParamsLike, q: Float[ArrayLike, "2"], qd: Float[ArrayLike, "2"], tau: Float[ArrayLike, "2"]
 ) -> Float[Array, "2"]:
@@ -219,14 +234,26 @@ def forward_dynamics(
     q = as_vector(q, 2, "q", "forward_dynamics")
     qd = as_vector(qd, 2, "qd", "forward_dynamics")
     tau = as_vector(tau, 2, "tau", "forward_dynamics")
-    trig = _trig(q)
-    m11, m12, m22 = _mass_entries(a, trig[3])
-    b1, b2 = _bias_entries(a, trig, qd)
-    t1, t2 = _unstack(tau)
-    r1, r2 = t1 - b1, t2 - b2
-    det = m11 * m22 - m12 * m12
     # divide before stacking: a consumer taking the stack apart again then sees plain scalars
-    return jnp.stack([(m22 * r1 - m12 * r2) / det, (m11 * r2 - m12 * r1) / det])
+    return jnp.stack(_accelerations(a, *_unstack(q), *_unstack(qd), *_unstack(tau)))
+
+
+def forward_dynamics_components(
+    p: ParamsLike,
+    q: tuple[Float[ArrayLike, ""], Float[ArrayLike, ""]],
+    qd: tuple[Float[ArrayLike, ""], Float[ArrayLike, ""]],
+    tau: tuple[Float[ArrayLike, ""], Float[ArrayLike, ""]],
+) -> tuple[Float[Array, ""], Float[Array, ""]]:
+    r"""[`forward_dynamics`][scarajax.forward_dynamics] on the components of `q`, `qd` and
+    `tau` (pairs of scalars), returning $(\ddot\theta_1, \ddot\theta_2)$: the same values.
+
+    For batched inner loops: under `vmap` the vector form stacks the two components of each
+    argument into a `(B, 2)` array that the dynamics take apart again, and XLA's CPU backend
+    materializes such arrays once per use; the simulator keeps every component as its own
+    `(B,)` array and calls this form.
+    """
+    a = _base(p, "forward_dynamics_components")
+    return _accelerations(a, *(jnp.asarray(x) for x in (*q, *qd, *tau)))
 
 
 def mass_matrix_dot(p: ParamsLike, q: Float[ArrayLike, "2"], qd: Float[ArrayLike, "2"]) -> Float[Array, "2 2"]:

@@ -58,7 +58,7 @@ from jaxtyping import Array, ArrayLike, Bool, Float, Int, PyTree
 
 from ._checks import as_float, concrete_or_none, given_settings
 from .control.base import Controller, Target
-from .dynamics import forward_dynamics
+from .dynamics import forward_dynamics, forward_dynamics_components
 from .params import ArmParams
 from .tracking import error_of
 
@@ -470,6 +470,11 @@ def _guard(cols: tuple[Array, ...], n_bounded: int, max_state: float) -> tuple[A
         ok = ok & jnp.isfinite(c)
         if i < n_bounded:
             ok = ok & (jnp.abs(c) <= max_state)
+    # Computed once: XLA's CPU backend fuses cheap producers into every consumer loop, so this
+    # test would be recomputed in each loop of the stage and of every later stage it reaches
+    # (measured: the guard cost a third of a passive rollout's time). Routed through a `sqrt`
+    # (exact on 0 and 1), which XLA never duplicates, it becomes one small loop per stage.
+    ok = jnp.sqrt(ok.astype(cols[0].dtype)) > 0.5
     return ok, tuple(jnp.where(ok, c, jnp.zeros_like(c)) for c in cols)
 
 
@@ -481,9 +486,14 @@ def _continuous_field(plant, controller, tau_max, max_state, layout: _Layout):
         q, qd, z = layout.merge(cols)
         tau, zdot = controller(t, q, qd, z)
         tau = _saturate(tau, tau_max)
-        qdd = forward_dynamics(plant, q, qd, tau)
-        dy = layout.split((qd, qdd, zdot))
-        return tuple(jnp.where(ok, v, jnp.zeros_like(v)) for v in dy)  # the second `where`
+        # the plant on the split components (see `forward_dynamics_components`); only the
+        # controller sees the assembled vectors, and a controller that does not read them
+        # (a passive run) leaves them unbuilt
+        tau_parts = tuple(jnp.squeeze(x, 0) for x in jnp.split(tau, 2))  # split, not indexed: see `dynamics`
+        qdd = forward_dynamics_components(plant, cols[:2], cols[2:4], tau_parts)
+        dy = (*qdd, *layout.split((qd, jnp.stack(qdd), zdot))[4:])
+        # the second `where` (qd is already zero where not ok)
+        return (*cols[2:4], *(jnp.where(ok, v, jnp.zeros_like(v)) for v in dy))
 
     return f
 

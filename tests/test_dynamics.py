@@ -209,3 +209,22 @@ def test_regressor_products_without_the_matrix(states):
     yts = jax.vmap(regressor_transpose_times)(q, qd, qd[::-1], qdd, s)
     np.testing.assert_allclose(ya, jnp.einsum("nij,nj->ni", Y, a), rtol=0, atol=1e-12)
     np.testing.assert_allclose(yts, jnp.einsum("nij,ni->nj", Y, s), rtol=0, atol=1e-12)
+
+
+def test_forward_dynamics_components_equals_the_vector_form():
+    """The component form the simulator calls gives forward_dynamics' values (random arms,
+    states far from the origin, both parameter forms) and the same derivatives."""
+    key = jax.random.key(7)
+    P = sj.random_arm(key, (64,))
+    a = jax.vmap(sj.base_parameters)(P)
+    rng = np.random.default_rng(7)
+    q, qd, tau = (jnp.asarray(rng.uniform(-s, s, (64, 2))) for s in (40.0, 8.0, 30.0))
+    want = jax.vmap(sj.forward_dynamics)(P, q, qd, tau)
+    for p in (P, a):
+        got = jax.vmap(lambda p, x, v, u: jnp.stack(sj.forward_dynamics_components(p, tuple(x), tuple(v), tuple(u))))(
+            p, q, qd, tau
+        )
+        np.testing.assert_allclose(got, want, rtol=1e-13, atol=1e-12)
+    g_vec = jax.grad(lambda x: sj.forward_dynamics(a[0], x, qd[0], tau[0])[1])(q[0])
+    g_cmp = jax.grad(lambda x: sj.forward_dynamics_components(a[0], tuple(x), tuple(qd[0]), tuple(tau[0]))[1])(q[0])
+    np.testing.assert_allclose(g_cmp, g_vec, rtol=1e-13)
