@@ -8,18 +8,28 @@ perturbed arms (+-20 % on every physical parameter, up to 0.5 kg of payload), 10
 of 1 ms saved every 5, torque saturation (80, 40) N m, loss ISE + 1e-6 effort + 10
 overshoot^2, float64.
 
-- first call: `sj.tune` in a fresh cache (`scarajax.tuning.clear_cache()`; in a process that
-  has not run the same structure before, so that JAX's own caches are cold too): its compile
-  seconds (`TuneResult.compile_seconds`), its wall time and its steps per second;
+- first call: `sj.tune` in its default mode (`mode="auto"`: forward mode for these 4 gains)
+  in a fresh cache (`scarajax.tuning.clear_cache()`; in a process that has not run the same
+  structure before, so that JAX's own caches are cold too; no persistent compilation cache:
+  the experiments never enable one): its compile seconds (`TuneResult.compile_seconds`, wall
+  time), the call's wall and CPU seconds (process time: on a shared machine the CPU seconds
+  change less with the load; the second call's, which compiles nothing, are the steps' part)
+  and its steps per second;
 - second call, the same structure with new data (other plants drawn with another key, other
   starting gains, a new `optax.adam` object): its compile seconds, the traces it made
   (`scarajax.tuning.TRACES`, expected 0), its steps per second;
 - third call, the first call's inputs again: the loss history must equal the first's;
-- the first call's inputs with `mode="forward"` (forward-mode tangents, one per gain): its
-  own first compilation and steps per second, and its loss history against the first's.
+- the first call's inputs with `mode="reverse"` (backpropagation): its own first compilation
+  and steps per second, and its loss history against the first's;
+- forward against reverse as the parameter count grows: a Fourier feedforward (`FourierFeedforward`,
+  1 + n harmonics per joint: 2 (1 + 2 n) coefficients) on the same computed torque and run, each
+  mode's first compilation and steps per second (`STEPS_BY_COUNT` Adam steps). Where reverse
+  mode's steps become faster is the threshold of `mode="auto"`
+  (`scarajax.tuning.FORWARD_MAX_PARAMETERS`).
 
-quick=True: B = 4 arms, 200 steps of 5 ms, 5 optimizer steps. The machine is shared: the
-figures are one run's.
+quick=True: B = 4 arms, 200 steps of 5 ms, 5 optimizer steps, one feedforward size. The machine
+is shared: the figures are one run's, and the forward and reverse rows are measured in the
+same run for that reason.
 """
 
 from __future__ import annotations
@@ -42,6 +52,7 @@ from scarajax import tuning  # noqa: E402
 
 LOSS = sj.TrackingError() + 1e-6 * sj.Effort() + 10.0 * sj.Overshoot()
 TAU_MAX = (80.0, 40.0)
+STEPS_BY_COUNT = 10
 
 
 def case(B: int, key: int, omega: float):
@@ -52,19 +63,41 @@ def case(B: int, key: int, omega: float):
     return sj.ComputedTorque(ref, 1.1 * sj.base_parameters(p), Kp=Kp, Kd=Kd), plants
 
 
-def timed_tune(c, plants, run, steps, mode="reverse"):
+def timed_tune(c, plants, run, steps, mode="auto", lr=0.25):
     traces = dict(tuning.TRACES)
-    t = time.perf_counter()
-    r = sj.tune(c, plants, LOSS, optax.adam(0.25), steps=steps, q0=jnp.zeros(2), run=run, mode=mode)
-    wall = time.perf_counter() - t
+    t, cpu = time.perf_counter(), time.process_time()
+    r = sj.tune(c, plants, LOSS, optax.adam(lr), steps=steps, q0=jnp.zeros(2), run=run, mode=mode)
+    wall, cpu = time.perf_counter() - t, time.process_time() - cpu
     traced = {k: v - traces.get(k, 0) for k, v in tuning.TRACES.items() if v != traces.get(k, 0)}
     return r, dict(
         compile_s=r.compile_seconds,
         wall_s=wall,
+        cpu_s=cpu,
         steps_per_s=steps / r.seconds,
         traces=traced,
         final_loss=r.final_loss,
+        mode=r.mode,
+        parameters=tuning.parameter_count(r.controller),
     )
+
+
+def by_count(c, plants, run, harmonics, steps):
+    """Forward against reverse mode for Fourier feedforwards of `harmonics` harmonics."""
+    rows = []
+    for n in harmonics:
+        ff = sj.FourierFeedforward.zeros(c, n, 2 * np.pi)
+        row = dict(harmonics=n, parameters=tuning.parameter_count(ff))
+        for mode in ("forward", "reverse"):
+            _, row[mode] = timed_tune(ff, plants, run, steps, mode=mode, lr=0.05)
+        rows.append(row)
+        f, r = row["forward"], row["reverse"]
+        print(
+            f"  {row['parameters']:3d} parameters: forward {f['compile_s']:6.2f} s compile"
+            f" {f['steps_per_s']:6.1f} steps/s | reverse {r['compile_s']:6.2f} s compile"
+            f" {r['steps_per_s']:6.1f} steps/s",
+            flush=True,
+        )
+    return rows
 
 
 def main(quick: bool = False, out: str | None = None) -> dict:
@@ -78,31 +111,39 @@ def main(quick: bool = False, out: str | None = None) -> dict:
     _, second = timed_tune(c2, plants2, run, steps)
     r3, third = timed_tune(c1, plants1, run, steps)
     same = bool(np.array_equal(r1.loss_history, r3.loss_history))
-    r4, forward = timed_tune(c1, plants1, run, steps, mode="forward")
-    forward_rel = float(np.max(np.abs(r4.loss_history - r1.loss_history) / np.abs(r1.loss_history)))
+    r4, reverse = timed_tune(c1, plants1, run, steps, mode="reverse")
+    reverse_rel = float(np.max(np.abs(r4.loss_history - r1.loss_history) / np.abs(r1.loss_history)))
+    print("forward against reverse by parameter count (Fourier feedforward on the same run):", flush=True)
+    counts = by_count(c1, plants1, run, (1,) if quick else (1, 2, 4, 8), 3 if quick else STEPS_BY_COUNT)
     results = dict(
         config=dict(B=B, t1=t1, dt=dt, save_every=5, steps=steps, tau_max=TAU_MAX, optimizer="adam(0.25)"),
         first_call=first,
         second_call=second,
         third_call_same_inputs=third,
         repeat_identical=same,
-        first_call_forward_mode=forward,
-        forward_vs_reverse_loss_max_rel=forward_rel,
+        first_call_reverse_mode=reverse,
+        reverse_vs_first_loss_max_rel=reverse_rel,
+        by_parameter_count=counts,
+        forward_max_parameters=tuning.FORWARD_MAX_PARAMETERS,
         machine=dict(platform=platform.platform(), threads=_bench.threads(), jax=jax.__version__),
     )
     write_json(path / "bench_tuning.json", results)
     print(f"sj.tune, computed torque, B = {B} arms x {int(round(t1 / dt))} RK4 steps of {dt * 1e3:g} ms, float64")
-    print(f"{'call':28s} {'compile s':>10s} {'wall s':>8s} {'steps/s':>8s}  traces")
+    print(f"{'call':28s} {'compile s':>10s} {'wall s':>8s} {'CPU s':>8s} {'steps/s':>8s}  traces")
     calls = (
         ("first (empty cache)", first),
         ("second (new data)", second),
         ("third (first's inputs)", third),
-        ("mode='forward' (first's)", forward),
+        ("mode='reverse' (first's)", reverse),
     )
     for name, r in calls:
-        print(f"{name:28s} {r['compile_s']:10.2f} {r['wall_s']:8.2f} {r['steps_per_s']:8.1f}  {r['traces']}")
+        print(
+            f"{name:28s} {r['compile_s']:10.2f} {r['wall_s']:8.2f} {r['cpu_s']:8.2f} {r['steps_per_s']:8.1f}"
+            f"  {r['traces']}"
+        )
     print(f"third call's loss history equals the first's: {same}")
-    print(f"forward mode's loss history against the first's: max relative difference {forward_rel:.1e}")
+    print(f"first call's mode: {first['mode']} ({first['parameters']} parameters)")
+    print(f"reverse mode's loss history against the first's: max relative difference {reverse_rel:.1e}")
     print(f"results in {path}")
     return results
 

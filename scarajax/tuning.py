@@ -24,11 +24,13 @@ every step). Three remedies are offered:
 - [`gradient_norm_vs_horizon`][]: prints and returns the gradient norm for a list of
   horizons, the diagnostic that tells whether either is needed.
 
-**Forward or reverse.** By default the gradient is backpropagated through the rollouts
-(`mode="reverse"`, diffrax's checkpointed adjoint; its cost does not grow with the number of
-gains). `mode="forward"` pushes one forward-mode tangent per parameter through the run
-instead (diffrax's `ForwardMode`): the same gradient, nothing to transpose or checkpoint, so
-for a few gains it compiles in about half the time at the same step speed.
+**Forward or reverse.** `mode="reverse"` backpropagates through the rollouts (diffrax's
+checkpointed adjoint; its cost does not grow with the number of gains). `mode="forward"`
+pushes one forward-mode tangent per parameter through the run instead (diffrax's
+`ForwardMode`): the same gradient, nothing to transpose or checkpoint, so it compiles in
+about half the time, but its step grows with the number of parameters. The default,
+`mode="auto"`, takes forward mode up to [`FORWARD_MAX_PARAMETERS`][] parameters and reverse
+mode above, or when the optimizer has a line search or `run.adjoint` names a reverse adjoint.
 
 A non-finite loss or gradient (a member of the batch diverging badly) skips the update
 (`optax.apply_if_finite`) instead of corrupting the gains.
@@ -121,6 +123,13 @@ SIGNED_FIELDS: dict[type, tuple[str, ...]] = {
 }
 
 RISKS = ("mean", "max", "cvar")
+MODES = ("auto", "reverse", "forward")
+
+FORWARD_MAX_PARAMETERS = 8
+"""`tune(mode="auto")` takes the gradient in forward mode up to this many parameters
+([`parameter_count`][]) and in reverse mode above: forward mode compiles in about half the time
+(no reverse pass), but its step grows with the parameter count, and past it the reverse step is
+faster (measured by `experiments/bench_tuning.py`, see the README's tuning section)."""
 
 
 def signed_fields(controller: Controller) -> tuple[str, ...]:
@@ -535,14 +544,45 @@ def _objective(theta: dict[str, Array], problem: _Problem) -> Array:
     return _reduce(per, problem.risk, problem.alpha) if problem.batched else per
 
 
+def _effective(theta: dict[str, Array], free: Sequence[str]) -> dict[str, np.ndarray]:
+    """Which entries of the parameters act on the gains: all of a vector's or a signed field's,
+    the lower triangle of a matrix gain's log-Cholesky factor (`from_theta` ignores the rest)."""
+    return {
+        n: np.tril(np.ones(np.shape(v), bool)) if (n not in free and np.ndim(v) == 2) else np.ones(np.shape(v), bool)
+        for n, v in theta.items()
+    }
+
+
+def parameter_count(
+    controller: Controller, gains: Sequence[str] | None = None, free: Sequence[str] | None = None
+) -> int:
+    """The number of parameters [`tune`][] optimizes for these `gains` and `free` fields (the
+    defaults as in `tune`): every entry of a scalar, vector or signed field, the lower triangle
+    of a matrix gain (`n (n + 1) / 2`)."""
+    gains = _check_gain_names(controller, gains)
+    free = _check_free(controller, gains, free)
+    shapes = {n: np.shape(getattr(controller, n)) for n in gains}
+    return int(sum(m.sum() for m in _effective({n: np.zeros(s) for n, s in shapes.items()}, free).values()))
+
+
+def _auto_mode(n_parameters: int, linesearch: bool, run: RunConfig) -> str:
+    """`mode="auto"`: forward for a few parameters, unless a line search (reverse) or a reverse
+    adjoint named in `run` rules it out."""
+    forward_ok = not linesearch and (run.adjoint is None or isinstance(run.adjoint, diffrax.ForwardMode))
+    return "forward" if forward_ok and n_parameters <= FORWARD_MAX_PARAMETERS else "reverse"
+
+
 def _gradient(theta, problem):
     TRACES["gradient"] += 1
     if problem.mode == "forward":
-        # one tangent per parameter, batched: no reverse pass to trace, checkpoint or transpose
+        # one tangent per parameter that acts (not the ignored upper triangle of a matrix
+        # gain's factor), batched: no reverse pass to trace, checkpoint or transpose
         flat, unravel = jax.flatten_util.ravel_pytree(theta)
-        basis = jnp.eye(flat.size, dtype=flat.dtype)
+        mask = np.concatenate([np.ravel(m) for m in jax.tree.leaves(_effective(theta, problem.free))])
+        act = np.flatnonzero(mask)  # in ravel_pytree's order (the leaves of the dict)
+        basis = jnp.zeros((act.size, flat.size), flat.dtype).at[np.arange(act.size), act].set(1.0)
         values, tangents = jax.vmap(lambda v: jax.jvp(lambda x: _objective(unravel(x), problem), (flat,), (v,)))(basis)
-        value, g = values[0], unravel(tangents)
+        value, g = values[0], unravel(jnp.zeros_like(flat).at[act].set(tangents))
     else:
         value, g = jax.value_and_grad(_objective)(theta, problem)
     return value, g, optax.tree.norm(g)
@@ -595,7 +635,8 @@ class TuneResult(eqx.Module):
     `initial_loss`, `final_loss`, `rollouts`, `seconds` (wall time, compilation excluded),
     `compile_seconds`, `method`, `gains_history` (the gains of every entry of `loss_history`:
     for `tune` the iterate evaluated, for `random_search` the best so far), `seconds_history`
-    (the wall time spent up to each entry).
+    (the wall time spent up to each entry), `mode` (for `tune`: `"forward"` or `"reverse"`,
+    how the gradient was taken; empty for random search).
     """
 
     controller: Controller
@@ -611,6 +652,7 @@ class TuneResult(eqx.Module):
     method: str
     gains_history: tuple[dict[str, np.ndarray], ...] = ()
     seconds_history: np.ndarray = eqx.field(default_factory=lambda: np.zeros(0))
+    mode: str = ""
 
     def as_dict(self) -> dict:
         """Plain-Python summary (for JSON)."""
@@ -622,6 +664,7 @@ class TuneResult(eqx.Module):
             rollouts=int(self.rollouts),
             seconds=float(self.seconds),
             compile_seconds=float(self.compile_seconds),
+            mode=self.mode,
             loss_history=[float(x) for x in self.loss_history],
             rollouts_history=[int(x) for x in self.rollouts_history],
             grad_norm_history=[float(x) for x in self.grad_norm_history],
@@ -645,7 +688,7 @@ def tune(
     clip_norm: float | None = None,
     free: Sequence[str] | None = None,
     max_rollouts: int | None = None,
-    mode: str = "reverse",
+    mode: str = "auto",
     progress: Callable[[int, float, float], None] | None = None,
     **options,
 ) -> TuneResult:
@@ -670,11 +713,13 @@ def tune(
     - `free`: the tuned fields optimized as they are, signed, without the positive
       parameterization (default [`signed_fields`][]: a feedforward's coefficients).
     - `mode`: how the gradient is taken: `"reverse"` (backpropagation through the rollouts,
-      diffrax's checkpointed adjoint: cost independent of the number of parameters) or
+      diffrax's checkpointed adjoint: cost independent of the number of parameters),
       `"forward"` (one forward-mode tangent per parameter, batched, with diffrax's
-      `ForwardMode` adjoint: the same gradient, no reverse pass to compile; for a few
-      parameters it compiles in about half the time at the same step speed, see
-      `experiments/bench_tuning.py`). Not with a line-search optimizer (its search is reverse).
+      `ForwardMode` adjoint: the same gradient, no reverse pass to compile, a step growing
+      with the parameter count; not with a line-search optimizer, whose search is reverse),
+      or `"auto"` (default): forward for at most [`FORWARD_MAX_PARAMETERS`][] parameters
+      ([`parameter_count`][]) when neither a line search nor `run.adjoint` rules it out,
+      else reverse (see `experiments/bench_tuning.py`). `result.mode` says which ran.
     - `max_rollouts`: stop early once this many closed-loop runs have been simulated (a
       line-search step may end past it: `rollouts` says how many were used).
     - `progress`: called as `progress(step, loss, grad_norm)` after every step.
@@ -690,8 +735,8 @@ def tune(
         raise ValueError(f"tune: clip_norm must be positive; got {clip_norm!r}")
     if not isinstance(optimizer, optax.GradientTransformation):
         raise ValueError(f"tune: optimizer must be an optax GradientTransformation; got {type(optimizer).__name__}")
-    if mode not in ("reverse", "forward"):
-        raise ValueError(f"tune: mode must be 'reverse' or 'forward'; got {mode!r}")
+    if mode not in MODES:
+        raise ValueError(f"tune: mode must be one of {MODES}; got {mode!r}")
     if max_rollouts is not None and (
         isinstance(max_rollouts, bool) or not (isinstance(max_rollouts, int | np.integer) and max_rollouts >= 1)
     ):
@@ -712,6 +757,10 @@ def tune(
         for n in gains
     }
     q0, qd0, _ = _state_axes(q0, qd0, B)  # checked (and cast) before compiling
+    opt_state = optimizer.init(theta0)
+    linesearch = _has_linesearch(opt_state)
+    if mode == "auto":
+        mode = _auto_mode(parameter_count(controller, gains, free), linesearch, run)
     if mode == "forward":
         if run.adjoint is not None and not isinstance(run.adjoint, diffrax.ForwardMode):
             raise ValueError(
@@ -723,8 +772,6 @@ def tune(
     )
     runs = 1 if B is None else B
     theta = theta0
-    opt_state = optimizer.init(theta0)
-    linesearch = _has_linesearch(opt_state)
     if linesearch and mode == "forward":
         raise ValueError("tune: mode='forward' is not supported with a line-search optimizer (its search is reverse)")
     if linesearch and clip_norm is not None:
@@ -783,6 +830,7 @@ def tune(
         method="gradient",
         gains_history=tuple({n: np.asarray(v) for n, v in _values(th, free).items()} for th in thetas),
         seconds_history=np.asarray(clock),
+        mode=mode,
     )
 
 

@@ -2,6 +2,7 @@
 finite-difference one, truncated backpropagation leaves the forward run alone, robust
 reductions, the random-search baseline, and bad input."""
 
+import diffrax
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -338,3 +339,47 @@ def test_max_rollouts_below_one_evaluation_is_refused():
         sj.tune(c, plants, sj.TrackingError(), optax.adam(0.1), max_rollouts=1, **kw)
     with pytest.raises(ValueError, match=r"max_rollouts must be a positive integer; got True"):
         sj.tune(c, plants, sj.TrackingError(), optax.adam(0.1), max_rollouts=True, **kw)
+
+
+def test_parameter_count_and_the_automatic_mode(setup, monkeypatch):
+    p, a, ref = setup
+    ct = controllers(a, ref)["ComputedTorque"]
+    assert tuning.parameter_count(ct) == 4
+    full = sj.ComputedTorque(ref, a, Kp=25.0 * jnp.eye(2), Kd=4.0 * jnp.eye(2))
+    assert tuning.parameter_count(full) == 6  # a 2x2 gain's factor: its lower triangle
+    ad = sj.Adaptive(ref, a, Lambda=jnp.ones(2), K_D=jnp.ones(2), Gamma=jnp.eye(7))
+    assert tuning.parameter_count(ad) == 2 + 2 + 28
+    ff = sj.FourierFeedforward.zeros(ct, 2, 1.0)  # a, b are 2x2 but signed: every entry counts
+    assert tuning.parameter_count(ff) == 2 * (1 + 2 * 2)
+    assert tuning.parameter_count(ff, free=()) == 2 + 3 + 3
+    n = tuning.FORWARD_MAX_PARAMETERS
+    run = sj.RunConfig(t1=T1, dt=DT)
+    assert tuning._auto_mode(n, False, run) == "forward"
+    assert tuning._auto_mode(n + 1, False, run) == "reverse"
+    assert tuning._auto_mode(1, True, run) == "reverse"  # a line search runs in reverse mode
+    reverse_adjoint = sj.RunConfig(t1=T1, dt=DT, adjoint=diffrax.RecursiveCheckpointAdjoint())
+    assert tuning._auto_mode(1, False, reverse_adjoint) == "reverse"
+    # through tune: the 4 gains in forward mode by default, in reverse above a lower threshold,
+    # the same run either way
+    kw = dict(steps=2, t1=T1, dt=DT, q0=jnp.zeros(2), save_every=SAVE)
+    r = tuning.tune(ct, p, LOSS, optax.adam(0.2), **kw)
+    monkeypatch.setattr(tuning, "FORWARD_MAX_PARAMETERS", 3)
+    r_rev = tuning.tune(ct, p, LOSS, optax.adam(0.2), **kw)
+    assert (r.mode, r_rev.mode) == ("forward", "reverse")
+    np.testing.assert_allclose(r.loss_history, r_rev.loss_history, rtol=1e-10)
+
+
+@pytest.mark.slow  # compiles a forward and a reverse step for full matrix gains
+def test_forward_mode_gives_the_reverse_gradient_for_matrix_gains(setup):
+    # the forward step pushes tangents along the lower triangle of each factor only
+    p, a, ref = setup
+    Kp = jnp.array([[25.0, 4.0], [4.0, 20.0]])
+    c = sj.ComputedTorque(ref, 0.9 * a, Kp=Kp, Kd=jnp.array([[4.0, -0.5], [-0.5, 3.0]]))
+    kw = dict(steps=3, t1=T1, dt=DT, q0=jnp.zeros(2), save_every=SAVE)
+    rev = tuning.tune(c, p, LOSS, optax.adam(0.2), mode="reverse", **kw)
+    fwd = tuning.tune(c, p, LOSS, optax.adam(0.2), mode="forward", **kw)
+    assert rev.final_loss < rev.initial_loss
+    np.testing.assert_allclose(fwd.grad_norm_history, rev.grad_norm_history, rtol=1e-8)
+    np.testing.assert_allclose(fwd.loss_history, rev.loss_history, rtol=1e-10)
+    for n in ("Kp", "Kd"):
+        np.testing.assert_allclose(fwd.gains[n], rev.gains[n], rtol=1e-8)
