@@ -162,12 +162,17 @@ def _cmd_identify(args: argparse.Namespace) -> int:
         kw["steps"] = args.steps
     print(f"identifying from {path} ({ds.n} samples, dt = {float(ds.dt):.6g} s) by {args.method} ...", file=sys.stderr)
     import warnings
+    from contextlib import nullcontext
 
     from .identification import IdentificationWarning
+    from .output_error import reporting_progress
 
     if args.method != "least_squares":
         _note(args, f"compiling the {args.method.replace('_', '-')} fit (once, before its iterations) ...")
-    with warnings.catch_warnings():
+    # output error's iterations take seconds each on a long log: each reported on stderr
+    iterations = args.method == "output_error" and not getattr(args, "quiet", False)
+    report = reporting_progress(_IterationLines("output error")) if iterations else nullcontext()
+    with warnings.catch_warnings(), report:
         warnings.simplefilter("ignore", IdentificationWarning)
         r = identify(ds, args.method, **kw)
     a, std = np.asarray(r.a), np.asarray(r.std)
@@ -345,6 +350,28 @@ def _note(args, message: str) -> None:
     """A line on stderr before a long wait (a compilation), unless `--quiet`."""
     if not getattr(args, "quiet", False):
         print(message, file=sys.stderr, flush=True)
+
+
+PROGRESS_SECONDS = 2.0  # an iterative fit prints a progress line at most this often (and its first and last)
+
+
+class _IterationLines:
+    """Progress of an iterative fit on stderr, `progress(iteration, steps, cost, step)` (the hook
+    of `scarajax.output_error.reporting_progress`): the first and the last iteration, and one
+    line at most every `PROGRESS_SECONDS` between them."""
+
+    def __init__(self, what: str, every: float = PROGRESS_SECONDS):
+        import time
+
+        self.what, self.every, self.clock = what, every, time.monotonic
+        self.last = None
+
+    def __call__(self, k: int, steps: int, cost: float, step: float) -> None:
+        now = self.clock()
+        if self.last is None or k >= steps or now - self.last >= self.every:
+            self.last = now
+            line = f"  {self.what}: iteration {k:3d}/{steps}  cost {cost:.6e}  step {step:.3e}"
+            print(line, file=sys.stderr, flush=True)
 
 
 def _provenance(args, inputs: dict, **used) -> dict:

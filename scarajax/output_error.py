@@ -11,6 +11,11 @@ docstring for the method and its standard errors.
 
 from __future__ import annotations
 
+import contextlib
+import contextvars
+import dataclasses
+from collections.abc import Callable, Iterator
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -22,11 +27,13 @@ from .dynamics import forward_dynamics
 from .params import consistent_from_theta, theta_from_consistent
 
 
-def minimize(loss, x0, optimizer, steps: int):
+def minimize(loss, x0, optimizer, steps: int, *, progress: Callable | None = None):
     """Run an optax optimizer for `steps` iterations in one `lax.scan`; returns (x, losses).
 
     Line-search optimizers (L-BFGS) get the value and the objective through optax's extra
     arguments and reuse the value and gradient they stored; others simply ignore them.
+    `progress`: `None`, or `progress(k, value, step)` called on the host after iteration `k`
+    (1-based) with the loss before it and the norm of its update (see [`OutputErrorOptions`][]).
     """
     optimizer = optax.with_extra_args_support(optimizer)
     state0 = optimizer.init(x0)
@@ -36,13 +43,16 @@ def minimize(loss, x0, optimizer, steps: int):
         plain = jax.value_and_grad(loss)
         value_and_grad = lambda x, state: plain(x)  # noqa: E731
 
-    def step(carry, _):
+    def step(carry, k):
         x, state = carry
         value, grad = value_and_grad(x, state=state)
         updates, state = optimizer.update(grad, state, x, value=value, grad=grad, value_fn=loss)
+        if progress is not None:
+            jax.debug.callback(progress, k, value, optax.tree_utils.tree_l2_norm(updates))
         return (optax.apply_updates(x, updates), state), value
 
-    (x, _), losses = jax.lax.scan(step, (x0, state0), None, length=steps)
+    ks = None if progress is None else jnp.arange(1, steps + 1)  # without a hook, the loop as it was
+    (x, _), losses = jax.lax.scan(step, (x0, state0), ks, length=steps)
     return x, losses
 
 
@@ -123,6 +133,14 @@ class OutputErrorOptions(eqx.Module):
       resolves it from the log ([`output_error_fit`][] needs it given).
     - `physical`: keep the estimate physically consistent.
     - `residual_model`: `"input_noise"` (default) or `"white"` (the module docstring).
+    - `progress`: `None` (default), or a function `progress(iteration, steps, cost, step)`
+      called on the host after each iteration (through `jax.debug.callback`, so the fit stays
+      one compiled program and its results are the same with or without it): the iteration
+      (1-based, counted over both phases of the input-noise model), the number of iterations,
+      the objective before the iteration (its whitening changes between the phases) and the
+      norm of the step taken in the scaled unknowns (0 for a rejected Levenberg-Marquardt
+      step). For a single fit, not a `vmap`ped batch. [`reporting_progress`][] sets it for the
+      fits inside a block (how `scarajax identify` prints its progress).
     """
 
     window: int | None = eqx.field(static=True, default=None)
@@ -133,6 +151,7 @@ class OutputErrorOptions(eqx.Module):
     torque_hold: str | None = eqx.field(static=True, default=None)
     physical: bool = eqx.field(static=True, default=False)
     residual_model: str = eqx.field(static=True, default="input_noise")
+    progress: Callable | None = eqx.field(static=True, default=None)
 
     def __check_init__(self):
         def positive_int(name, value, least):
@@ -158,6 +177,8 @@ class OutputErrorOptions(eqx.Module):
             )
         if not isinstance(self.physical, bool | np.bool_):
             raise ValueError(f"OutputErrorOptions: physical must be True or False; got {self.physical!r}")
+        if self.progress is not None and not callable(self.progress):
+            raise ValueError(f"OutputErrorOptions: progress must be a function or None; got {self.progress!r}")
 
 
 class _Shooting(eqx.Module):
@@ -241,11 +262,12 @@ def _lm_step(H, lam, b):
     return da, dz
 
 
-def _levenberg_marquardt(pb: _Shooting, xa, z, white_fixed, b, n_steps):
+def _levenberg_marquardt(pb: _Shooting, xa, z, white_fixed, b, n_steps, progress=None):
     """Levenberg-Marquardt (Marquardt's diagonal scaling) on the score equation
-    J^T W^T W r = b; `white_fixed=None`: per-joint weights re-estimated at each iteration."""
+    J^T W^T W r = b; `white_fixed=None`: per-joint weights re-estimated at each iteration.
+    `progress(k, cost, step)`: see [`minimize`][] (the step is 0 when rejected)."""
 
-    def iteration(carry, _):
+    def iteration(carry, k):
         xa, z, lam = carry
         r, Ja, Jz = pb.linearize(xa, z)
         white = _white_of(r) if white_fixed is None else white_fixed
@@ -254,32 +276,47 @@ def _levenberg_marquardt(pb: _Shooting, xa, z, white_fixed, b, n_steps):
         # accept when the objective whose stationary point solves the score equation decreases
         loss_new = jnp.sum(white(pb.residuals(xa + da, z + dz)) ** 2) - 2 * b @ da
         ok = jnp.isfinite(loss_new) & (loss_new < loss)
+        if progress is not None:
+            moved = jnp.where(ok, jnp.sqrt(jnp.sum(da**2) + jnp.sum(dz**2)), 0.0)
+            jax.debug.callback(progress, k, loss, moved)
         xa, z = jnp.where(ok, xa + da, xa), jnp.where(ok, z + dz, z)
         lam = jnp.clip(jnp.where(ok, lam / 3, lam * 4), 1e-12, 1e12)
         return (xa, z, lam), (jnp.sqrt(jnp.mean(r**2, axis=(0, 1))), ok)
 
-    (xa, z, _), (rms, ok) = jax.lax.scan(iteration, (xa, z, jnp.asarray(1e-3, xa.dtype)), None, length=n_steps)
+    ks = None if progress is None else jnp.arange(1, n_steps + 1)  # without a hook, the loop as it was
+    (xa, z, _), (rms, ok) = jax.lax.scan(iteration, (xa, z, jnp.asarray(1e-3, xa.dtype)), ks, length=n_steps)
     return xa, z, rms, ok
 
 
-def _first_order(pb: _Shooting, optimizer, xa, z, white, b, n_steps):
+def _first_order(pb: _Shooting, optimizer, xa, z, white, b, n_steps, progress=None):
     """An optax optimizer on the same objective, whitening fixed."""
 
     def loss(x):
         return (jnp.sum(white(pb.residuals(x["a"], x["z"])) ** 2) - 2 * b @ (x["a"] - xa)) / pb.qs.size
 
-    x, losses = minimize(loss, dict(a=xa, z=z), optimizer, n_steps)
+    x, losses = minimize(loss, dict(a=xa, z=z), optimizer, n_steps, progress=progress)
     rms = jnp.broadcast_to(jnp.sqrt(jnp.abs(losses))[:, None], (n_steps, 2))
     return x["a"], x["z"], rms, jnp.ones(n_steps, bool)
 
 
-def _solve(pb: _Shooting, optimizer, xa, z, white, b, n_steps):
+def _solve(pb: _Shooting, optimizer, xa, z, white, b, n_steps, progress=None):
     """`n_steps` iterations from `(xa, z)` of the score equation with the whitening `white`
     (`None`: per-joint weights from the residual, re-estimated by Levenberg-Marquardt)."""
     if optimizer is None:
-        return _levenberg_marquardt(pb, xa, z, white, b, n_steps)
+        return _levenberg_marquardt(pb, xa, z, white, b, n_steps, progress)
     white = _white_of(pb.residuals(xa, z)) if white is None else white
-    return _first_order(pb, optimizer, xa, z, white, b, n_steps)
+    return _first_order(pb, optimizer, xa, z, white, b, n_steps, progress)
+
+
+def _phase_progress(progress: Callable | None, done: int, steps: int) -> Callable | None:
+    """The hook of one phase of the fit: its iteration `k` reported as `done + k` of `steps`."""
+    if progress is None:
+        return None
+
+    def report(k, cost, step):
+        progress(done + int(k), steps, float(cost), float(step))
+
+    return report
 
 
 def _uncertainty(pb: _Shooting, xa, z, white, b):
@@ -317,7 +354,9 @@ _INPUT_NOISE_GUARD = 1.25  # the input-noise fit may leave at most this much mor
 
 def _fit_white(pb: _Shooting, o: OutputErrorOptions, x0a, z0):
     zero = jnp.zeros(7, x0a.dtype)
-    xa, z, rms_history, accepted = _solve(pb, o.optimizer, x0a, z0, None, zero, o.steps)
+    xa, z, rms_history, accepted = _solve(
+        pb, o.optimizer, x0a, z0, None, zero, o.steps, _phase_progress(o.progress, 0, o.steps)
+    )
     u = _uncertainty(pb, xa, z, _white_of(pb.residuals(xa, z)), zero)
     return xa, z, zero, u, jnp.asarray(True), rms_history, accepted
 
@@ -336,12 +375,14 @@ def _fit_input_noise(pb: _Shooting, o: OutputErrorOptions, x0a, z0, *, tau, q_me
     kalman = _kalman_whitener(_segment_linearization_fn(pb.to_a, pb.dt, pb.torque_hold, pb.v_scale), s_e2, s_q2, dtype)
     zero = jnp.zeros(7, dtype)
     n1 = o.steps - o.steps // 2
-    xa1, z1, rms1, ok1 = _solve(pb, o.optimizer, x0a, z0, None, zero, n1)
+    xa1, z1, rms1, ok1 = _solve(pb, o.optimizer, x0a, z0, None, zero, n1, _phase_progress(o.progress, 0, o.steps))
     _, _, Jz1 = pb.linearize(xa1, z1)
     xa1_c, z1_c = jax.lax.stop_gradient(xa1), jax.lax.stop_gradient(z1)
     white1 = kalman(xa1_c, z1_c, pb.taus, pb.tau_next)
     b = _noise_score(pb.segment_residual, white1, xa1_c, z1_c, Jz1, pb.taus, pb.tau_next, pb.qs, s_e2)
-    xa, z, rms2, ok2 = _solve(pb, o.optimizer, xa1, z1, white1, b, o.steps - n1)
+    xa, z, rms2, ok2 = _solve(
+        pb, o.optimizer, xa1, z1, white1, b, o.steps - n1, _phase_progress(o.progress, n1, o.steps)
+    )
     # a guard: the input-noise phase corrects a bias of some tenths of a per cent; when it
     # moves the simulation away from the log instead (a torque-noise estimate inflated by
     # real, unlogged torque chatter), the white-model estimate of phase 1 is kept
@@ -412,7 +453,33 @@ def output_error_fit(ds, a_start, *, dt: float, options: OutputErrorOptions, qd_
     )
 
 
-output_error_fit_jit = eqx.filter_jit(output_error_fit)  # compiled once per log shape and settings
+_output_error_fit_compiled = eqx.filter_jit(output_error_fit)  # compiled once per log shape and settings
+_PROGRESS: contextvars.ContextVar[Callable | None] = contextvars.ContextVar("output_error_progress", default=None)
+
+
+@contextlib.contextmanager
+def reporting_progress(progress: Callable) -> Iterator[None]:
+    """Inside the block, every output-error fit run through [`output_error_fit_jit`][] (that of
+    [`identify`][scarajax.identification.identify]) whose options have no `progress` of their
+    own reports to `progress(iteration, steps, cost, step)` (see [`OutputErrorOptions`][]).
+
+    A fit with a hook compiles apart from one without; outside the block nothing changes."""
+    if not callable(progress):
+        raise ValueError(f"reporting_progress: progress must be a function; got {progress!r}")
+    token = _PROGRESS.set(progress)
+    try:
+        yield
+    finally:
+        _PROGRESS.reset(token)
+
+
+def output_error_fit_jit(ds, a_start, *, dt: float, options: OutputErrorOptions, qd_log=None) -> dict:
+    """[`output_error_fit`][], compiled once per log shape and settings; inside
+    [`reporting_progress`][], with that block's hook unless `options` has one."""
+    hook = _PROGRESS.get()
+    if hook is not None and isinstance(options, OutputErrorOptions) and options.progress is None:
+        options = dataclasses.replace(options, progress=hook)
+    return _output_error_fit_compiled(ds, a_start, dt=dt, options=options, qd_log=qd_log)
 
 
 def _segment_linearization_fn(to_a, dt, torque_hold, v_scale):
