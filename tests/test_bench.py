@@ -53,3 +53,33 @@ def test_bench_throughput_quick(tmp_path):
     assert data["agreement"]["max_abs_dq_ours_vs_mujoco"] < 1e-9
     assert data["agreement"]["max_abs_dq_mjx_vs_mujoco"] < 1e-9
     assert result["ratios"] == data["ratios"]
+
+
+@pytest.mark.slow
+def test_bench_limits_quick(tmp_path):
+    """The limit benchmark: scarajax and the C kernel integrate the same arms to the same final
+    angles (so the ratio compares equal work), the three gradient routes give one gradient, the
+    closed loops do not diverge, and the scaling table and figure are written."""
+    spec = importlib.util.spec_from_file_location("experiments_bench_limits", EXPERIMENTS / "bench_limits.py")
+    mod = importlib.util.module_from_spec(spec)
+    sys.path.insert(0, str(EXPERIMENTS))
+    spec.loader.exec_module(mod)
+    result = mod.main(quick=True, out=str(tmp_path))
+    data = json.loads((tmp_path / "bench_limits.json").read_text())
+    assert data["config"]["batch"] == result["config"]["batch"] == 256
+    lim = data["limit"]
+    assert lim["float64"]["dtype_out"] == "float64" and lim["float32"]["dtype_out"] == "float32"
+    if "c_skipped" not in lim["float64"]:
+        assert lim["float64"]["max_abs_dq_vs_c"] < 1e-11  # same RK4 on the same arms
+        assert lim["float32"]["max_abs_dq_vs_c"] < 1e-3
+        assert lim["float64"]["scarajax_over_c"] > 0
+    for name in ("computed_torque", "adaptive"):
+        assert data["closed_loop"][name]["diverged"] == 0
+        assert data["closed_loop"][name]["over_passive"] > 0
+    g = data["gradient"]
+    for name in ("reverse_every_step_checkpointed", "forward_mode_jacfwd"):
+        assert g[name]["max_rel_diff_to_reverse_default"] < 1e-6, name
+    sc = data["scaling"]
+    assert [int(b) for b in sc["by_batch"]] == [1, 16, 64]
+    assert all(v["sample_steps_per_s"] > 0 for v in sc["by_batch"].values())
+    assert (tmp_path / "scaling.png").stat().st_size > 10_000

@@ -17,7 +17,7 @@ import pytest
 
 EXPERIMENTS = Path(__file__).resolve().parents[1] / "experiments"
 SCRIPTS = sorted(p.stem for p in EXPERIMENTS.glob("*.py") if not p.stem.startswith("_"))
-ELSEWHERE = {"bench_throughput": "tests/test_bench.py"}
+ELSEWHERE = {"bench_throughput": "tests/test_bench.py", "bench_limits": "tests/test_bench.py"}
 FIGURE_MIN_BYTES = 10_000  # a figure with its axes, lines and labels; an empty canvas is a few kB
 
 sys.path.insert(0, str(EXPERIMENTS))

@@ -45,3 +45,20 @@ def test_sincos_derivatives_and_other_dtypes():
     s32, c32 = sincos(jnp.float32(0.5))
     assert s32.dtype == jnp.float32 and c32.dtype == jnp.float32
     np.testing.assert_allclose([s32, c32], [np.sin(0.5), np.cos(0.5)], rtol=1e-6)
+
+
+def test_sincos_float32_within_three_ulp():
+    """The float32 path (its own reduction and kernels) against float64 libm, on random
+    arguments up to 1.2e4 and on the float32 values nearest the multiples of pi/2."""
+    rng = np.random.default_rng(3)
+    x = np.concatenate([rng.uniform(-lim, lim, 100_000) for lim in (1e-3, 1.0, 10.0, 1e3, 1.2e4)])
+    near = (np.arange(-7_000, 7_000) * (np.pi / 2)).astype(np.float32)
+    x = np.concatenate([x.astype(np.float32), near, np.nextafter(near, np.float32(np.inf))])
+    s, c = (np.asarray(v) for v in _f(jnp.asarray(x, jnp.float32)))
+    assert s.dtype == np.float32 and c.dtype == np.float32
+    exact = x.astype(np.float64)
+    for got, want in ((s, np.sin(exact)), (c, np.cos(exact))):
+        ulp = np.spacing(np.abs(want).astype(np.float32)).astype(np.float64)
+        assert (np.abs(got - want) / ulp).max() <= 3.0
+    s, c = _f(jnp.asarray([np.inf, np.nan], jnp.float32))
+    assert bool(jnp.all(jnp.isnan(s))) and bool(jnp.all(jnp.isnan(c)))
