@@ -8,6 +8,7 @@
    Build: gcc -O3 -march=native -ffast-math -fopenmp arm_rk4.c -o arm_rk4 -lm [-DREAL=float]
    Run:   arm_rk4 B T DT in.bin out.bin                                                        */
 #include <math.h>
+#include <tgmath.h> /* cos of a float is cosf (and its vector form) when REAL is float */
 #include <omp.h>
 #include <stdio.h>
 #include <stdlib.h>
