@@ -486,11 +486,16 @@ def _continuous_field(plant, controller, tau_max, max_state, layout: _Layout):
         q, qd, z = layout.merge(cols)
         tau, zdot = controller(t, q, qd, z)
         tau = _saturate(tau, tau_max)
-        # the plant on the split components (see `forward_dynamics_components`); only the
-        # controller sees the assembled vectors, and a controller that does not read them
-        # (a passive run) leaves them unbuilt
-        tau_parts = tuple(jnp.squeeze(x, 0) for x in jnp.split(tau, 2))  # split, not indexed: see `dynamics`
-        qdd = forward_dynamics_components(plant, cols[:2], cols[2:4], tau_parts)
+        if isinstance(controller, _ZeroTorque):
+            # passive: the plant on the split components (see `forward_dynamics_components`);
+            # the assembled vectors, which nothing reads, are then never built
+            tau_parts = tuple(jnp.squeeze(x, 0) for x in jnp.split(tau, 2))  # split, not indexed: see `dynamics`
+            qdd = forward_dynamics_components(plant, cols[:2], cols[2:4], tau_parts)
+        else:
+            # the plant on the vectors the controller read, so that XLA computes their
+            # trigonometry once for both (it cannot tell that the split components hold the
+            # same numbers): computed torque ran 1.13x faster so than on the components
+            qdd = tuple(jnp.squeeze(x, 0) for x in jnp.split(forward_dynamics(plant, q, qd, tau), 2))
         dy = (*qdd, *layout.split((qd, jnp.stack(qdd), zdot))[4:])
         # the second `where` (qd is already zero where not ok)
         return (*cols[2:4], *(jnp.where(ok, v, jnp.zeros_like(v)) for v in dy))
