@@ -1,6 +1,6 @@
 """Monte Carlo throughput and memory: computed torque on perturbed arms.
 
-    python experiments/bench_montecarlo.py [--quick] [--out DIR] [--mjx | --no-mjx] [--million]
+    python experiments/bench_montecarlo.py [--quick] [--out DIR] [--mjx | --no-mjx] [--million] [--memory-scaling]
 
 The case: the default arm with 20 % uniform uncertainty on each of l1 l2 d1 d2 m1 m2 I1 I2 D1 D2,
 computed torque with the nominal model (critically damped at 20 rad/s) tracking a quintic move
@@ -11,7 +11,8 @@ of 1.5 s, over t1 = 2 s at dt = 1 ms (2000 RK4 steps per sample), float64.
   and, for the overhead of the draws and metrics, `jax.vmap(simulate)` of one chunk of plants.
 - (b) memory: n = 10^5 in a fresh process: its peak RSS (`VmHWM`; `ru_maxrss` too, which in a
   child process starts at the parent's peak) after import, after a one-chunk warm-up and after
-  the full run; n = 10^6 is estimated from it (or run with `--million`).
+  the full run; n = 10^6 is estimated from it (or run with `--million`). With `--memory-scaling`:
+  the same for n = 10^3, 10^4, 10^5 and 10^6, each in a fresh process (`memory_scaling.png`).
 - (c) MJX: the same closed loop, the computed-torque law in JAX on `mjx.Data` (`ctrl` held over
   each step), `jax.vmap` of `mjx.step` in a `lax.scan` over B perturbed models; and scarajax's
   sampled-data mode (exact sensor, the same zero-order hold) on the same plants, which must
@@ -163,9 +164,33 @@ def _rollout(plants, q0, n_steps: int, repeats: int) -> dict:
 # --------------------------------------------------------------------------------------------
 
 
-def main(quick: bool = False, out: str | None = None, mjx: bool | None = None, million: bool = False) -> dict:
+def _memory_figure(runs: list[dict], path: Path) -> None:
+    import matplotlib.pyplot as plt
+
+    n = [r["n"] for r in runs]
+    fig, ax = plt.subplots(1, 2, figsize=(10, 3.8))
+    ax[0].semilogx(n, [r["peak_rss_mib"] or r["ru_maxrss_mib"] for r in runs], "o-", label="peak RSS (whole process)")
+    ax[0].semilogx(n, [r["peak_rss_after_warmup_mib"] or r["ru_maxrss_after_warmup_mib"] for r in runs], "s--",
+                   label="after a one-chunk warm-up")
+    ax[0].set(xlabel="samples n", ylabel="MiB", title=f"Monte Carlo memory, chunks of {runs[0]['chunk_size']}")
+    ax[0].legend()
+    ax[1].loglog(n, [r["seconds"] for r in runs], "o-")
+    ax[1].set(xlabel="samples n", ylabel="seconds (after the warm-up)", title=f"time, {runs[0]['t1']:g} s horizon")
+    for a in ax:
+        a.grid(True, which="both", alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def main(
+    quick: bool = False, out: str | None = None, mjx: bool | None = None, million: bool = False,
+    memory_scaling: bool = False,
+) -> dict:
     """`mjx`: include MJX (default: not in quick mode, where its CPU compile would take most of
-    the time the quick run is meant to fit in). `million`: run n = 10^6 instead of estimating it."""
+    the time the quick run is meant to fit in). `million`: run n = 10^6 instead of estimating it.
+    `memory_scaling`: peak memory and time against n (10^3 to 10^6; quick: one and four chunks),
+    each n in a fresh process, as a table and `memory_scaling.png` (n = 10^6 is then measured)."""
     mjx = not quick if mjx is None else mjx
     path = out_dir("bench_montecarlo", out)
     if quick:
@@ -226,7 +251,17 @@ def main(quick: bool = False, out: str | None = None, mjx: bool | None = None, m
             f"{per_sample:.0f} bytes per further sample (the per-sample arrays; chunk buffers do not grow with n)"
         ),
     )
-    million_run = _run_child(1_000_000, t1, chunk, timeout=36_000) if million else None
+    scaling = None
+    if memory_scaling:
+        ns = (chunk, 4 * chunk) if quick else (1_000, 10_000, 100_000, 1_000_000)
+        scaling = [_run_child(n, t1, chunk, timeout=36_000) for n in ns]
+        _memory_figure(scaling, path / "memory_scaling.png")
+    if scaling is not None and scaling[-1]["n"] == 1_000_000:
+        million_run = scaling[-1]
+    elif million:
+        million_run = _run_child(1_000_000, t1, chunk, timeout=36_000)
+    else:
+        million_run = None
 
     # (c) MJX closed loop and scarajax's sampled-data mode on the same plants
     agreement = None
@@ -283,6 +318,7 @@ def main(quick: bool = False, out: str | None = None, mjx: bool | None = None, m
         memory=mem,
         million=million_run if million_run is not None else estimate,
         million_is_estimate=million_run is None,
+        memory_scaling=scaling,
         summary=res.summary,
         repeat_calls_identical=same,
         agreement=agreement,
@@ -311,6 +347,9 @@ def main(quick: bool = False, out: str | None = None, mjx: bool | None = None, m
         f"ru_maxrss {mem['ru_maxrss_mib']:.0f} MiB, which counts the parent), {mem['samples_per_s']:.0f} samples/s; "
         f"XLA chunk temp {xm.get('temp_size_in_bytes', 0) / 2**20:.1f} MiB for {mem['chunk_size']} samples"
     )
+    if scaling is not None:
+        print("memory against n (each in a fresh process): " + "; ".join(
+            f"n = {r['n']}: peak RSS {r['peak_rss_mib'] or r['ru_maxrss_mib']:.0f} MiB, {r['seconds']:.1f} s" for r in scaling))
     m = result["million"]
     tag = "estimated" if million_run is None else "measured"
     print(f"n = 10^6 ({tag}): {m['seconds']:.0f} s, peak RSS {m['peak_rss_mib']:.0f} MiB")
@@ -328,4 +367,5 @@ if __name__ == "__main__":
         main,
         option("--mjx", action=argparse.BooleanOptionalAction, default=None, help="include MJX"),
         option("--million", action="store_true", help="run n = 10^6 (otherwise estimated)"),
+        option("--memory-scaling", action="store_true", help="peak memory and time against n, 10^3 to 10^6"),
     )

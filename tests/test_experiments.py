@@ -349,3 +349,17 @@ def test_bench_montecarlo(tmp_path):
     for name in ("scarajax.monte_carlo", "mujoco.rollout"):
         assert result["rates"][name]["sample_steps_per_s"] > 0, name
     assert result["million_is_estimate"] and result["million"]["seconds"] > 0
+    assert result["memory_scaling"] is None
+
+
+@pytest.mark.slow
+def test_bench_montecarlo_memory_scaling(tmp_path):
+    """Memory against n, each n in its own process: the peak does not grow with n beyond the
+    per-sample results (chunks of fixed size), and the figure is written."""
+    result = _run("bench_montecarlo", tmp_path, memory_scaling=True)
+    runs = result["memory_scaling"]
+    assert [r["n"] for r in runs] == [256, 1024] and all(r["n_diverged"] == 0 for r in runs)
+    peak = [r["peak_rss_mib"] or r["ru_maxrss_mib"] for r in runs]
+    grow = (runs[1]["n"] - runs[0]["n"]) * runs[1]["per_sample_host_bytes"] / runs[1]["n"] / 2**20
+    assert peak[1] <= peak[0] * 1.1 + grow + 50  # chunk buffers do not grow with n
+    assert (tmp_path / "memory_scaling.png").stat().st_size > FIGURE_MIN_BYTES
