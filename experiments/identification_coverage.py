@@ -23,7 +23,11 @@ noise. The other cells change one thing each:
 
 For every method (`least_squares`, `output_error`, both with `identify`'s defaults) and
 parameter: the median |relative error| over the seeds, the fraction of seeds that raised a
-warning, and among the seeds that did not, the fraction with |error| <= 2 standard errors.
+warning, and among the seeds that did not, the fraction with |error| <= 2 standard errors,
+and the errors in units of the reported std (`z_mean`, `z_spread`: a spread above 1 is a
+standard error that is too small). For least squares also `torque_noise_std` per joint: the
+std the seeds drew, what the log's second differences give, and what the covariance used
+(medians over the seeds).
 """
 
 from __future__ import annotations
@@ -128,6 +132,19 @@ def summarize(a_true, est, std, warned) -> dict:
     )
 
 
+def _noise_levels(r) -> np.ndarray:
+    """The torque-noise std per joint that the log's second differences give, and the one the
+    least-squares covariance used (after its correction by the fitted residual), `(2, 2)`."""
+    sigma_e = np.asarray(r.info["noise"]["sigma_e"], float)
+    return np.stack([sigma_e, sigma_e * np.asarray(r.info["noise_scale"], float)])
+
+
+def _level_summary(levels, true_std) -> dict:
+    """The medians over the seeds of `_noise_levels`, beside the torque noise the seeds drew."""
+    med = np.median(np.asarray(levels), axis=0) if levels else np.full((2, 2), np.nan)
+    return dict(drawn=np.asarray(true_std).tolist(), second_differences=med[0].tolist(), covariance=med[1].tolist())
+
+
 def _stat(f, x) -> float | None:
     x = x[np.isfinite(x)]
     return float(f(x)) if x.size > 1 else None
@@ -154,7 +171,7 @@ def main(
         cell = dict(settings=cfg)
         for method in methods:
             t0 = time.perf_counter()
-            est, std, warned, examples = [], [], [], {}
+            est, std, warned, examples, levels = [], [], [], {}, []
             for s in range(n_seeds):
                 r, w = _fit(_measure(truth, cfg, s), method)
                 if r is None:
@@ -163,11 +180,16 @@ def main(
                 else:
                     est.append(np.asarray(r.a, float))
                     std.append(np.asarray(r.std, float))
+                    if method == "least_squares":
+                        levels.append(_noise_levels(r))
                 warned.append(bool(w))
                 for msg in w:
                     key = msg.split(":")[0][:60]
                     examples.setdefault(key, msg)
             summary = summarize(a_true, est, std, warned)
+            if method == "least_squares":
+                drawn = cfg["noise"] * np.sqrt(np.mean(truth["tau"] ** 2, axis=0))
+                summary["torque_noise_std"] = _level_summary(levels, drawn)
             summary["seconds"] = time.perf_counter() - t0
             summary["warnings_seen"] = list(examples.values())[:8]
             cell[method] = summary
