@@ -89,12 +89,15 @@ def by_count(c, plants, run, harmonics, steps):
         row = dict(harmonics=n, parameters=tuning.parameter_count(ff))
         for mode in ("forward", "reverse"):
             _, row[mode] = timed_tune(ff, plants, run, steps, mode=mode, lr=0.05)
+            # again, compiled: the CPU seconds of the steps alone
+            _, again = timed_tune(ff, plants, run, steps, mode=mode, lr=0.05)
+            row[mode]["step_cpu_s"] = again["cpu_s"] / steps
         rows.append(row)
         f, r = row["forward"], row["reverse"]
         print(
             f"  {row['parameters']:3d} parameters: forward {f['compile_s']:6.2f} s compile"
-            f" {f['steps_per_s']:6.1f} steps/s | reverse {r['compile_s']:6.2f} s compile"
-            f" {r['steps_per_s']:6.1f} steps/s",
+            f" {f['steps_per_s']:6.1f} steps/s {f['step_cpu_s']:6.3f} CPU s/step | reverse {r['compile_s']:6.2f} s"
+            f" compile {r['steps_per_s']:6.1f} steps/s {r['step_cpu_s']:6.3f} CPU s/step",
             flush=True,
         )
     return rows
@@ -114,6 +117,9 @@ def main(quick: bool = False, out: str | None = None) -> dict:
     r4, reverse = timed_tune(c1, plants1, run, steps, mode="reverse")
     reverse_rel = float(np.max(np.abs(r4.loss_history - r1.loss_history) / np.abs(r1.loss_history)))
     print("forward against reverse by parameter count (Fourier feedforward on the same run):", flush=True)
+    _, reverse_again = timed_tune(c1, plants1, run, steps, mode="reverse")
+    reverse["step_cpu_s"] = reverse_again["cpu_s"] / steps
+    second["step_cpu_s"] = second["cpu_s"] / steps  # the second call compiles nothing
     counts = by_count(c1, plants1, run, (1,) if quick else (1, 2, 4, 8), 3 if quick else STEPS_BY_COUNT)
     results = dict(
         config=dict(B=B, t1=t1, dt=dt, save_every=5, steps=steps, tau_max=TAU_MAX, optimizer="adam(0.25)"),
@@ -122,7 +128,7 @@ def main(quick: bool = False, out: str | None = None) -> dict:
         third_call_same_inputs=third,
         repeat_identical=same,
         first_call_reverse_mode=reverse,
-        reverse_vs_first_loss_max_rel=reverse_rel,
+        forward_vs_reverse_loss_max_rel=reverse_rel,  # the first call ran in forward mode
         by_parameter_count=counts,
         forward_max_parameters=tuning.FORWARD_MAX_PARAMETERS,
         machine=dict(platform=platform.platform(), threads=_bench.threads(), jax=jax.__version__),
@@ -143,6 +149,11 @@ def main(quick: bool = False, out: str | None = None) -> dict:
         )
     print(f"third call's loss history equals the first's: {same}")
     print(f"first call's mode: {first['mode']} ({first['parameters']} parameters)")
+    print(
+        f"CPU s per step: {first['mode']} {second['step_cpu_s']:.3f} (the second call's), reverse"
+        f" {reverse['step_cpu_s']:.3f}; compile CPU s (first call's CPU less its steps'): {first['mode']}"
+        f" {first['cpu_s'] - second['cpu_s']:.1f}, reverse {reverse['cpu_s'] - reverse_again['cpu_s']:.1f}"
+    )
     print(f"reverse mode's loss history against the first's: max relative difference {reverse_rel:.1e}")
     print(f"results in {path}")
     return results

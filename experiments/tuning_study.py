@@ -1,6 +1,6 @@
 """Where the gradient through rollouts wins: a tuning study across the number of parameters.
 
-    python experiments/tuning_study.py [--quick] [--out DIR]
+    python experiments/tuning_study.py [--quick] [--out DIR] [--only ct_full,adaptive] [--seeds N]
 
 Four problems on the default arm, each tuned on the same B training arms (+-20 % on every
 physical parameter, up to 0.5 kg of payload, drawn per seed) and judged on held-out arms drawn
@@ -18,7 +18,9 @@ with the same uncertainty (another key):
 
 Methods, at the same budget of closed-loop rollouts on the training arms (48 evaluations of
 the B = 16 arms, 768 rollouts): the gradient (optax Adam; L-BFGS with optax's zoom line
-search, every evaluation of its line search counted), random search (uniform in a box of the
+search, every evaluation of its line search counted; `lbfgs_val`, L-BFGS on 12 of the 16 arms
+keeping the iterate with the lowest loss on the other 4, early stopping on a validation split,
+its validation runs counted), random search (uniform in a box of the
 same unconstrained parameters: `Problem`'s box), and CMA-ES (`cma`, started at the same point
 as the gradient, in coordinates scaled by the box's half-widths). A gradient step counts as
 the B rollouts it simulates (forward and backward); wall times are reported beside. The
@@ -27,14 +29,20 @@ stable, and `gain_tuning.py`'s diagnostic finds the gradient norm flat with the 
 no truncation is needed. Every method's parameters are kept along the run; the held-out
 loss is measured at a quarter, a half and all of the budget.
 
+Equal wall time as well: random search and CMA-ES go on past the rollout budget for as long
+as Adam's run took (compilation excluded; at most `WALL_EVALS_FACTOR` budgets), and every
+method is judged again on the held-out arms at a quarter, a half and all of Adam's wall time.
+
 Reported (figures and JSON): held-out loss against rollouts and against wall time per
-problem (mean over seeds), the winner at the full budget, and the compile times.
+problem (mean over seeds), the winner at the full budget and at equal wall time, and the
+compile times.
 quick=True: two problems (ct_diag, feedforward), 4 training and 8 held-out arms, short runs,
 one seed.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import sys
 import time
 from pathlib import Path
@@ -47,7 +55,7 @@ import jax.numpy as jnp  # noqa: E402
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 import optax  # noqa: E402
-from _common import cli, out_dir, periodic_reference, write_json  # noqa: E402
+from _common import cli, option, out_dir, periodic_reference, write_json  # noqa: E402
 
 import scarajax as sj  # noqa: E402
 from scarajax.tuning import from_theta, population_loss, to_theta  # noqa: E402
@@ -56,7 +64,11 @@ MOVE_LOSS = sj.TrackingError() + 1e-6 * sj.Effort() + 10.0 * sj.Overshoot()
 TASK_LOSS = sj.TrackingError() + 1e-6 * sj.Effort()
 TAU_MAX = (80.0, 40.0)
 POP = 8  # candidates per batched evaluation (random search, CMA-ES, held-out)
-METHODS = ("adam", "lbfgs", "random_search", "cma_es")
+METHODS = ("adam", "lbfgs", "lbfgs_val", "random_search", "cma_es")
+GRADIENT = ("adam", "lbfgs", "lbfgs_val")
+N_VALIDATION = 4  # of the B training arms, held apart by lbfgs_val to pick its iterate
+WALL_FRACTIONS = (0.25, 0.5, 1.0)  # of Adam's wall time, where every method is judged again
+WALL_EVALS_FACTOR = 10  # the baselines' cap at equal wall time, in rollout budgets
 UNCERTAINTY = sj.Uncertainty.all(0.2, payload_max=0.5)
 
 
@@ -202,7 +214,10 @@ def problems(quick: bool):
 # The methods: each returns the parameters it holds along the run, with rollouts and seconds
 
 
-def run_gradient(pb, plants, optimizer, budget_evals, B):
+def run_gradient(pb, plants, optimizer, budget_evals, B, best_so_far=True):
+    """A gradient method through `sj.tune` for `budget_evals` evaluations of the B arms; its
+    parameters at each entry are the best so far on the training arms (`best_so_far`) or the
+    iterate itself."""
     r = sj.tune(
         pb.controller,
         plants,
@@ -219,17 +234,52 @@ def run_gradient(pb, plants, optimizer, budget_evals, B):
     best = np.minimum.accumulate(np.where(np.isfinite(r.loss_history), r.loss_history, np.inf))
     # the best iterate so far at each entry (what a user would keep)
     finite = np.where(np.isfinite(r.loss_history), r.loss_history, np.inf)
-    idx = [int(np.argmin(finite[: i + 1])) for i in range(len(xs))]
+    idx = [int(np.argmin(finite[: i + 1])) if best_so_far else i for i in range(len(xs))]
     return dict(
         x=[xs[i] for i in idx],
-        train=best.tolist(),
+        train=best.tolist() if best_so_far else r.loss_history.tolist(),
         rollouts=r.rollouts_history.tolist(),
         seconds=r.seconds_history.tolist(),
         compile_s=r.compile_seconds,
     )
 
 
-def run_population(pb, plants, budget_evals, seed, kind):
+def run_validated(pb, plants, optimizer, budget_evals, B, n_val=N_VALIDATION):
+    """The gradient with early stopping on a validation split of the training arms: the
+    optimizer sees `B - n_val` of them, and of its iterates the one with the lowest loss on the
+    other `n_val` is kept. Its rollouts, the validation's counted, stay within the budget: the
+    fit gets `budget_evals` evaluations of its `B - n_val` arms, and each of its at most
+    `budget_evals` iterates is validated once on `n_val` arms."""
+    fit = jax.tree.map(lambda x: x[: B - n_val], plants)
+    val = jax.tree.map(lambda x: x[B - n_val :], plants)
+    r = run_gradient(pb, fit, optimizer, budget_evals, B - n_val, best_so_far=False)
+    losses = []
+    t0 = time.perf_counter()
+    for start in range(0, len(r["x"]), POP):
+        chunk = list(r["x"][start : start + POP])
+        n = len(chunk)
+        chunk += [chunk[-1]] * (POP - n)
+        losses += population_loss(pb.controller, val, pb.loss, pb.population(np.stack(chunk)), q0=pb.q0, run=pb.run)[
+            :n
+        ].tolist()
+    seconds_val = time.perf_counter() - t0  # validating every iterate (the first call compiles)
+    losses = np.where(np.isfinite(losses), losses, np.inf)
+    idx = [int(np.argmin(losses[: i + 1])) for i in range(len(losses))]
+    per = seconds_val / len(losses)
+    return dict(
+        x=[r["x"][i] for i in idx],
+        train=[float(r["train"][i]) for i in idx],  # the fit loss of the iterate kept
+        validation=[float(losses[i]) for i in idx],
+        rollouts=[ro + n_val * (i + 1) for i, ro in enumerate(r["rollouts"])],
+        seconds=[sec + per * (i + 1) for i, sec in enumerate(r["seconds"])],
+        compile_s=r["compile_s"],
+        kept_iterate=idx[-1],
+    )
+
+
+def run_population(pb, plants, budget_evals, seed, kind, wall_s=0.0, max_evals=None):
+    """Random search or CMA-ES for `budget_evals` evaluations of the batch, and on past them
+    while its wall time is below `wall_s` (the equal-wall-time comparison), up to `max_evals`."""
     rng = np.random.default_rng(seed)
     B = plants.batch_shape[0]
     kw = dict(q0=pb.q0, run=pb.run)
@@ -244,7 +294,14 @@ def run_population(pb, plants, budget_evals, seed, kind):
             np.zeros(pb.x0.size), 0.5, dict(popsize=POP, seed=seed + 1, verbose=-9, CMA_diagonal=False)
         )
     done = 0
-    while done + POP <= budget_evals:
+    max_evals = budget_evals if max_evals is None else max_evals
+
+    def more():
+        if done + POP <= budget_evals:
+            return True
+        return bool(seconds) and seconds[-1] < wall_s and done + POP <= max_evals
+
+    while more():
         if kind == "cma_es":
             z = np.asarray(es.ask())
         else:
@@ -267,9 +324,16 @@ def run_population(pb, plants, budget_evals, seed, kind):
     return dict(x=xs, train=train, rollouts=rollouts, seconds=seconds, compile_s=compile_s)
 
 
-def held_out(pb, test_plants, xs, B):
+def last(history, limit) -> int:
+    """The index of the last entry of `history` at or below `limit` (-1 if none is)."""
+    ok = [i for i, v in enumerate(history) if v <= limit]
+    return ok[-1] if ok else -1
+
+
+def held_out(pb, test_plants, xs, B, run=None):
     """Mean loss over the held-out arms of each parameter vector (chunks of the training
-    batch size and of POP candidates: the compiled evaluation of the training is reused)."""
+    batch size and of POP candidates: the compiled evaluation of the training is reused);
+    `run` (default the problem's) for the resolution check."""
     n_test = test_plants.batch_shape[0]
     out = []
     for start in range(0, len(xs), POP):
@@ -284,7 +348,7 @@ def held_out(pb, test_plants, xs, B):
                 pb.loss,
                 values,
                 q0=pb.q0,
-                run=pb.run,
+                run=pb.run if run is None else run,
             )
             for i in range(0, n_test, B)
         ]
@@ -292,9 +356,19 @@ def held_out(pb, test_plants, xs, B):
     return [float(v) if np.isfinite(v) else float("nan") for v in out]
 
 
-def main(quick: bool = False, out: str | None = None) -> dict:
+def main(quick: bool = False, out: str | None = None, only: str | None = None, seeds: int | None = None) -> dict:
+    """`only`: a comma-separated list of the problems to run (default all); `seeds`: how many
+    seeds (default 3, 1 quick)."""
     path = out_dir("tuning_study", out)
-    B, n_test, budget, seeds = (4, 8, 8, [0]) if quick else (16, 64, 48, [0, 1, 2])
+    B, n_test, budget, n_seeds = (4, 8, 8, 1) if quick else (16, 64, 48, 3)
+    seeds = list(range(n_seeds if seeds is None else seeds))
+    chosen = problems(quick)
+    if only is not None:
+        names = only.split(",")
+        unknown = sorted(set(names) - {pb.name for pb in chosen})
+        if unknown:
+            raise ValueError(f"tuning_study: --only names {unknown}; the problems are {[pb.name for pb in chosen]}")
+        chosen = [pb for pb in chosen if pb.name in names]
     checkpoints = [budget // 4, budget // 2, budget]
     p = sj.default_arm()
     test_plants_all = sj.sample_plants(p, UNCERTAINTY, jax.random.key(1000), n_test)
@@ -310,42 +384,66 @@ def main(quick: bool = False, out: str | None = None) -> dict:
         ),
         problems={},
     )
-    for pb in problems(quick):
+    for pb in chosen:
         print(f"--- {pb.name}: {pb.dim} parameters", flush=True)
         rec = dict(dim=pb.dim, methods={m: [] for m in METHODS})
         for seed in seeds:
             plants = sj.sample_plants(p, UNCERTAINTY, jax.random.key(seed), B)
-            runs = {
-                "adam": run_gradient(pb, plants, optax.adam(pb.lr), budget, B),
-                "lbfgs": run_gradient(pb, plants, optax.lbfgs(), budget, B),
-                "random_search": run_population(pb, plants, budget, seed, "random_search"),
-                "cma_es": run_population(pb, plants, budget, seed, "cma_es"),
-            }
+            runs = {"adam": run_gradient(pb, plants, optax.adam(pb.lr), budget, B)}
+            # equal wall time: the baselines go on past the rollout budget for as long as Adam
+            # took (compilation excluded), up to WALL_EVALS_FACTOR times the budget
+            wall = runs["adam"]["seconds"][-1]
+            runs["lbfgs"] = run_gradient(pb, plants, optax.lbfgs(), budget, B)
+            runs["lbfgs_val"] = run_validated(pb, plants, optax.lbfgs(), budget, B, N_VALIDATION if B > 4 else 1)
+            for kind in ("random_search", "cma_es"):
+                runs[kind] = run_population(pb, plants, budget, seed, kind, wall, WALL_EVALS_FACTOR * budget)
             for m, r in runs.items():
-                # held-out loss of the parameters held at each checkpoint budget
-                at = []
-                for c in checkpoints:
-                    ok = [i for i, ro in enumerate(r["rollouts"]) if ro <= c * B]
-                    at.append(ok[-1] if ok else 0)
-                ho = held_out(pb, test_plants_all, [r["x"][i] for i in at], B)
+                # held-out loss of the parameters held at each checkpoint budget of rollouts,
+                # and at a quarter, a half and all of Adam's wall time (-1: the starting point)
+                at = [last(r["rollouts"], c * B) for c in checkpoints]
+                at_wall = [last(r["seconds"], f * wall) for f in WALL_FRACTIONS]
+                xs = [r["x"][i] if i >= 0 else pb.x0 for i in at + at_wall]
+                ho_all = held_out(pb, test_plants_all, xs, B)
+                ho, ho_wall = ho_all[: len(at)], ho_all[len(at) :]
+                end = at[-1]
                 entry = dict(
                     seed=seed,
                     held_out=ho,
                     held_out_rollouts=[r["rollouts"][i] for i in at],
                     held_out_seconds=[r["seconds"][i] for i in at],
-                    train_best=r["train"],
+                    held_out_at_wall=ho_wall,
+                    wall_budget_s=wall,
+                    at_wall_seconds=[f * wall for f in WALL_FRACTIONS],
+                    at_wall_rollouts=[r["rollouts"][i] if i >= 0 else 0 for i in at_wall],
+                    train_best=r["train"][: end + 1],
+                    train_at_wall=r["train"][at_wall[-1]] if at_wall[-1] >= 0 else None,
                     rollouts=r["rollouts"],
                     seconds=r["seconds"],
-                    rollouts_used=r["rollouts"][-1],
-                    wall_s=r["seconds"][-1],
+                    rollouts_used=r["rollouts"][end],
+                    wall_s=r["seconds"][end],
                     compile_s=r["compile_s"],
-                    diverged=not np.all(np.isfinite(ho)),
-                    final_values={k: np.asarray(v).tolist() for k, v in pb.values(r["x"][at[-1]]).items()},
+                    diverged=not np.all(np.isfinite(ho_all)),
+                    final_values={k: np.asarray(v).tolist() for k, v in pb.values(r["x"][end]).items()},
                 )
                 rec["methods"][m].append(entry)
                 print(
-                    f"{pb.name:12s} seed {seed} {m:14s} held-out {ho[-1]:10.4g} train {r['train'][-1]:10.4g} "
-                    f"rollouts {r['rollouts'][-1]:5d} wall {r['seconds'][-1]:6.1f} s compile {r['compile_s']:5.1f} s",
+                    f"{pb.name:12s} seed {seed} {m:14s} held-out {ho[-1]:10.4g} train {r['train'][end]:10.4g} "
+                    f"rollouts {r['rollouts'][end]:5d} wall {r['seconds'][end]:6.1f} s compile {r['compile_s']:5.1f} s"
+                    f" | at Adam's {wall:.1f} s: held-out {ho_wall[-1]:10.4g}"
+                    f" after {entry['at_wall_rollouts'][-1]} rollouts",
+                    flush=True,
+                )
+            # the resolution check: every method's final parameters judged again on the same
+            # held-out arms with half the RK4 step; a loss that changes is the integrator's
+            # (gains past what the step resolves), not the arm's
+            fine = dataclasses.replace(pb.run, dt=pb.run.dt / 2, save_every=2 * pb.run.save_every)
+            finals = [rec["methods"][m][-1] for m in METHODS]
+            xs_final = [runs[m]["x"][last(runs[m]["rollouts"], budget * B)] for m in METHODS]
+            for m, e, v in zip(METHODS, finals, held_out(pb, test_plants_all, xs_final, B, run=fine), strict=True):
+                e["held_out_half_dt"] = v
+                print(
+                    f"{pb.name:12s} seed {seed} {m:14s} held-out with dt/2 {v:10.4g}"
+                    f" (with dt {e['held_out'][-1]:10.4g})",
                     flush=True,
                 )
         rec["initial_held_out"] = held_out(pb, test_plants_all, [pb.x0], B)[0]
@@ -356,24 +454,34 @@ def main(quick: bool = False, out: str | None = None) -> dict:
                 held_out_mean=np.mean(ho, axis=0).tolist(),
                 held_out_final_mean=float(np.mean(ho[:, -1])),
                 held_out_final_per_seed=ho[:, -1].tolist(),
+                held_out_at_wall_mean=np.mean([e["held_out_at_wall"] for e in entries], axis=0).tolist(),
+                held_out_half_dt_mean=float(np.mean([e["held_out_half_dt"] for e in entries])),
+                held_out_at_wall_per_seed=[e["held_out_at_wall"][-1] for e in entries],
+                rollouts_at_wall_mean=float(np.mean([e["at_wall_rollouts"][-1] for e in entries])),
                 wall_s_mean=float(np.mean([e["wall_s"] for e in entries])),
                 compile_s_first=float(entries[0]["compile_s"]),
                 rollouts_used_max=int(max(e["rollouts_used"] for e in entries)),
                 any_diverged=any(e["diverged"] for e in entries),
             )
         rec["summary"] = summary
-        grad_best = min(summary[m]["held_out_final_mean"] for m in ("adam", "lbfgs"))
+        grad_best = min(summary[m]["held_out_final_mean"] for m in GRADIENT)
         base_best = min(summary[m]["held_out_final_mean"] for m in ("random_search", "cma_es"))
         rec["winner"] = min(summary, key=lambda m: summary[m]["held_out_final_mean"])
         rec["gradient_over_best_baseline"] = grad_best / base_best
         rec["gradient_wins"] = bool(grad_best < base_best)
         # per seed too: the best gradient method against the best baseline of the same seed
         per_seed = [
-            min(summary[m]["held_out_final_per_seed"][i] for m in ("adam", "lbfgs"))
+            min(summary[m]["held_out_final_per_seed"][i] for m in GRADIENT)
             < min(summary[m]["held_out_final_per_seed"][i] for m in ("random_search", "cma_es"))
             for i in range(len(seeds))
         ]
         rec["gradient_wins_per_seed"] = per_seed
+        # at equal wall time (Adam's): every method's held-out loss where Adam's run ended
+        at_wall = {m: summary[m]["held_out_at_wall_mean"][-1] for m in METHODS}
+        rec["winner_at_wall"] = min(at_wall, key=at_wall.get)
+        rec["gradient_wins_at_wall"] = bool(
+            min(at_wall[m] for m in GRADIENT) < min(at_wall["random_search"], at_wall["cma_es"])
+        )
         results["problems"][pb.name] = rec
 
     figures = plot(results, path, checkpoints, B)
@@ -392,6 +500,15 @@ def main(quick: bool = False, out: str | None = None) -> dict:
             f"{name:12s} {r['dim']:4d} {r['initial_held_out']:14.4g} {cells}  {r['winner']:8s} "
             f"{r['gradient_over_best_baseline']:.3f}"
         )
+    print("\nheld-out loss (mean over seeds) at equal wall time: Adam's, compilation excluded")
+    print(f"{'problem':12s} {'wall s':>7s} " + " ".join(f"{m:>22s}" for m in METHODS) + "  winner")
+    for name, r in results["problems"].items():
+        s = r["summary"]
+        wall = np.mean([e["wall_budget_s"] for e in r["methods"]["adam"]])
+        cells = " ".join(
+            f"{s[m]['held_out_at_wall_mean'][-1]:11.4g} ({s[m]['rollouts_at_wall_mean']:6.0f} r)" for m in METHODS
+        )
+        print(f"{name:12s} {wall:7.1f} {cells}  {r['winner_at_wall']}")
     print(
         f"{'wall s':32s} "
         + " ".join(
@@ -411,13 +528,15 @@ def plot(results, path, checkpoints, B):
             entries = r["methods"][m]
             ho = np.mean([e["held_out"] for e in entries], axis=0)
             ro = np.mean([e["held_out_rollouts"] for e in entries], axis=0)
-            sec = np.mean([e["held_out_seconds"] for e in entries], axis=0)
+            # against wall time: judged at fractions of Adam's wall time (the baselines go on
+            # past the rollout budget until then)
+            sec = np.mean([e["at_wall_seconds"] for e in entries], axis=0)
+            ho_wall = np.mean([e["held_out_at_wall"] for e in entries], axis=0)
             axes[0, j].semilogy(ro, ho, "o-", label=m)
-            axes[1, j].semilogy(np.maximum(sec, 1e-2), ho, "o-", label=m)
+            axes[1, j].semilogy(sec, ho_wall, "o-", label=m)
         axes[0, j].set_title(f"{name} ({r['dim']} parameters)")
         axes[0, j].set_xlabel(f"closed-loop rollouts ({B} training arms each)")
-        axes[1, j].set_xlabel("wall time s (compilation excluded)")
-        axes[1, j].set_xscale("log")
+        axes[1, j].set_xlabel("wall time s (compilation excluded), up to Adam's")
         for i in range(2):
             axes[i, j].set_ylabel("held-out loss (mean)")
             axes[i, j].grid(alpha=0.3)
@@ -430,4 +549,8 @@ def plot(results, path, checkpoints, B):
 
 
 if __name__ == "__main__":
-    cli(main)
+    cli(
+        main,
+        option("--only", default=None, help="comma-separated problems to run (default: all)"),
+        option("--seeds", type=int, default=None, help="number of seeds (default 3; 1 with --quick)"),
+    )

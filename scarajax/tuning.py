@@ -29,7 +29,7 @@ checkpointed adjoint; its cost does not grow with the number of gains). `mode="f
 pushes one forward-mode tangent per parameter through the run instead (diffrax's
 `ForwardMode`): the same gradient, nothing to transpose or checkpoint, so it compiles in
 about half the time, but its step grows with the number of parameters. The default,
-`mode="auto"`, takes forward mode up to [`FORWARD_MAX_PARAMETERS`][] parameters and reverse
+`mode="auto"`, takes forward mode up to `FORWARD_MAX_PARAMETERS` parameters and reverse
 mode above, or when the optimizer has a line search or `run.adjoint` names a reverse adjoint.
 
 A non-finite loss or gradient (a member of the batch diverging badly) skips the update
@@ -717,7 +717,7 @@ def tune(
       `"forward"` (one forward-mode tangent per parameter, batched, with diffrax's
       `ForwardMode` adjoint: the same gradient, no reverse pass to compile, a step growing
       with the parameter count; not with a line-search optimizer, whose search is reverse),
-      or `"auto"` (default): forward for at most [`FORWARD_MAX_PARAMETERS`][] parameters
+      or `"auto"` (default): forward for at most `FORWARD_MAX_PARAMETERS` parameters
       ([`parameter_count`][]) when neither a line search nor `run.adjoint` rules it out,
       else reverse (see `experiments/bench_tuning.py`). `result.mode` says which ran.
     - `max_rollouts`: stop early once this many closed-loop runs have been simulated (a
