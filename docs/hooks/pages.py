@@ -5,10 +5,14 @@ new public name, module or experiment script appears on the site without editing
   (`::: scarajax.module`): first the modules that define the names re-exported by
   `scarajax/__init__.py` and `scarajax/control/__init__.py` (read from the source: each
   `from .x import name as name`, followed through sub-packages), then the others; and an index
-  page linking every public name to its entry (a name with no entry fails the strict build).
+  page linking every public name to its entry (a name with no entry fails the strict build),
+  whose rows are also the targets of the facade paths (`[name][scarajax.name]`).
 - Experiments: one page per script `experiments/<name>.py` (not `_*.py`), from the script's
-  module docstring, with how to run it and the figures committed under
-  `docs/figures/<name>/` (if any), each with the caption in the `.txt` file of its name.
+  module docstring, with how to run it and every figure committed under
+  `docs/figures/<name>/`, each with the caption in the `.txt` file of its name (what to look
+  at, and the run that drew it); a figure without a caption fails the build. The build runs no
+  experiment: the figures are those a run wrote to `experiments/out/<name>/`, copied by
+  `python docs/hooks/figures.py <name>`.
 
 A page of the same path committed under `docs/` takes the place of the generated one.
 """
@@ -121,7 +125,9 @@ def _api_index() -> str:
         lines += ["", f"## `{facade}`", "", "| name | defined in |", "| --- | --- |"]
         for name, module in names:
             page = Path(_api_path(module)).name  # a sibling of the index
-            lines.append(f"| [`{name}`][{module}.{name}] | [`{module}`]({page}) |")
+            # the anchor `facade.name` (autorefs' `[](){#id}`): a docstring may cite a public name
+            # by its facade path, `[forward_dynamics][scarajax.forward_dynamics]`
+            lines.append(f"| [](){{#{facade}.{name}}}[`{name}`][{module}.{name}] | [`{module}`]({page}) |")
     return "\n".join(lines) + "\n"
 
 
@@ -132,6 +138,16 @@ def _api_path(module: str) -> str:
 def _doc(script: str) -> str:
     tree = ast.parse((EXPERIMENTS / f"{script}.py").read_text(encoding="utf-8"))
     return ast.get_docstring(tree) or ""
+
+
+# Figures a script can draw that its page does not show, each with the reason the page gives.
+UNSHOWN_FIGURES: dict[str, dict[str, str]] = {
+    "bench_montecarlo": {
+        "memory_scaling.png": "drawn only with `--memory-scaling` (peak memory and time for 10^3 to 10^6 "
+        "samples, each in a fresh process): a measurement of the machine it runs on, not yet made for "
+        "these pages",
+    },
+}
 
 
 def experiment_page(script: str, docs_dir: Path) -> str:
@@ -152,14 +168,35 @@ def experiment_page(script: str, docs_dir: Path) -> str:
     ]
     if rest.strip():
         lines += ["## What it does", "", _resolve_bare(rest.strip("\n").rstrip(), _definitions()), ""]
-    figures = sorted((docs_dir / "figures" / script).glob("*.png"))
+    figures = experiment_figures(script, docs_dir)
     if figures:
-        lines += ["## Figures", ""]
-        for fig in figures:
-            caption_file = fig.with_suffix(".txt")
-            caption = caption_file.read_text(encoding="utf-8").strip() if caption_file.exists() else fig.stem
+        lines += [
+            "## Figures",
+            "",
+            f"From a run of the script (each caption names its settings); a new run writes them to "
+            f"`experiments/out/{script}/`.",
+            "",
+        ]
+        for fig, caption in figures.items():
             lines += [f"![{fig.stem}](../figures/{script}/{fig.name})", "", caption, ""]
+    unshown = UNSHOWN_FIGURES.get(script, {})
+    if unshown:
+        lines += ["The script can also draw, not shown here:", ""]
+        lines += [f"- `{name}`: {why}." for name, why in sorted(unshown.items())] + [""]
     return "\n".join(lines)
+
+
+def experiment_figures(script: str, docs_dir: Path) -> dict[Path, str]:
+    """Each PNG committed under `docs/figures/<script>/` -> its caption (the text of the `.txt`
+    file of its name); `ValueError` naming a figure without a caption."""
+    out = {}
+    for fig in sorted((docs_dir / "figures" / script).glob("*.png")):
+        caption_file = fig.with_suffix(".txt")
+        caption = caption_file.read_text(encoding="utf-8").strip() if caption_file.is_file() else ""
+        if not caption:
+            raise ValueError(f"{fig}: a figure without a caption; write what to look at in {caption_file}")
+        out[fig] = caption
+    return out
 
 
 def _experiment_path(script: str) -> str:
