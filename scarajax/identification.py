@@ -65,8 +65,11 @@ differences) and white angle noise (the encoder step found in the angles), propa
 by reverse-mode differentiation: the score's covariance is
 $\sum_j \sigma_{e,j}^2 (J_{\tau}^T W A)_j (J_{\tau}^T W A)_j^T + \sigma_{q,j}^2 (J_q^T W A)_j (\dots)^T$
 and the estimate's $P\,(\cdot)\,P$ with $P = (A^TWA)^{-1}$. Each joint's noise is then scaled
-by how its fitted residual compares with what the same noise leaves after the same fit (the
-fit absorbs part of any noise, more so when the filtered band holds few independent samples);
+so that the two joints' noises together leave the fitted residuals of both joints (the fit
+absorbs part of any noise, more so when the filtered band holds few independent samples, and
+spreads each joint's noise over both joints' residuals through the coupled inertia terms; the
+second-difference estimate of the torque noise also counts a controller's high-frequency
+torque, which moves the arm and leaves no residual, so it is only the shape of the model);
 with fewer than 30 such samples ($2 f_p T$ per joint) the residual may only raise the noise
 model, never lower it. The filtered residual is correlated in time, which is why the textbook
 $s^2 (A^TWA)^{-1}$ (`variance="pooled"` of [`least_squares`][]) misstates the errors;
@@ -519,10 +522,10 @@ def _equation_error(dataset, hold, assumed, band, weights, variance, on_unidenti
         )
     w = _weights_for(weights, A, y, m, 1e-7)
     floor = noise_floor(dataset)
-    # each joint's noise on its own (the same draws: they add up to the joint draw by linearity),
-    # for the covariance's split of the residual between the joints' noises
-    parts = [noise_response(dataset, band, hold, _joint_floor(floor, j)) for j in range(2)]
-    dY, dy = parts[0][0] + parts[1][0], parts[0][1] + parts[1][1]
+    dY, dy = noise_response(dataset, band, hold, floor)
+    # each joint's noise on its own, for the covariance's split of the residual between the
+    # joints' noises (more draws than the checks need: the split's error is the draws' error)
+    parts = [noise_response(dataset, band, hold, _joint_floor(floor, j), draws=_SPLIT_DRAWS) for j in range(2)]
     sw = jnp.sqrt(w).reshape(-1, 2)
     dA = (dY * sw[None, :, :, None]).reshape(dY.shape[0], -1, 7)
     N = jnp.einsum("dki,dkj->ij", dA, dA) / dY.shape[0]
@@ -667,6 +670,11 @@ def _split_noise(G: np.ndarray, ms: np.ndarray) -> np.ndarray:
 
 
 _MIN_DOF = 30
+# noise draws per joint behind the split of the residual: a draw's mean square over a log with
+# 2 f_p T = 40 degrees of freedom is known to about 1/sqrt(20), so 8 draws leave the split
+# 8 % off, the same on every seed (the draws' keys are fixed): on the coverage experiment's steady
+# log 8 draws took joint 2's noise 17 % high, 64 draws 1 % low (median of 20 seeds)
+_SPLIT_DRAWS = 64
 # the smallest relative standard error reported for a log whose derivatives were estimated: the
 # differentiation filter keeps its gain within 1e-3 up to the band's edge, and on noise-free
 # logs the estimates land within a few 1e-4 (the README chain: 3e-4 on m22)
