@@ -22,6 +22,14 @@ def _load(name):
 
 PAGES = _load("pages")
 SCRIPTS = PAGES.experiment_scripts()
+_PAGE_TEXT: dict[str, str] = {}
+
+
+def page_of(script: str) -> str:
+    """The generated page of `script` (made once per test session: each reads every module)."""
+    if script not in _PAGE_TEXT:
+        _PAGE_TEXT[script] = PAGES.experiment_page(script, DOCS)
+    return _PAGE_TEXT[script]
 
 
 def written_figures(script: str) -> set[str]:
@@ -46,7 +54,7 @@ def test_some_experiments_draw_figures():
 
 @pytest.mark.parametrize("script", SCRIPTS)
 def test_every_figure_of_an_experiment_is_on_its_page(script):
-    page = PAGES.experiment_page(script, DOCS)
+    page = page_of(script)
     images = embedded(page)
     # each embedded image exists, relative to the page (docs/experiments/<script>.md)
     for image in images:
@@ -70,7 +78,7 @@ def test_every_figure_of_an_experiment_is_on_its_page(script):
 @pytest.mark.parametrize("script", [s for s in SCRIPTS if (DOCS / "figures" / s).is_dir()])
 def test_each_figure_has_a_caption_naming_its_run(script):
     figures = PAGES.experiment_figures(script, DOCS)
-    page = PAGES.experiment_page(script, DOCS)
+    page = page_of(script)
     for fig, caption in figures.items():
         assert fig.stat().st_size < MAX_FIGURE_BYTES, f"{fig}: {fig.stat().st_size} bytes"
         assert fig.read_bytes().startswith(b"\x89PNG"), fig
