@@ -101,3 +101,9 @@ def test_a_figure_without_a_caption_fails_the_build(tmp_path):
     fig.with_suffix(".txt").write_text("What to look at.\n")
     page = PAGES.experiment_page("kinematics", tmp_path)
     assert "![new](../figures/kinematics/new.png)\n\nWhat to look at." in page
+
+
+def test_a_figure_left_off_a_page_is_named_with_its_reason(monkeypatch):
+    monkeypatch.setitem(PAGES.UNSHOWN_FIGURES, "kinematics", {"workspace.png": "a reason"})
+    page = PAGES.experiment_page("kinematics", DOCS)
+    assert "The script can also draw, not shown here:\n\n- `workspace.png`: a reason." in page

@@ -141,13 +141,7 @@ def _doc(script: str) -> str:
 
 
 # Figures a script can draw that its page does not show, each with the reason the page gives.
-UNSHOWN_FIGURES: dict[str, dict[str, str]] = {
-    "bench_montecarlo": {
-        "memory_scaling.png": "drawn only with `--memory-scaling` (peak memory and time for 10^3 to 10^6 "
-        "samples, each in a fresh process): a measurement of the machine it runs on, not yet made for "
-        "these pages",
-    },
-}
+UNSHOWN_FIGURES: dict[str, dict[str, str]] = {}  # script -> {figure file: why it is not shown}
 
 
 def experiment_page(script: str, docs_dir: Path) -> str:
