@@ -20,7 +20,8 @@ overshoot^2, float64.
   (`scarajax.tuning.TRACES`, expected 0), its steps per second;
 - third call, the first call's inputs again: the loss history must equal the first's;
 - the first call's inputs with `mode="reverse"` (backpropagation): its own first compilation
-  and steps per second, and its loss history against the first's;
+  (in the same process, after the forward one: what JAX caches of the shared pieces may help
+  it) and steps per second, and its loss history against the first's;
 - forward against reverse as the parameter count grows: a Fourier feedforward (`FourierFeedforward`,
   1 + n harmonics per joint: 2 (1 + 2 n) coefficients) on the same computed torque and run, each
   mode's first compilation and steps per second (`STEPS_BY_COUNT` Adam steps). Where reverse
