@@ -318,8 +318,10 @@ class RunConfig(eqx.Module):
     - `sensor`: a [`Sensor`][] switches to sampled-data control at rate `1/dt`.
     - `max_state`: bound on `|q|` and `|qd|` beyond which a run is flagged as diverged.
     - `max_steps`, `adjoint`: passed to diffrax (defaults: enough steps for the fixed-step
-      grid; recursive checkpointing). In sampled-data mode `max_steps` bounds each sample
-      interval's solve.
+      grid; recursive checkpointing, with a checkpoint at every step of a save interval for a
+      fixed-step continuous run whose checkpoints fit in `EVERY_STEP_CHECKPOINT_BYTES`
+      (512 MiB), faster gradients for that memory). In sampled-data mode `max_steps` bounds
+      each sample interval's solve.
 
     The horizon, `tau_max` and the sensor are checked when it is built.
     """
@@ -527,6 +529,27 @@ def _integration(run: RunConfig) -> _Integration:
     return _Integration(solver, stepsize_controller, adjoint)
 
 
+# The default adjoint checkpoints every step of a save interval when the checkpoints of the
+# whole run fit in this many bytes (the backward pass then recomputes nothing beyond one
+# forward pass; measured 1.47x faster gradients through a batched computed-torque run than
+# diffrax's binomial scheme, B = 1024 x 1000 steps saved every 10), and falls back to diffrax's
+# recursive checkpointing (memory logarithmic in the steps) above it.
+EVERY_STEP_CHECKPOINT_BYTES = 512 * 2**20
+
+
+def _default_adjoint(run: RunConfig, how: _Integration, y0) -> diffrax.AbstractAdjoint:
+    """The adjoint of a run that chose none (see `EVERY_STEP_CHECKPOINT_BYTES`)."""
+    if run.adjoint is not None or not isinstance(how.stepsize_controller, diffrax.ConstantStepSize):
+        return how.adjoint
+    _, n_saves, _, _ = run.horizon
+    per_step = sum(int(np.prod(jnp.shape(v))) * jnp.result_type(v).itemsize for v in jax.tree.leaves(y0))
+    # each checkpoint holds the state and diffrax's step bookkeeping (about as much again)
+    if 2 * per_step * n_saves * (run.save_every + 1) > EVERY_STEP_CHECKPOINT_BYTES:
+        return how.adjoint
+    n = run.save_every + 1 if run.max_steps is None else min(run.save_every + 1, run.max_steps)
+    return diffrax.RecursiveCheckpointAdjoint(checkpoints=n)
+
+
 def _solve_continuous(vf, y0, run: RunConfig, how: _Integration, t_start=0.0):
     """Integrate save interval by save interval: a `lax.scan` over the intervals, one diffrax
     solve per interval ending in `SaveAt(t1=True)`.
@@ -539,7 +562,8 @@ def _solve_continuous(vf, y0, run: RunConfig, how: _Integration, t_start=0.0):
     """
     _, n_saves, _, dt = run.horizon
     save_every, max_steps = run.save_every, run.max_steps
-    solver, stepsize_controller, adjoint = how
+    solver, stepsize_controller, _ = how
+    adjoint = _default_adjoint(run, how, y0)
     dtype = jax.tree.leaves(y0)[0].dtype
     span = save_every * dt
     t_start = jnp.asarray(t_start, dtype)

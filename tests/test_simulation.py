@@ -372,3 +372,50 @@ def test_run_config_is_the_one_options_object():
         sj.RunConfig(t1=1e-4, dt=1e-3)
     with pytest.raises(ValueError, match="batch_loss: tau_max must be a scalar or have shape \\(2,\\)"):
         sj.batch_loss(c, p, loss, jnp.zeros(2), jnp.zeros(2), t1=0.2, dt=1e-3, tau_max=jnp.ones(3))
+
+
+def test_default_adjoint_chooses_by_the_memory_of_its_checkpoints(monkeypatch):
+    """A fixed-step run that chose no adjoint checkpoints every step of a save interval while
+    its checkpoints fit the budget, and falls back to diffrax's recursive scheme above it or
+    with adaptive steps; an adjoint the caller chose is kept."""
+    from scarajax import simulation
+
+    run = sj.RunConfig(t1=0.3, dt=1e-3, save_every=10)
+    cols = tuple(jnp.zeros(8) for _ in range(4))
+    assert simulation._default_adjoint(run, simulation._integration(run), cols).checkpoints == 11
+    big = tuple(jnp.zeros(2**20) for _ in range(4))  # 30 x 11 checkpoints of 32 MiB each
+    assert simulation._default_adjoint(run, simulation._integration(run), big).checkpoints is None
+    mine = sj.RunConfig(t1=0.3, dt=1e-3, save_every=10, adjoint=diffrax.RecursiveCheckpointAdjoint(checkpoints=3))
+    assert simulation._default_adjoint(mine, simulation._integration(mine), cols).checkpoints == 3
+    adaptive = sj.RunConfig(t1=0.3, dt=1e-3, save_every=10, solver=diffrax.Tsit5(),
+                            stepsize_controller=diffrax.PIDController(rtol=1e-6, atol=1e-8))
+    assert simulation._default_adjoint(adaptive, simulation._integration(adaptive), cols).checkpoints is None
+    monkeypatch.setattr(simulation, "EVERY_STEP_CHECKPOINT_BYTES", 0)
+    assert simulation._default_adjoint(run, simulation._integration(run), cols).checkpoints is None
+
+
+@pytest.mark.slow
+def test_default_adjoint_gives_the_recursive_schemes_gradient(monkeypatch):
+    """On random arms, the gradient with the default adjoint equals that of an explicit
+    `RecursiveCheckpointAdjoint()` on both sides of the memory budget."""
+    from scarajax import simulation
+
+    B = 8
+    P = sj.random_arm(jax.random.key(11), (B,))
+    a_hat = jax.vmap(sj.base_parameters)(P) * (1 + 0.1 * jax.random.uniform(jax.random.key(12), (B, 7)))
+    ref = sj.Quintic(np.zeros(2), np.array([0.6, -0.4]), 0.25)
+    ct = sj.ComputedTorque(ref, a_hat, Kp=jnp.array([90.0, 70.0]), Kd=jnp.array([18.0, 15.0]))
+    axes = eqx.tree_at(lambda c: c.a_hat, jax.tree.map(lambda _: None, ct), 0, is_leaf=lambda x: x is None)
+    q0 = 0.05 * jax.random.normal(jax.random.key(13), (B, 2))
+
+    def loss(gains, adjoint=None):
+        c = eqx.tree_at(lambda c: (c.Kp, c.Kd), ct, (gains[:2], gains[2:]))
+        tr = sj.simulate_batch(P, c, q0, jnp.zeros_like(q0), t1=0.3, dt=1e-3, save_every=10, in_axes=(0, axes, 0, 0),
+                               adjoint=adjoint)
+        return jnp.mean(tr.e**2)
+
+    g0 = jnp.array([90.0, 70.0, 18.0, 15.0])
+    want = jax.grad(lambda g: loss(g, diffrax.RecursiveCheckpointAdjoint()))(g0)
+    np.testing.assert_allclose(jax.grad(loss)(g0), want, rtol=1e-10)
+    monkeypatch.setattr(simulation, "EVERY_STEP_CHECKPOINT_BYTES", 0)
+    np.testing.assert_allclose(jax.grad(loss)(g0), want, rtol=1e-10)
