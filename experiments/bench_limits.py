@@ -12,9 +12,10 @@ and throughput against batch size and horizon.
 - (b) closed loop: computed torque and Slotine-Li adaptive control (each arm's model 10 % off)
   against the passive rollout, same batch;
 - (c) gradients: `jax.value_and_grad` of a tracking loss w.r.t. the computed-torque gains
-  (B = 1024, saved every 10 steps) with simulate's default adjoint (diffrax's recursive
-  checkpointing), with a checkpoint at every step, and forward mode (`jax.jacfwd` with
-  `adjoint=diffrax.ForwardMode()`), each against the forward run;
+  (B = 1024, saved every 10 steps) with simulate's default adjoint (a checkpoint at every step
+  within its memory budget), with diffrax's recursive (binomial) checkpointing, with an explicit
+  checkpoint at every step, and forward mode (`jax.jacfwd` with `adjoint=diffrax.ForwardMode()`),
+  each against the forward run;
 - (d) scaling: passive float64 throughput against the batch size at 1000 steps, and against
   the horizon at B = 1024 (a table and `scaling.png`).
 
@@ -182,6 +183,7 @@ def gradients(B: int, n_steps: int, repeats: int, save: int = 10) -> dict:
     variants = {
         "forward": make(None),
         "reverse_default": jax.value_and_grad(make(None)),
+        "reverse_recursive_binomial": jax.value_and_grad(make(diffrax.RecursiveCheckpointAdjoint())),
         "reverse_every_step_checkpointed": jax.value_and_grad(
             make(diffrax.RecursiveCheckpointAdjoint(checkpoints=save + 1))
         ),

@@ -77,7 +77,7 @@ def test_bench_limits_quick(tmp_path):
         assert data["closed_loop"][name]["diverged"] == 0
         assert data["closed_loop"][name]["over_passive"] > 0
     g = data["gradient"]
-    for name in ("reverse_every_step_checkpointed", "forward_mode_jacfwd"):
+    for name in ("reverse_recursive_binomial", "reverse_every_step_checkpointed", "forward_mode_jacfwd"):
         assert g[name]["max_rel_diff_to_reverse_default"] < 1e-6, name
     sc = data["scaling"]
     assert [int(b) for b in sc["by_batch"]] == [1, 16, 64]
