@@ -620,9 +620,10 @@ def _noise_model_covariance(dataset, band, hold, ls, A, y, w, floor, parts):
     controller's high-frequency torque, which is real torque and leaves no residual: on the
     coverage experiment's MuJoCo logs it is 11 times the true noise on joint 1 and 4.7 times
     on joint 2, and scaling each joint by its own residual ratio (what this did before)
-    attributed joint 1's overstated leakage to joint 2: its noise was taken 36 % low and the
-    standard error of $D_2$ 15 % low. Where the split has no positive solution (a joint's
-    residual below what the other's noise alone leaves), both take the common ratio
+    attributed joint 1's overstated leakage to joint 2: its noise was taken too low and the
+    standard error of $D_2$ 15 % low (README, identification coverage). Where the split has no
+    positive solution (a joint's residual below what the other's noise alone leaves), both take
+    the common ratio
     $\overline{r_j^2} / \sum_i G_{ij}$ of their own residual."""
     base = dataset.replace(qd=None, qdd=None) if dataset.qdd is None else dataset
     a = jnp.where(ls.identifiable, ls.a, 0.0)
