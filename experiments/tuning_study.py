@@ -253,16 +253,20 @@ def run_validated(pb, plants, optimizer, budget_evals, B, n_val=N_VALIDATION):
     fit = jax.tree.map(lambda x: x[: B - n_val], plants)
     val = jax.tree.map(lambda x: x[B - n_val :], plants)
     r = run_gradient(pb, fit, optimizer, budget_evals, B - n_val, best_so_far=False)
+
+    def validate(xs):
+        n = len(xs)
+        xs = list(xs) + [xs[-1]] * (POP - n)
+        return population_loss(pb.controller, val, pb.loss, pb.population(np.stack(xs)), q0=pb.q0, run=pb.run)[:n]
+
+    t0 = time.perf_counter()
+    validate(r["x"][:1])  # compiles the validation's evaluation (timed apart, as compilation)
+    compile_val = time.perf_counter() - t0
     losses = []
     t0 = time.perf_counter()
     for start in range(0, len(r["x"]), POP):
-        chunk = list(r["x"][start : start + POP])
-        n = len(chunk)
-        chunk += [chunk[-1]] * (POP - n)
-        losses += population_loss(pb.controller, val, pb.loss, pb.population(np.stack(chunk)), q0=pb.q0, run=pb.run)[
-            :n
-        ].tolist()
-    seconds_val = time.perf_counter() - t0  # validating every iterate (the first call compiles)
+        losses += validate(r["x"][start : start + POP]).tolist()
+    seconds_val = time.perf_counter() - t0  # validating every iterate
     losses = np.where(np.isfinite(losses), losses, np.inf)
     idx = [int(np.argmin(losses[: i + 1])) for i in range(len(losses))]
     per = seconds_val / len(losses)
@@ -272,7 +276,7 @@ def run_validated(pb, plants, optimizer, budget_evals, B, n_val=N_VALIDATION):
         validation=[float(losses[i]) for i in idx],
         rollouts=[ro + n_val * (i + 1) for i, ro in enumerate(r["rollouts"])],
         seconds=[sec + per * (i + 1) for i, sec in enumerate(r["seconds"])],
-        compile_s=r["compile_s"],
+        compile_s=r["compile_s"] + compile_val,
         kept_iterate=idx[-1],
     )
 
