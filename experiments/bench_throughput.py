@@ -13,7 +13,8 @@ Engines, all float64, RK4 at dt = 1 ms, on the same B random arms and initial st
   between arms, MuJoCo's RK4 integrator);
 - (b) closed loop: computed torque and Slotine-Li adaptive control on the same batch;
 - (c) forward + backward: `jax.value_and_grad` of a tracking loss w.r.t. the CT gains, with
-  simulate's default adjoint (diffrax's recursive checkpointing) and, in the full run, with a
+  simulate_batch's default adjoint (at B = 8192 over its every-step budget: diffrax's recursive
+  checkpointing) and, in the full run, with a
   checkpoint at every step.
 
 Each timing is the best of a few repeats after a warm-up call (compile time reported apart),

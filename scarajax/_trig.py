@@ -14,8 +14,10 @@ round after a large cancellation is left out, see the function), the reduced arg
 double-double $r = y_0 + y_1$, then the minimax kernels on $[-\pi/4, \pi/4]$ and the quadrant
 of $n$. Accuracy: within 1 ulp of the exact value for $|x| < 2^{19}\pi/2 \approx 8\cdot10^5$
 (checked against libm in the tests); beyond that (fdlibm switches to Payne-Hanek there) the
-result is that of an argument within about one ulp of $x$, far below any meaningful angle.
-Non-finite inputs give NaN, as `jnp.sin` does.
+result is that of an argument within about one ulp of $x$, far below any meaningful angle, up
+to $|x| = 10^{16}$ ($10^7$ in float32), where a float's spacing reaches a radian; beyond, and
+for non-finite inputs, NaN (`jnp.sin` would still give a value there, of an angle no float
+can hold to a radian).
 
 float32 gets the same treatment, with a float32 reduction and Cephes' kernels (see
 `_sincos_f32`); other dtypes (float16, complex) use `jnp.sin`/`jnp.cos`.
@@ -112,9 +114,19 @@ def _sincos_f32(x: Array) -> tuple[Array, Array]:
     return s, c
 
 
+# Beyond these |x| the reductions above no longer hold (the products n * part stop being close
+# to exact, and the result would leave [-1, 1]); there a float's own rounding already exceeds a
+# radian (ulp(1e16) = 2 in float64, ulp(1e7) = 1 in float32), so no angle is meant: NaN, not a
+# wrong number that looks right. Below them the error stays under the argument's own rounding
+# (measured: 2e-10 ulp(x) at 1e16 in float64, 1e-4 ulp(x) at 1e7 in float32).
+_LIMIT = {jnp.dtype(jnp.float64): 1e16, jnp.dtype(jnp.float32): 1e7}
+
+
 @jax.custom_jvp
 def _sincos_fast(x: Array) -> tuple[Array, Array]:
-    return _sincos_f64(x) if x.dtype == jnp.float64 else _sincos_f32(x)
+    s, c = _sincos_f64(x) if x.dtype == jnp.float64 else _sincos_f32(x)
+    far = jnp.abs(x) > _LIMIT[jnp.dtype(x.dtype)]
+    return jnp.where(far, jnp.nan, s), jnp.where(far, jnp.nan, c)
 
 
 @_sincos_fast.defjvp

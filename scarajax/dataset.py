@@ -521,6 +521,12 @@ class Dataset(eqx.Module):
                 f"{name}: expected a ROS 2 bag (a directory, an .mcap or a .db3 file) or a ROS 1 .bag file; got "
                 f"the suffix {p.suffix or '(none)'!r}"
             )
+        if p.suffix.lower() == ".bag" and p.suffix != ".bag":
+            # rosbags' AnyReader takes only a lower-case `.bag` for a ROS 1 bag (anything else as ROS 2)
+            raise ValueError(
+                f"{name}: a ROS 1 bag must end in lower-case '.bag' to be read (rosbags' reader); got the suffix "
+                f"{p.suffix!r}: rename or link it"
+            )
         # rosbags raises many kinds of exceptions for a damaged bag (its own reader errors, YAML,
         # sqlite, struct and decompression errors), as numpy does for a damaged NPZ; each `try`
         # below holds nothing but rosbags calls, so every exception there is the file's

@@ -39,8 +39,9 @@ A concrete non-finite `q0` or `qd0` is refused with a `ValueError`; under `jit`/
 run is flagged diverged from `t = 0`.
 
 **Gradients** flow through `simulate` with respect to the plant parameters, the controller's
-gains and the initial state, by diffrax's default adjoint (recursive checkpointing), which is
-the right one here: backsolve adjoints integrate the damped arm backwards in time, which is
+gains and the initial state, by recursive checkpointing (diffrax's default adjoint; in
+`simulate_batch`, a checkpoint at every step while the batch's checkpoints fit in
+`EVERY_STEP_CHECKPOINT_BYTES`), which is the right one here: backsolve adjoints integrate the damped arm backwards in time, which is
 unstable.
 """
 
@@ -318,9 +319,10 @@ class RunConfig(eqx.Module):
     - `sensor`: a [`Sensor`][] switches to sampled-data control at rate `1/dt`.
     - `max_state`: bound on `|q|` and `|qd|` beyond which a run is flagged as diverged.
     - `max_steps`, `adjoint`: passed to diffrax (defaults: enough steps for the fixed-step
-      grid; recursive checkpointing, with a checkpoint at every step of a save interval for a
-      fixed-step continuous run whose checkpoints fit in `EVERY_STEP_CHECKPOINT_BYTES`
-      (512 MiB), faster gradients for that memory). In sampled-data mode `max_steps` bounds
+      grid; recursive checkpointing, and in `simulate_batch` a checkpoint at every step of a
+      save interval for a fixed-step continuous batch whose checkpoints fit in
+      `EVERY_STEP_CHECKPOINT_BYTES` (512 MiB for the whole batch): faster gradients for that
+      memory). In sampled-data mode `max_steps` bounds
       each sample interval's solve.
 
     The horizon, `tau_max` and the sensor are checked when it is built.
@@ -537,9 +539,11 @@ def _integration(run: RunConfig) -> _Integration:
 EVERY_STEP_CHECKPOINT_BYTES = 512 * 2**20
 
 
-def _default_adjoint(run: RunConfig, how: _Integration, y0) -> diffrax.AbstractAdjoint:
-    """The adjoint of a run that chose none (see `EVERY_STEP_CHECKPOINT_BYTES`)."""
-    if run.adjoint is not None or not isinstance(how.stepsize_controller, diffrax.ConstantStepSize):
+def _default_adjoint(run: RunConfig, how: _Integration, y0, batched: bool) -> diffrax.AbstractAdjoint:
+    """The adjoint of a run that chose none (see `EVERY_STEP_CHECKPOINT_BYTES`). Only for
+    `simulate_batch`, which sees its whole batch: inside a user's `jax.vmap(simulate)` the state
+    is one arm's, and a per-arm budget would let the batch's checkpoints grow without bound."""
+    if not batched or run.adjoint is not None or not isinstance(how.stepsize_controller, diffrax.ConstantStepSize):
         return how.adjoint
     _, n_saves, _, _ = run.horizon
     per_step = sum(int(np.prod(jnp.shape(v))) * jnp.result_type(v).itemsize for v in jax.tree.leaves(y0))
@@ -550,7 +554,7 @@ def _default_adjoint(run: RunConfig, how: _Integration, y0) -> diffrax.AbstractA
     return diffrax.RecursiveCheckpointAdjoint(checkpoints=n)
 
 
-def _solve_continuous(vf, y0, run: RunConfig, how: _Integration, t_start=0.0):
+def _solve_continuous(vf, y0, run: RunConfig, how: _Integration, t_start=0.0, batched: bool = False):
     """Integrate save interval by save interval: a `lax.scan` over the intervals, one diffrax
     solve per interval ending in `SaveAt(t1=True)`.
 
@@ -563,7 +567,7 @@ def _solve_continuous(vf, y0, run: RunConfig, how: _Integration, t_start=0.0):
     _, n_saves, _, dt = run.horizon
     save_every, max_steps = run.save_every, run.max_steps
     solver, stepsize_controller, _ = how
-    adjoint = _default_adjoint(run, how, y0)
+    adjoint = _default_adjoint(run, how, y0, batched)
     dtype = jax.tree.leaves(y0)[0].dtype
     span = save_every * dt
     t_start = jnp.asarray(t_start, dtype)
@@ -775,7 +779,7 @@ def _run_continuous(plant, controller, y0, batch, run: RunConfig, how: _Integrat
         (ax_p, ax_c, _, _), B = batch
         vmapped = jax.vmap(vf_single, in_axes=(None, 0, ax_p, ax_c))
         vf = lambda t, y, args: vmapped(t, y, plant, controller)  # noqa: E731
-    ts, ys, solver_ok = _solve_continuous(vf, layout.split(y0, lead), run, how, t0)
+    ts, ys, solver_ok = _solve_continuous(vf, layout.split(y0, lead), run, how, t0, batched=batch is not None)
     ys = layout.merge(ys, (run.horizon.n_saves + 1, *lead))
 
     def post(p, c, yy):

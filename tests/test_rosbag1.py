@@ -146,3 +146,14 @@ def test_cli_identify_from_a_ros1_bag(tmp_path, measured):  # noqa: F811 (the fi
     rc, bag_out, err = _run([*common, "--data", str(bag)])
     assert rc == 0, err
     assert bag_out == csv_out
+
+
+def test_upper_case_suffix_is_named_not_misread(tmp_path):
+    """rosbags reads a ROS 1 bag only under a lower-case `.bag`; an upper-case one is refused
+    with that reason, not reported as a damaged ROS 2 bag."""
+    rng = np.random.default_rng(8)
+    log = sj.Dataset(t=np.arange(50) * 1e-3, q=rng.normal(size=(50, 2)), tau=rng.normal(size=(50, 2)))
+    path = write_bag1(tmp_path / "run.bag", log_messages(log, names=("j1", "j2")))
+    upper = path.rename(tmp_path / "RUN.BAG")
+    with pytest.raises(ValueError, match=r"RUN\.BAG: a ROS 1 bag must end in lower-case '\.bag'.*'\.BAG'"):
+        sj.Dataset.from_rosbag(upper)

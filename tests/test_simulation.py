@@ -382,16 +382,18 @@ def test_default_adjoint_chooses_by_the_memory_of_its_checkpoints(monkeypatch):
 
     run = sj.RunConfig(t1=0.3, dt=1e-3, save_every=10)
     cols = tuple(jnp.zeros(8) for _ in range(4))
-    assert simulation._default_adjoint(run, simulation._integration(run), cols).checkpoints == 11
+    assert simulation._default_adjoint(run, simulation._integration(run), cols, True).checkpoints == 11
     big = tuple(jnp.zeros(2**20) for _ in range(4))  # 30 x 11 checkpoints of 32 MiB each
-    assert simulation._default_adjoint(run, simulation._integration(run), big).checkpoints is None
+    assert simulation._default_adjoint(run, simulation._integration(run), big, True).checkpoints is None
     mine = sj.RunConfig(t1=0.3, dt=1e-3, save_every=10, adjoint=diffrax.RecursiveCheckpointAdjoint(checkpoints=3))
-    assert simulation._default_adjoint(mine, simulation._integration(mine), cols).checkpoints == 3
+    assert simulation._default_adjoint(mine, simulation._integration(mine), cols, True).checkpoints == 3
     adaptive = sj.RunConfig(t1=0.3, dt=1e-3, save_every=10, solver=diffrax.Tsit5(),
                             stepsize_controller=diffrax.PIDController(rtol=1e-6, atol=1e-8))
-    assert simulation._default_adjoint(adaptive, simulation._integration(adaptive), cols).checkpoints is None
+    assert simulation._default_adjoint(adaptive, simulation._integration(adaptive), cols, True).checkpoints is None
+    # one arm of a user's jax.vmap(simulate): no budget can be judged, the recursive scheme stays
+    assert simulation._default_adjoint(run, simulation._integration(run), cols, False).checkpoints is None
     monkeypatch.setattr(simulation, "EVERY_STEP_CHECKPOINT_BYTES", 0)
-    assert simulation._default_adjoint(run, simulation._integration(run), cols).checkpoints is None
+    assert simulation._default_adjoint(run, simulation._integration(run), cols, True).checkpoints is None
 
 
 @pytest.mark.slow

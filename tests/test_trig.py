@@ -62,3 +62,19 @@ def test_sincos_float32_within_three_ulp():
         assert (np.abs(got - want) / ulp).max() <= 3.0
     s, c = _f(jnp.asarray([np.inf, np.nan], jnp.float32))
     assert bool(jnp.all(jnp.isnan(s))) and bool(jnp.all(jnp.isnan(c)))
+
+
+def test_sincos_bounded_up_to_its_limit_and_nan_beyond():
+    """Up to 1e7 (float32) and 1e16 (float64) the values stay in [-1, 1] and within the
+    argument's own rounding of the exact ones; beyond, NaN rather than a wrong number."""
+    rng = np.random.default_rng(4)
+    for dtype, lim in ((np.float32, 1e7), (np.float64, 1e16)):
+        x = np.concatenate([rng.uniform(-lim, lim, 20_000), [lim, -lim]]).astype(dtype)
+        s, c = (np.asarray(v, np.float64) for v in _f(jnp.asarray(x)))
+        exact = x.astype(np.float64)
+        assert np.all(np.abs(s) <= 1) and np.all(np.abs(c) <= 1)
+        assert np.abs(s - np.sin(exact)).max() < 1e-3 * np.spacing(dtype(lim))
+        assert np.abs(c - np.cos(exact)).max() < 1e-3 * np.spacing(dtype(lim))
+        far = jnp.asarray([2 * lim, -3e30, np.finfo(dtype).max], dtype)
+        s, c = _f(far)
+        assert bool(jnp.all(jnp.isnan(s))) and bool(jnp.all(jnp.isnan(c)))
