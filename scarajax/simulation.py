@@ -872,6 +872,10 @@ def _solve_sampled(plant, controller, y0, batch, run: RunConfig, how: _Integrati
         s = eqx.tree_at(lambda s: s.key, sensor, jax.random.fold_in(sensor.key, idx))
         q_m = s.measure_angle(q, k + 1)
         qd_m = (q_m - q_prev) / dt if sensor.velocity == "finite_difference" else qd
+        # the controller's inputs zeroed too where the state is not ok (the previous measurement
+        # of a member started with a NaN velocity is NaN): the first `where` of the double-where,
+        # so that no NaN reaches the backward pass of the shared gains
+        q_m, qd_m = (jnp.where(ok, v, jnp.zeros_like(v)) for v in (q_m, qd_m))
         tau, zdot = c(t, q_m, qd_m, z)
         tau = jnp.where(ok, _saturate(tau, tau_max), jnp.zeros_like(tau))
         sol = diffrax.diffeqsolve(

@@ -497,3 +497,35 @@ def test_monte_carlo_bad_input():
         sample_plants(nom, unc, key, -1)
     with pytest.raises(ValueError, match="uncertainty"):
         sample_plants(nom, {"m1": 0.1}, key, 4)
+
+
+def test_sampled_data_gradient_ignores_a_member_started_with_nan():
+    """Sampled-data control (a sensor): a member whose initial velocity is a traced NaN is
+    flagged diverged and, masked out of the loss, leaves the shared gains' gradient finite and
+    equal to that with the member diverging another way (its measured velocity was NaN and
+    reached the controller's backward pass)."""
+    import equinox as eqx
+
+    B = 3
+    P = sj.random_arm(jax.random.key(1), (B,))
+    a1 = sj.base_parameters(jax.tree.map(lambda x: x[0], P))
+    ref = sj.Quintic(np.zeros(2), np.array([0.6, -0.4]), 0.25)
+    ct = sj.ComputedTorque(ref, a1 * 1.05, Kp=jnp.array([90.0, 70.0]), Kd=jnp.array([18.0, 15.0]))
+    q0 = jnp.zeros((B, 2)) + 0.1
+
+    @jax.jit
+    def grad(g, qd):
+        def loss(g):
+            c = eqx.tree_at(lambda c: (c.Kp, c.Kd), ct, (g[:2], g[2:]))
+            tr = sj.simulate_batch(P, c, q0, qd, in_axes=(0, None, 0, 0), sensor=sj.Sensor(), t1=0.1, dt=1e-3,
+                                   save_every=10)
+            return jnp.mean(jnp.where(tr.diverged[:, None, None], 0.0, tr.e) ** 2), tr.diverged
+
+        return jax.grad(loss, has_aux=True)(g)
+
+    g0 = jnp.array([90.0, 70.0, 18.0, 15.0])
+    g_nan, div_nan = grad(g0, jnp.zeros((B, 2)).at[1].set(jnp.array([jnp.nan, 0.0])))
+    g_big, div_big = grad(g0, jnp.zeros((B, 2)).at[1].set(jnp.array([9.9e3, -9.9e3])))
+    assert np.asarray(div_nan).tolist() == np.asarray(div_big).tolist() == [False, True, False]
+    assert np.all(np.isfinite(np.asarray(g_nan)))
+    np.testing.assert_allclose(g_nan, g_big, rtol=1e-12)
