@@ -77,7 +77,18 @@ def _c_kernel(a: np.ndarray, x0: np.ndarray, n_steps: int, dtype, repeats: int, 
     real = "float" if dtype == np.float32 else "double"
     exe = tmp / f"arm_rk4_{real}"
     if not exe.exists():
-        cmd = [gcc, "-O3", "-march=native", "-ffast-math", "-fopenmp", f"-DREAL={real}", str(KERNEL), "-o", str(exe), "-lm"]
+        cmd = [
+            gcc,
+            "-O3",
+            "-march=native",
+            "-ffast-math",
+            "-fopenmp",
+            f"-DREAL={real}",
+            str(KERNEL),
+            "-o",
+            str(exe),
+            "-lm",
+        ]
         r = subprocess.run(cmd, capture_output=True, text=True)
         if r.returncode != 0:
             return None, f"gcc failed: {r.stderr.strip()[:300]}"
@@ -87,8 +98,13 @@ def _c_kernel(a: np.ndarray, x0: np.ndarray, n_steps: int, dtype, repeats: int, 
     env = dict(os.environ, OMP_NUM_THREADS=str(threads()))
     best = float("inf")
     for _ in range(repeats):
-        r = subprocess.run([str(exe), str(B), str(n_steps), repr(DT), str(inp), str(outp)], capture_output=True,
-                           text=True, check=True, env=env)
+        r = subprocess.run(
+            [str(exe), str(B), str(n_steps), repr(DT), str(inp), str(outp)],
+            capture_output=True,
+            text=True,
+            check=True,
+            env=env,
+        )
         best = min(best, float(r.stdout.split()[0]))
     return best, np.fromfile(outp, dtype).reshape(B, 4)
 
@@ -113,16 +129,24 @@ def limit(B: int, n_steps: int, repeats: int, with_c: bool) -> dict:
         P, x0 = _arms(B, 0, dtype)
         q0, qd0 = jnp.asarray(x0[:, :2], dtype), jnp.asarray(x0[:, 2:], dtype)
         first, sec, xs = _best(lambda P, q, v: _passive(P, q, v, n_steps), (P, q0, qd0), repeats)
-        row = dict(scarajax_sample_steps_per_s=B * n_steps / sec, scarajax_s=sec, scarajax_first_call_s=first,
-                   dtype_out=str(xs.dtype))
+        row = dict(
+            scarajax_sample_steps_per_s=B * n_steps / sec,
+            scarajax_s=sec,
+            scarajax_first_call_s=first,
+            dtype_out=str(xs.dtype),
+        )
         if with_c:
             a = np.asarray(jax.vmap(sj.base_parameters)(P), np.float64)
             c_s, c_x = _c_kernel(a, x0, n_steps, dtype, repeats, tmp)
             if c_s is None:
                 row.update(c_skipped=c_x)
             else:
-                row.update(c_sample_steps_per_s=B * n_steps / c_s, c_s=c_s, scarajax_over_c=c_s / sec,
-                           max_abs_dq_vs_c=float(np.abs(np.asarray(xs[:, :2], np.float64) - c_x[:, :2]).max()))
+                row.update(
+                    c_sample_steps_per_s=B * n_steps / c_s,
+                    c_s=c_s,
+                    scarajax_over_c=c_s / sec,
+                    max_abs_dq_vs_c=float(np.abs(np.asarray(xs[:, :2], np.float64) - c_x[:, :2]).max()),
+                )
         out[name] = row
     shutil.rmtree(tmp, ignore_errors=True)
     return out
@@ -146,16 +170,23 @@ def closed_loop(B: int, n_steps: int, repeats: int) -> dict:
         ("computed_torque", sj.ComputedTorque(ref, a_hat, Kp=Kp, Kd=Kd), "a_hat"),
         ("adaptive", sj.Adaptive(ref, a_hat, Lambda=10.0, K_D=5.0, Gamma=0.1), "a_hat0"),
     ):
-        axes = eqx.tree_at(lambda x: getattr(x, field), jax.tree.map(lambda _: None, c), 0, is_leaf=lambda x: x is None)
+        axes = eqx.tree_at(
+            lambda x, f=field: getattr(x, f), jax.tree.map(lambda _: None, c), 0, is_leaf=lambda x: x is None
+        )
 
         def run(P, c, q, v, axes=axes):
             tr = sj.simulate_batch(P, c, q, v, t1=n_steps * DT, dt=DT, save_every=n_steps, in_axes=(0, axes, 0, 0))
             return tr.e[:, -1], tr.diverged
 
         first, sec, (e, div) = _best(run, (P, c, q0, qd0), repeats)
-        res[name] = dict(sample_steps_per_s=B * n_steps / sec, s=sec, first_call_s=first,
-                         over_passive=res["passive"]["s"] / sec, diverged=int(np.sum(np.asarray(div))),
-                         final_error_max=float(np.abs(np.asarray(e)).max()))
+        res[name] = dict(
+            sample_steps_per_s=B * n_steps / sec,
+            s=sec,
+            first_call_s=first,
+            over_passive=res["passive"]["s"] / sec,
+            diverged=int(np.sum(np.asarray(div))),
+            final_error_max=float(np.abs(np.asarray(e)).max()),
+        )
     return res
 
 
@@ -173,8 +204,17 @@ def gradients(B: int, n_steps: int, repeats: int, save: int = 10) -> dict:
     def make(adjoint):
         def loss(gains):
             c = eqx.tree_at(lambda c: (c.Kp, c.Kd), ct, (gains[:2], gains[2:]))
-            tr = sj.simulate_batch(P, c, q0, jnp.zeros_like(q0), t1=n_steps * DT, dt=DT, save_every=save,
-                                   in_axes=(0, axes, 0, 0), adjoint=adjoint)
+            tr = sj.simulate_batch(
+                P,
+                c,
+                q0,
+                jnp.zeros_like(q0),
+                t1=n_steps * DT,
+                dt=DT,
+                save_every=save,
+                in_axes=(0, axes, 0, 0),
+                adjoint=adjoint,
+            )
             return jnp.mean(jnp.sum(tr.e**2, axis=(-1, -2)))
 
         return loss
@@ -209,12 +249,16 @@ def scaling(batches, horizons, repeats: int) -> dict:
     for B in batches:
         P, x0 = _arms(B, 3, np.float64)
         n = 1000 if len(horizons) > 2 else 100
-        first, sec, _ = _best(lambda P, q, v, n=n: _passive(P, q, v, n), (P, jnp.asarray(x0[:, :2]), jnp.asarray(x0[:, 2:])), repeats)
+        first, sec, _ = _best(
+            lambda P, q, v, n=n: _passive(P, q, v, n), (P, jnp.asarray(x0[:, :2]), jnp.asarray(x0[:, 2:])), repeats
+        )
         by_batch[str(B)] = dict(steps=n, sample_steps_per_s=B * n / sec, s=sec, first_call_s=first)
     Bh = 1024 if len(horizons) > 2 else 64
     P, x0 = _arms(Bh, 4, np.float64)
     for n in horizons:
-        first, sec, _ = _best(lambda P, q, v, n=n: _passive(P, q, v, n), (P, jnp.asarray(x0[:, :2]), jnp.asarray(x0[:, 2:])), repeats)
+        first, sec, _ = _best(
+            lambda P, q, v, n=n: _passive(P, q, v, n), (P, jnp.asarray(x0[:, :2]), jnp.asarray(x0[:, 2:])), repeats
+        )
         by_horizon[str(n)] = dict(batch=Bh, sample_steps_per_s=Bh * n / sec, s=sec, first_call_s=first)
     return dict(by_batch=by_batch, by_horizon=by_horizon)
 
@@ -225,12 +269,18 @@ def _figure(sc: dict, path: Path) -> None:
     fig, ax = plt.subplots(1, 2, figsize=(10, 3.8))
     b = sc["by_batch"]
     ax[0].loglog([int(k) for k in b], [v["sample_steps_per_s"] for v in b.values()], "o-")
-    ax[0].set(xlabel="batch size B (arms)", ylabel="sample-steps / s",
-              title=f"passive float64, {next(iter(b.values()))['steps']} RK4 steps")
+    ax[0].set(
+        xlabel="batch size B (arms)",
+        ylabel="sample-steps / s",
+        title=f"passive float64, {next(iter(b.values()))['steps']} RK4 steps",
+    )
     h = sc["by_horizon"]
     ax[1].semilogx([int(k) for k in h], [v["sample_steps_per_s"] for v in h.values()], "o-")
-    ax[1].set(xlabel="horizon (RK4 steps of 1 ms)", ylabel="sample-steps / s",
-              title=f"passive float64, B = {next(iter(h.values()))['batch']}")
+    ax[1].set(
+        xlabel="horizon (RK4 steps of 1 ms)",
+        ylabel="sample-steps / s",
+        title=f"passive float64, B = {next(iter(h.values()))['batch']}",
+    )
     for a in ax:
         a.grid(True, which="both", alpha=0.3)
     fig.tight_layout()
@@ -253,8 +303,19 @@ def main(quick: bool = False, out: str | None = None, device: str = "cpu") -> di
         B, n_steps, repeats, Bg = (2**20 if on_gpu else 8192), 1000, 3, 1024
         batches = (1, 16, 256, 4096, 65536) + ((2**18, 2**20) if on_gpu else ())
         horizons = (100, 1000, 10000)
-    result = dict(config=dict(quick=quick, device=device, backend=backend, batch=B, steps=n_steps, dt=DT,
-                              repeats=repeats, threads=threads(), jax=jax.__version__))
+    result = dict(
+        config=dict(
+            quick=quick,
+            device=device,
+            backend=backend,
+            batch=B,
+            steps=n_steps,
+            dt=DT,
+            repeats=repeats,
+            threads=threads(),
+            jax=jax.__version__,
+        )
+    )
     result["limit"] = limit(B, n_steps, repeats, with_c=not on_gpu)
     result["closed_loop"] = closed_loop(B, n_steps, repeats)
     result["gradient"] = gradients(Bg, n_steps, repeats)
@@ -266,18 +327,31 @@ def main(quick: bool = False, out: str | None = None, device: str = "cpu") -> di
     print(f"(a) passive, B = {B} x {n_steps} steps (M sample-steps/s):")
     for name, r in result["limit"].items():
         c = r.get("c_sample_steps_per_s")
-        extra = (f"C kernel {c / 1e6:8.2f}   scarajax = {r['scarajax_over_c']:.2f} of C, angles agree to "
-                 f"{r['max_abs_dq_vs_c']:.0e}") if c else r.get("c_skipped", "")
+        extra = (
+            (
+                f"C kernel {c / 1e6:8.2f}   scarajax = {r['scarajax_over_c']:.2f} of C, angles agree to "
+                f"{r['max_abs_dq_vs_c']:.0e}"
+            )
+            if c
+            else r.get("c_skipped", "")
+        )
         print(f"    {name}: scarajax {r['scarajax_sample_steps_per_s'] / 1e6:8.2f}   {extra}")
     cl = result["closed_loop"]
-    print(f"(b) closed loop, B = {B}: passive {cl['passive']['sample_steps_per_s'] / 1e6:.2f} M/s, "
-          f"computed torque {cl['computed_torque']['over_passive']:.2f}x, adaptive {cl['adaptive']['over_passive']:.2f}x")
+    print(
+        f"(b) closed loop, B = {B}: passive {cl['passive']['sample_steps_per_s'] / 1e6:.2f} M/s, "
+        f"computed torque {cl['computed_torque']['over_passive']:.2f}x, adaptive {cl['adaptive']['over_passive']:.2f}x"
+    )
     g = result["gradient"]
-    print(f"(c) gradient w.r.t. 4 CT gains, B = {Bg} x {n_steps} steps: forward {g['forward']['s']:.3f} s; "
-          + ", ".join(f"{k} {v['s']:.3f} s ({v['over_forward']:.3f}x)" for k, v in g.items() if k != "forward"))
-    print("(d) scaling (M sample-steps/s): by batch "
-          + ", ".join(f"{k}: {v['sample_steps_per_s'] / 1e6:.2f}" for k, v in sc["by_batch"].items())
-          + "; by horizon " + ", ".join(f"{k}: {v['sample_steps_per_s'] / 1e6:.2f}" for k, v in sc["by_horizon"].items()))
+    print(
+        f"(c) gradient w.r.t. 4 CT gains, B = {Bg} x {n_steps} steps: forward {g['forward']['s']:.3f} s; "
+        + ", ".join(f"{k} {v['s']:.3f} s ({v['over_forward']:.3f}x)" for k, v in g.items() if k != "forward")
+    )
+    print(
+        "(d) scaling (M sample-steps/s): by batch "
+        + ", ".join(f"{k}: {v['sample_steps_per_s'] / 1e6:.2f}" for k, v in sc["by_batch"].items())
+        + "; by horizon "
+        + ", ".join(f"{k}: {v['sample_steps_per_s'] / 1e6:.2f}" for k, v in sc["by_horizon"].items())
+    )
     print(f"results in {path}")
     return result
 

@@ -170,8 +170,12 @@ def _memory_figure(runs: list[dict], path: Path) -> None:
     n = [r["n"] for r in runs]
     fig, ax = plt.subplots(1, 2, figsize=(10, 3.8))
     ax[0].semilogx(n, [r["peak_rss_mib"] or r["ru_maxrss_mib"] for r in runs], "o-", label="peak RSS (whole process)")
-    ax[0].semilogx(n, [r["peak_rss_after_warmup_mib"] or r["ru_maxrss_after_warmup_mib"] for r in runs], "s--",
-                   label="after a one-chunk warm-up")
+    ax[0].semilogx(
+        n,
+        [r["peak_rss_after_warmup_mib"] or r["ru_maxrss_after_warmup_mib"] for r in runs],
+        "s--",
+        label="after a one-chunk warm-up",
+    )
     ax[0].set(xlabel="samples n", ylabel="MiB", title=f"Monte Carlo memory, chunks of {runs[0]['chunk_size']}")
     ax[0].legend()
     ax[1].loglog(n, [r["seconds"] for r in runs], "o-")
@@ -184,7 +188,10 @@ def _memory_figure(runs: list[dict], path: Path) -> None:
 
 
 def main(
-    quick: bool = False, out: str | None = None, mjx: bool | None = None, million: bool = False,
+    quick: bool = False,
+    out: str | None = None,
+    mjx: bool | None = None,
+    million: bool = False,
     memory_scaling: bool = False,
 ) -> dict:
     """`mjx`: include MJX (default: not in quick mode, where its CPU compile would take most of
@@ -348,8 +355,11 @@ def main(
         f"XLA chunk temp {xm.get('temp_size_in_bytes', 0) / 2**20:.1f} MiB for {mem['chunk_size']} samples"
     )
     if scaling is not None:
-        print("memory against n (each in a fresh process): " + "; ".join(
-            f"n = {r['n']}: peak RSS {r['peak_rss_mib'] or r['ru_maxrss_mib']:.0f} MiB, {r['seconds']:.1f} s" for r in scaling))
+        rows_n = (
+            f"n = {r['n']}: peak RSS {r['peak_rss_mib'] or r['ru_maxrss_mib']:.0f} MiB, {r['seconds']:.1f} s"
+            for r in scaling
+        )
+        print("memory against n (each in a fresh process): " + "; ".join(rows_n))
     m = result["million"]
     tag = "estimated" if million_run is None else "measured"
     print(f"n = 10^6 ({tag}): {m['seconds']:.0f} s, peak RSS {m['peak_rss_mib']:.0f} MiB")

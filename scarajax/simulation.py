@@ -41,8 +41,8 @@ run is flagged diverged from `t = 0`.
 **Gradients** flow through `simulate` with respect to the plant parameters, the controller's
 gains and the initial state, by recursive checkpointing (diffrax's default adjoint; in
 `simulate_batch`, a checkpoint at every step while the batch's checkpoints fit in
-`EVERY_STEP_CHECKPOINT_BYTES`), which is the right one here: backsolve adjoints integrate the damped arm backwards in time, which is
-unstable.
+`EVERY_STEP_CHECKPOINT_BYTES`), which is the right one here: backsolve adjoints integrate the
+damped arm backwards in time, which is unstable.
 """
 
 from __future__ import annotations
