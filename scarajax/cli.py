@@ -358,7 +358,7 @@ PROGRESS_SECONDS = 2.0  # an iterative fit prints a progress line at most this o
 class _IterationLines:
     """Progress of an iterative fit on stderr, `progress(iteration, steps, cost, step)` (the hook
     of `scarajax.output_error.reporting_progress`): the first and the last iteration, and one
-    line at most every `PROGRESS_SECONDS` between them."""
+    line at most every `PROGRESS_SECONDS` between them; a new fit (iteration 1) always shows."""
 
     def __init__(self, what: str, every: float = PROGRESS_SECONDS):
         import time
@@ -368,7 +368,7 @@ class _IterationLines:
 
     def __call__(self, k: int, steps: int, cost: float, step: float) -> None:
         now = self.clock()
-        if self.last is None or k >= steps or now - self.last >= self.every:
+        if self.last is None or k <= 1 or k >= steps or now - self.last >= self.every:  # each fit's first line
             self.last = now
             line = f"  {self.what}: iteration {k:3d}/{steps}  cost {cost:.6e}  step {step:.3e}"
             print(line, file=sys.stderr, flush=True)

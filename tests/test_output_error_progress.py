@@ -46,6 +46,15 @@ def test_lines_are_throttled_but_first_and_last_shown(monkeypatch):
     shown = [int(s.split("iteration")[1].split("/")[0]) for s in err.getvalue().splitlines()]
     assert shown == [1, 3, 5, 7, 9, 10], err.getvalue()
     assert "output error: iteration   1/10  cost 1.000000e+02  step 5.000e-01" in err.getvalue()
+    # a second fit right after the first (the same call of identify): its first line shows
+    err = io.StringIO()
+    with contextlib.redirect_stderr(err):
+        now[0] += 0.1 * PROGRESS_SECONDS
+        lines(1, 4, 50.0, 0.1)
+        now[0] += 0.1 * PROGRESS_SECONDS
+        lines(2, 4, 40.0, 0.1)
+    shown = [int(s.split("iteration")[1].split("/")[0]) for s in err.getvalue().splitlines()]
+    assert shown == [1], err.getvalue()
 
 
 @pytest.mark.slow  # two output-error fits compile (with and without the hook)
