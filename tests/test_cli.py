@@ -242,6 +242,8 @@ def test_outputs_never_overwrite_inputs(tmp_path, monkeypatch, capsys, argv, wor
         (["simulate", "--torque-noise", "-1", "--log", "a.csv"], ["--torque-noise", "-1"]),
         (["simulate", "--dt", "-1", "--quick"], ["--dt", "-1"]),
         (["simulate", "--omega", "1_0"], ["--omega", "1_0"]),
+        (["simulate", "--omega", "1e300"], ["--omega", "1e+300", "finite"]),  # omega^2 overflowed
+        (["simulate", "--controller", "mrac", "--reference-omega", "1e200"], ["--reference-omega", "1e+200"]),
         (["identify", "--seconds", "0"], ["--seconds", "0"]),
         (["simulate", "--seed", "99999999999999999999999"], ["--seed", "99999999999999999999999"]),
         (["simulate", "--seed", "-1"], ["--seed", "-1"]),
