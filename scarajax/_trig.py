@@ -44,6 +44,19 @@ _C1, _C2, _C3 = 4.16666666666666019037e-02, -1.38888888888741095749e-03, 2.48015
 _C4, _C5, _C6 = -2.75573143513906633035e-07, 2.08757232129817482790e-09, -1.13596475577881948265e-11
 
 
+def _by_quadrant(fn: Array, ks: Array, kc: Array) -> tuple[Array, Array]:
+    """`(sin, cos)` from the kernels on the reduced argument and the multiple `fn` of pi/2:
+    the quadrant `fn` mod 4, in floating point (exact; no integer conversion that could
+    overflow), picks and signs them."""
+    quad = fn - 4 * jnp.floor(fn * 0.25)
+    odd = (quad == 1) | (quad == 3)
+    s = jnp.where(odd, kc, ks)
+    c = jnp.where(odd, ks, kc)
+    s = jnp.where(quad >= 2, -s, s)
+    c = jnp.where((quad == 1) | (quad == 2), -c, c)
+    return s, c
+
+
 def _sincos_f64(x: Array) -> tuple[Array, Array]:
     fn = jnp.round(x * _INVPIO2)  # nearest multiple of pi/2 (ties to even: either is fine)
     # Cody-Waite in two rounds, each subtracting the next 33-bit part of pi/2. r1 is exact;
@@ -72,14 +85,7 @@ def _sincos_f64(x: Array) -> tuple[Array, Array]:
     wc = 1.0 - hz
     kc = wc + (((1.0 - wc) - hz) + (z * rc - y0 * y1))
 
-    # quadrant n mod 4, in floating point (exact; no integer conversion that could overflow)
-    quad = fn - 4.0 * jnp.floor(fn * 0.25)
-    odd = (quad == 1.0) | (quad == 3.0)
-    s = jnp.where(odd, kc, ks)
-    c = jnp.where(odd, ks, kc)
-    s = jnp.where(quad >= 2.0, -s, s)
-    c = jnp.where((quad == 1.0) | (quad == 2.0), -c, c)
-    return s, c
+    return _by_quadrant(fn, ks, kc)
 
 
 # float32: Cody-Waite reduction by pi/2 in four float32 parts (the first three of 11 bits, so
@@ -105,13 +111,7 @@ def _sincos_f32(x: Array) -> tuple[Array, Array]:
     z = r * r
     ks = r + r * z * (f(_F32_S[0]) + z * (f(_F32_S[1]) + z * f(_F32_S[2])))
     kc = f(1.0) - f(0.5) * z + z * z * (f(_F32_C[0]) + z * (f(_F32_C[1]) + z * f(_F32_C[2])))
-    quad = fn - f(4.0) * jnp.floor(fn * f(0.25))
-    odd = (quad == 1.0) | (quad == 3.0)
-    s = jnp.where(odd, kc, ks)
-    c = jnp.where(odd, ks, kc)
-    s = jnp.where(quad >= 2.0, -s, s)
-    c = jnp.where((quad == 1.0) | (quad == 2.0), -c, c)
-    return s, c
+    return _by_quadrant(fn, ks, kc)
 
 
 # Beyond these |x| the reductions above no longer hold (the products n * part stop being close

@@ -58,12 +58,16 @@ def _unstack(v: Array) -> tuple[Array, ...]:
     return tuple(jnp.squeeze(x, 0) for x in jnp.split(v, v.shape[0]))
 
 
-def _trig(q: Array) -> tuple[Array, Array, Array, Array, Array]:
-    """`(S1, C1, S2, C2, C12)` of one joint state, from two `sincos` (see the module)."""
-    q1, q2 = _unstack(q)
+def _trig_of(q1: Array, q2: Array) -> tuple[Array, Array, Array, Array, Array]:
+    """`(S1, C1, S2, C2, C12)` of the joint angles, from two `sincos` (see the module)."""
     s1, c1 = sincos(q1)
     s2, c2 = sincos(q2)
     return s1, c1, s2, c2, c1 * c2 - s1 * s2
+
+
+def _trig(q: Array) -> tuple[Array, Array, Array, Array, Array]:
+    """`_trig_of` of one joint state vector."""
+    return _trig_of(*_unstack(q))
 
 
 def _mass_entries(a: Array, c2: Array) -> tuple[Array, Array, Array]:
@@ -208,10 +212,8 @@ def solve2(M: Float[Array, "2 2"], b: Float[Array, "2"]) -> Float[Array, "2"]:
 
 def _accelerations(a: Array, q1, q2, v1, v2, t1, t2) -> tuple[Array, Array]:
     """The two joint accelerations from scalar components (see `forward_dynamics`)."""
-    s1, c1 = sincos(q1)
-    s2, c2 = sincos(q2)
-    trig = (s1, c1, s2, c2, c1 * c2 - s1 * s2)
-    m11, m12, m22 = _mass_entries(a, c2)
+    trig = _trig_of(q1, q2)
+    m11, m12, m22 = _mass_entries(a, trig[3])
     b1, b2 = _bias_entries(a, trig, jnp.stack([v1, v2]))
     r1, r2 = t1 - b1, t2 - b2
     det = m11 * m22 - m12 * m12

@@ -322,8 +322,7 @@ class RunConfig(eqx.Module):
       grid; recursive checkpointing, and in `simulate_batch` a checkpoint at every step of a
       save interval for a fixed-step continuous batch whose checkpoints fit in
       `EVERY_STEP_CHECKPOINT_BYTES` (512 MiB for the whole batch): faster gradients for that
-      memory). In sampled-data mode `max_steps` bounds
-      each sample interval's solve.
+      memory). In sampled-data mode `max_steps` bounds each sample interval's solve.
 
     The horizon, `tau_max` and the sensor are checked when it is built.
     """
