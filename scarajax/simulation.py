@@ -481,36 +481,117 @@ def _guard(cols: tuple[Array, ...], n_bounded: int, max_state: float) -> tuple[A
     return ok, tuple(jnp.where(ok, c, jnp.zeros_like(c)) for c in cols)
 
 
-def _continuous_field(plant, controller, tau_max, max_state, layout: _Layout):
+class _StaticKey:
+    """The non-array part of a pytree (its structure and non-array leaves) as a hashable key,
+    equal for two parts that are the same (leaves compared by identity, else by `==`)."""
+
+    __slots__ = ("treedef", "leaves", "_hash")
+
+    def __init__(self, treedef, leaves: tuple):
+        self.treedef, self.leaves = treedef, leaves
+        self._hash = hash((treedef, leaves))  # a TypeError for an unhashable leaf
+
+    def __hash__(self):
+        return self._hash
+
+    def __eq__(self, other):
+        if not (isinstance(other, _StaticKey) and self.treedef == other.treedef):
+            return False
+        for a, b in zip(self.leaves, other.leaves, strict=True):
+            if a is b:
+                continue
+            try:
+                if type(a) is not type(b) or not bool(a == b):
+                    return False
+            except Exception:  # an `==` that is not a truth value: not the same
+                return False
+        return True
+
+
+def _traced_once(fn: Callable) -> Callable:
+    """`fn` with its trace reused wherever it is called again on inputs of the same structure.
+
+    Why: the closed-loop vector field (the controller and the dynamics) is traced by diffrax
+    once to check the term, once per RK4 stage in its shape probe of the step and once per stage
+    in the step itself: nine traces of the same function per solve (measured: ten traces of the
+    controller per rollout with the saved torques), and as many again in every other rollout of
+    the same structure (the tuning step, a demo's runs). Called through a module-level
+    `jax.jit` with `inline=True`, it is traced once per structure (JAX caches the trace by the
+    function, the static part and the abstract values of the arrays) and its equations are
+    copied into the enclosing trace, so the program, and every number, is the one traced
+    inline. Inputs whose non-array part cannot be hashed are traced as before.
+    """
+
+    def staged(key, dynamic):
+        return fn(*eqx.combine(dynamic, jax.tree.unflatten(key.treedef, key.leaves)))
+
+    jitted = jax.jit(staged, static_argnums=0, inline=True)
+
+    def call(*args):
+        dynamic, static = eqx.partition(args, eqx.is_array)
+        leaves, treedef = jax.tree.flatten(static)
+        try:
+            key = _StaticKey(treedef, tuple(leaves))
+        except TypeError:
+            return fn(*args)
+        return jitted(key, dynamic)
+
+    return call
+
+
+def _field(t, cols, plant, controller, tau_max, max_state, layout: _Layout):
     """The closed-loop vector field of one arm, on its split state."""
+    ok, cols = _guard(cols, 4, max_state)
+    q, qd, z = layout.merge(cols)
+    tau, zdot = controller(t, q, qd, z)
+    tau = _saturate(tau, tau_max)
+    if isinstance(controller, _ZeroTorque):
+        # passive: the plant on the split components (see `forward_dynamics_components`);
+        # the assembled vectors, which nothing reads, are then never built
+        tau_parts = tuple(jnp.squeeze(x, 0) for x in jnp.split(tau, 2))  # split, not indexed: see `dynamics`
+        qdd = forward_dynamics_components(plant, cols[:2], cols[2:4], tau_parts)
+    else:
+        # the plant on the vectors the controller read, so that XLA computes their
+        # trigonometry once for both (it cannot tell that the split components hold the
+        # same numbers): computed torque ran 1.13x faster so than on the components
+        qdd = tuple(jnp.squeeze(x, 0) for x in jnp.split(forward_dynamics(plant, q, qd, tau), 2))
+    dy = (*qdd, *layout.split((qd, jnp.stack(qdd), zdot))[4:])
+    # the second `where` (qd is already zero where not ok)
+    return (*cols[2:4], *(jnp.where(ok, v, jnp.zeros_like(v)) for v in dy))
+
+
+_field_traced_once = _traced_once(_field)
+
+
+def _plant_field(x, args, max_state):
+    """The held-torque plant of a sampled-data interval, on its state split in its four
+    components as in continuous mode (see `_Layout`)."""
+    p, tau = args
+    ok, (q1, q2, v1, v2) = _guard(x, 4, max_state)
+    qdd = forward_dynamics(p, jnp.stack([q1, q2]), jnp.stack([v1, v2]), tau)
+    return tuple(jnp.where(ok, v, jnp.zeros_like(v)) for v in (v1, v2, qdd[0], qdd[1]))
+
+
+_plant_field_traced_once = _traced_once(_plant_field)
+
+
+def _continuous_field(plant, controller, tau_max, max_state, layout: _Layout):
+    """The closed-loop vector field of one arm, on its split state (traced once per structure)."""
 
     def f(t, cols, args=None):
-        ok, cols = _guard(cols, 4, max_state)
-        q, qd, z = layout.merge(cols)
-        tau, zdot = controller(t, q, qd, z)
-        tau = _saturate(tau, tau_max)
-        if isinstance(controller, _ZeroTorque):
-            # passive: the plant on the split components (see `forward_dynamics_components`);
-            # the assembled vectors, which nothing reads, are then never built
-            tau_parts = tuple(jnp.squeeze(x, 0) for x in jnp.split(tau, 2))  # split, not indexed: see `dynamics`
-            qdd = forward_dynamics_components(plant, cols[:2], cols[2:4], tau_parts)
-        else:
-            # the plant on the vectors the controller read, so that XLA computes their
-            # trigonometry once for both (it cannot tell that the split components hold the
-            # same numbers): computed torque ran 1.13x faster so than on the components
-            qdd = tuple(jnp.squeeze(x, 0) for x in jnp.split(forward_dynamics(plant, q, qd, tau), 2))
-        dy = (*qdd, *layout.split((qd, jnp.stack(qdd), zdot))[4:])
-        # the second `where` (qd is already zero where not ok)
-        return (*cols[2:4], *(jnp.where(ok, v, jnp.zeros_like(v)) for v in dy))
+        return _field_traced_once(t, cols, plant, controller, tau_max, max_state, layout)
 
     return f
 
 
-def _post(plant, controller, tau_max, t, y):
-    """Torque and diagnostics at a saved (continuous-mode) state."""
+def _post_of(plant, controller, tau_max, t, y):
     q, qd, z = y
     tau, _ = controller(t, q, qd, z)
     return _saturate(tau, tau_max), controller.diagnostics(t, q, qd, z)
+
+
+_post = _traced_once(_post_of)
+"""Torque and diagnostics at a saved (continuous-mode) state (traced once per structure)."""
 
 
 class _Integration(NamedTuple):
@@ -858,11 +939,7 @@ def _solve_sampled(plant, controller, y0, batch, run: RunConfig, how: _Integrati
         max_steps_sampled = 4 if isinstance(stepsize_controller, diffrax.ConstantStepSize) else 4096
 
     def plant_field(t, x, args):
-        # the plant state split in its four components, as in continuous mode (see _Layout)
-        p, tau = args
-        ok, (q1, q2, v1, v2) = _guard(x, 4, max_state)
-        qdd = forward_dynamics(p, jnp.stack([q1, q2]), jnp.stack([v1, v2]), tau)
-        return tuple(jnp.where(ok, v, jnp.zeros_like(v)) for v in (v1, v2, qdd[0], qdd[1]))
+        return _plant_field_traced_once(x, args, max_state)
 
     def sample(p, c, idx, t, k, y, q_prev):
         """One controller sample and one plant interval for one arm."""

@@ -1,0 +1,115 @@
+"""The closed-loop vector field is traced once per structure: a rollout traces its controller
+twice (the field and the saved torques) instead of once per diffrax probe and RK4 stage, a
+second rollout of the same structure not at all, and the numbers are the ones traced inline."""
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import scarajax as sj
+from scarajax import simulation
+from scarajax.control.base import Controller
+
+T1, DT = 0.1, 5e-3
+TRACES = {"n": 0}
+
+
+class CountingPD(Controller):
+    """A PD law whose trace count is kept (every call of `__call__` under `jit` is a trace);
+    `sign` is static, so two values are two structures."""
+
+    Kp: jax.Array
+    Kd: jax.Array
+    sign: float = eqx.field(static=True, default=1.0)
+
+    def __call__(self, t, q, qd, z):
+        TRACES["n"] += 1
+        return self.sign * (self.Kp * (jnp.array([0.5, -0.3]) - q) - self.Kd * qd), z
+
+
+class Unhashable:
+    __hash__ = None
+
+    def __init__(self, target):
+        self.target = target
+
+
+class UnhashablePD(Controller):
+    """A controller with an unhashable non-array leaf: traced the old way, still right."""
+
+    Kp: jax.Array
+    where: Unhashable
+
+    def __call__(self, t, q, qd, z):
+        TRACES["n"] += 1
+        return self.Kp * (jnp.asarray(self.where.target, q.dtype) - q) - 3.0 * qd, z
+
+
+def final_angle(p, c):
+    return eqx.filter_jit(lambda p, c: sj.simulate(p, c, jnp.zeros(2), jnp.zeros(2), t1=T1, dt=DT).q[-1])(p, c)
+
+
+def test_a_rollout_traces_its_controller_twice_and_a_second_one_never():
+    p = sj.default_arm()
+    TRACES["n"] = 0
+    c = CountingPD(jnp.array([40.0, 30.0]), jnp.array([6.0, 5.0]))
+    q1 = final_angle(p, c)
+    assert TRACES["n"] == 2  # the vector field (all probes and stages) and the saved torques
+    q2 = final_angle(sj.random_arm(jax.random.key(3)), CountingPD(jnp.array([20.0, 10.0]), jnp.array([3.0, 2.0])))
+    assert TRACES["n"] == 2  # another jit, other values, the same structure: no trace
+    assert not np.allclose(q1, q2)  # the values are data, not baked into the cached trace
+    # a static field is structure: another value is traced anew and acts
+    q3 = final_angle(p, CountingPD(c.Kp, c.Kd, sign=-1.0))
+    assert TRACES["n"] == 4 and not np.allclose(q1, q3)
+    # an unhashable static part is traced as before (once per probe and stage) and works
+    TRACES["n"] = 0
+    c = UnhashablePD(jnp.array([40.0, 30.0]), Unhashable([0.5, -0.3]))
+    q4 = jax.jit(lambda: sj.simulate(p, c, jnp.zeros(2), jnp.zeros(2), t1=T1, dt=DT).q[-1])()
+    assert TRACES["n"] > 2 and np.all(np.isfinite(q4))
+
+
+def _uncached(monkeypatch):
+    monkeypatch.setattr(simulation, "_field_traced_once", simulation._field)
+    monkeypatch.setattr(simulation, "_post", simulation._post_of)
+    monkeypatch.setattr(simulation, "_plant_field_traced_once", simulation._plant_field)
+
+
+@pytest.mark.parametrize("mode", ["continuous", pytest.param("sampled", marks=pytest.mark.slow)])
+def test_the_cached_trace_gives_the_inline_numbers(monkeypatch, mode):
+    # random arms and an adaptive law (a controller state), on both paths
+    plants = jax.vmap(sj.random_arm)(jax.random.split(jax.random.key(11), 3))
+    a = sj.base_parameters(sj.default_arm())
+    ref = sj.Quintic(jnp.zeros(2), jnp.array([0.6, -0.4]), 0.08)
+    c = sj.Adaptive(ref, 0.7 * a, Lambda=jnp.array([3.0, 4.0]), K_D=jnp.array([5.0, 2.0]), Gamma=0.5)
+    sensor = sj.Sensor(counts_per_rev=4096.0, noise_std=1e-4, key=jax.random.key(2)) if mode == "sampled" else None
+    run = sj.RunConfig(t1=T1, dt=DT, save_every=2, tau_max=jnp.array([60.0, 30.0]), sensor=sensor)
+
+    def results():
+        tr = jax.jit(jax.vmap(lambda p: sj.simulate(p, c, jnp.array([0.1, 0.0]), jnp.zeros(2), run)))(plants)
+        return jax.tree.map(np.asarray, (tr.q, tr.qd, tr.tau, tr.z, tr.info))
+
+    cached = results()
+    _uncached(monkeypatch)
+    inline = results()
+    for x, y in zip(jax.tree.leaves(cached), jax.tree.leaves(inline), strict=True):
+        np.testing.assert_array_equal(x, y)  # bit-identical: the same program
+
+
+@pytest.mark.slow  # two reverse-mode compilations
+def test_the_cached_trace_gives_the_inline_gradient(monkeypatch):
+    p = sj.random_arm(jax.random.key(5))
+    ref = sj.Quintic(jnp.zeros(2), jnp.array([0.6, -0.4]), 0.08)
+    c = sj.ComputedTorque(ref, 0.8 * sj.base_parameters(p), Kp=jnp.array([30.0, 20.0]), Kd=jnp.array([8.0, 6.0]))
+
+    def gradient():
+        def loss(Kp):
+            tr = sj.simulate(p, eqx.tree_at(lambda k: k.Kp, c, Kp), jnp.zeros(2), jnp.zeros(2), t1=T1, dt=DT)
+            return jnp.sum((tr.q - tr.target.q) ** 2) + 1e-4 * jnp.sum(tr.tau**2)
+
+        return np.asarray(jax.jit(jax.grad(loss))(c.Kp))
+
+    cached = gradient()
+    _uncached(monkeypatch)
+    np.testing.assert_array_equal(cached, gradient())
