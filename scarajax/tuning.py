@@ -12,6 +12,17 @@ also makes an optimizer's steps relative changes, suiting gains that span decade
 symmetric positive definite matrix gain as $K = L L^T$ with $L$ lower triangular and
 $L_{ii} = e^{\theta_{ii}}$.
 
+**Bounded gains.** `tune(..., bounds={"Kd": (lo, hi)})` keeps a gain strictly inside
+`(lo, hi)` (a matrix gain: its eigenvalues) through a smooth map of the same number of
+parameters, a scaled $\tanh$ in the log-gain space ([`from_theta`][]), rather than by
+projecting after each step: the bound is then part of the objective, so every optimizer works
+unchanged, forward and reverse mode take the same gradient of it, and a line search
+(`optax.lbfgs`) sees the loss it searches along and curvature pairs that are true ones (a
+projection would move its iterates off its search line behind its back). Near the centre of
+the bounds the map is the unbounded one; its slope falls to zero at the bounds, so an optimizer
+pushing a gain outward stops short of them. Its use: gains the fixed-step integrator still
+resolves (an RK4 step of 1 ms becomes unstable near `Kd dt = 2.8`).
+
 **Long horizons.** The gradient of a rollout loss through $T/dt$ steps can grow or decay
 exponentially with $T$ (a stiff or unstable closed loop multiplies the state sensitivity at
 every step). Three remedies are offered:
@@ -153,34 +164,125 @@ def default_gains(controller: Controller) -> tuple[str, ...]:
 # --- the positive parameterization ------------------------------------------------------------
 
 
-def to_theta(K: ArrayLike, name: str = "K") -> Array:
-    r"""The unconstrained parameters of a positive gain (see the module docstring): $\log K$
+def _centre_and_radius(bounds, log: bool) -> tuple:
+    """The centre and half-width of a bound `(lo, hi)`, in log space for a positive gain."""
+    lo, hi = bounds
+    if log:
+        lo, hi = jnp.log(lo), jnp.log(hi)
+    return 0.5 * (lo + hi), 0.5 * (hi - lo)
+
+
+def to_theta(K: ArrayLike, name: str = "K", *, bounds: tuple | None = None, signed: bool = False) -> Array:
+    r"""The unconstrained parameters of a gain (see the module docstring): $\log K$
     for a positive scalar or vector, the log-Cholesky factor (strict lower triangle of $L$, and
-    $\log L_{ii}$ on the diagonal) of a symmetric positive definite matrix. Inverse of
-    [`from_theta`][]; a `ValueError` naming `name` for a gain that is not positive (definite)."""
+    $\log L_{ii}$ on the diagonal) of a symmetric positive definite matrix, the values
+    themselves for a `signed` field. With `bounds = (lo, hi)`, the inverse of the bounded map
+    of [`from_theta`][] (a matrix's parameters then are the lower triangle of a symmetric
+    matrix). Inverse of [`from_theta`][]; a `ValueError` naming `name` for a gain that is not
+    positive (definite), or not strictly inside its bounds (a matrix: its eigenvalues)."""
     K = np.asarray(K, dtype=float)
+    if bounds is not None:
+        lo, hi = (np.asarray(b, dtype=float) for b in bounds)
+        inside = np.linalg.eigvalsh(0.5 * (K + K.T)) if (K.ndim == 2 and not signed) else K
+        if not (np.all(lo < inside) and np.all(inside < hi)):
+            what = "eigenvalues" if inside is not K else "value"
+            raise ValueError(
+                f"tune: gain {name} starts outside its bounds: its {what} {np.asarray(inside).tolist()} must lie "
+                f"strictly between low {lo.tolist()} and high {hi.tolist()}"
+            )
+    if signed:
+        if bounds is None:
+            return jnp.asarray(K)
+        c, r = _centre_and_radius((lo, hi), log=False)
+        return jnp.asarray(c + r * np.arctanh((K - c) / r))
     if K.ndim <= 1:
         if not np.all(K > 0):
             raise ValueError(f"tune: gain {name} must be positive to be tuned in log space; got {K.tolist()}")
-        return jnp.log(jnp.asarray(K))
+        if bounds is None:
+            return jnp.log(jnp.asarray(K))
+        c, r = (np.asarray(x) for x in _centre_and_radius((lo, hi), log=True))
+        return jnp.asarray(c + r * np.arctanh((np.log(K) - c) / r))
     if K.ndim == 2 and K.shape[0] == K.shape[1]:
         try:
             L = np.linalg.cholesky(0.5 * (K + K.T))
         except np.linalg.LinAlgError:
             msg = f"tune: matrix gain {name} must be symmetric positive definite; got {K.tolist()}"
             raise ValueError(msg) from None
-        return jnp.asarray(np.tril(L, -1) + np.diag(np.log(np.diag(L))))
+        if bounds is None:
+            return jnp.asarray(np.tril(L, -1) + np.diag(np.log(np.diag(L))))
+        lam, Q = np.linalg.eigh(0.5 * (K + K.T))
+        c, r = (np.asarray(x) for x in _centre_and_radius((lo, hi), log=True))
+        S = (Q * (c + r * np.arctanh((np.log(lam) - c) / r))) @ Q.T
+        return jnp.asarray(np.tril(S))
     raise ValueError(f"tune: gain {name} must be a scalar, a vector or a square matrix; got shape {K.shape}")
 
 
-def from_theta(theta: Array) -> Array:
+def _spectral(f: Callable[[Array], Array], df: Callable[[Array], Array]) -> Callable[[Array], Array]:
+    r"""The matrix function $F(S) = Q f(\Lambda) Q^T$ of a symmetric $S = Q \Lambda Q^T$, with
+    the Daleckii-Krein derivative $\mathrm{d}F = Q (G \circ Q^T \mathrm{d}S\, Q) Q^T$,
+    $G_{ij} = (f(\lambda_i) - f(\lambda_j)) / (\lambda_i - \lambda_j)$, and $f'$ at the mean where
+    the eigenvalues (nearly) coincide. Written here because `eigh`'s own derivative divides by
+    $\lambda_i - \lambda_j$, infinite for a gain started as a multiple of the identity, and
+    `jax.scipy.linalg.expm`-based forms lose all precision a few half-widths from the centre;
+    the eigenvalues of $F(S)$ are $f(\lambda)$ to rounding. First derivatives only (forward and
+    reverse: the rule is linear in the tangent)."""
+
+    @jax.custom_jvp
+    def F(S):
+        lam, Q = jnp.linalg.eigh(S)
+        return (Q * f(lam)) @ Q.T
+
+    @F.defjvp
+    def F_jvp(primals, tangents):
+        (S,), (dS,) = primals, tangents
+        lam, Q = jnp.linalg.eigh(S)
+        fl = f(lam)
+        gap = lam[:, None] - lam[None, :]
+        # below this gap the divided difference is the derivative at the mean (both errors are
+        # then about eps^(2/3): rounding in the difference, the midpoint's truncation)
+        tol = jnp.finfo(S.dtype).eps ** (1 / 3) * (1 + jnp.max(jnp.abs(lam)))
+        close = jnp.abs(gap) <= tol
+        divided = (fl[:, None] - fl[None, :]) / jnp.where(close, 1.0, gap)
+        G = jnp.where(close, df(0.5 * (lam[:, None] + lam[None, :])), divided)
+        return (Q * fl) @ Q.T, Q @ (G * (Q.T @ dS @ Q)) @ Q.T
+
+    return F
+
+
+_TANH_SYMMETRIC = _spectral(jnp.tanh, lambda x: 1 - jnp.tanh(x) ** 2)
+_EXP_SYMMETRIC = _spectral(jnp.exp, jnp.exp)
+
+
+def from_theta(theta: Array, *, bounds: tuple | None = None, signed: bool = False) -> Array:
     r"""The gain of unconstrained parameters `theta` ([`to_theta`][]): $e^\theta$ for a scalar
-    or vector, $L L^T$ with $L$ lower triangular and $L_{ii} = e^{\theta_{ii}}$ for a matrix.
-    Every `theta` gives a valid (positive / positive definite) gain; differentiable."""
-    if theta.ndim <= 1:
-        return jnp.exp(theta)
-    L = jnp.tril(theta, -1) + jnp.diag(jnp.exp(jnp.diag(theta)))
-    return L @ L.T
+    or vector, $L L^T$ with $L$ lower triangular and $L_{ii} = e^{\theta_{ii}}$ for a matrix,
+    `theta` itself for a `signed` field. Every `theta` gives a valid (positive / positive
+    definite) gain; differentiable.
+
+    **Bounds.** With `bounds = (lo, hi)` (scalars, or arrays broadcasting to a vector gain's
+    shape), the gain lies strictly between them, through a scaled $\tanh$ in the log-gain space:
+    $\log K = c + r \tanh((\theta - c) / r)$ with $c, r$ the centre and half-width of
+    $[\log lo, \log hi]$ (of $[lo, hi]$ for a signed field). Near the centre it is the unbounded
+    map ($\mathrm{d} \log K / \mathrm{d}\theta = 1$ there, so an optimizer's step keeps its
+    meaning), and the slope falls smoothly to zero at the bounds. A matrix gain has its
+    eigenvalues bounded: $K = \exp(c I + r \tanh((\Theta - c I) / r))$ with $\Theta$ the
+    symmetric matrix whose lower triangle is `theta` (matrix exponential and tanh of symmetric
+    matrices, by their eigenvalues); bounds hold to rounding (an ulp or so at saturation)."""
+    if bounds is None:
+        if signed:
+            return theta
+        if theta.ndim <= 1:
+            return jnp.exp(theta)
+        L = jnp.tril(theta, -1) + jnp.diag(jnp.exp(jnp.diag(theta)))
+        return L @ L.T
+    c, r = _centre_and_radius(tuple(jnp.asarray(b, theta.dtype) for b in bounds), log=not signed)
+    if signed or theta.ndim <= 1:
+        x = c + r * jnp.tanh((theta - c) / r)
+        return x if signed else jnp.exp(x)
+    S = jnp.tril(theta) + jnp.tril(theta, -1).T
+    eye = jnp.eye(theta.shape[0], dtype=theta.dtype)
+    K = _EXP_SYMMETRIC(c * eye + r * _TANH_SYMMETRIC((S - c * eye) / r))
+    return 0.5 * (K + K.T)
 
 
 def gains_of(controller: Controller, gains: Sequence[str]) -> dict[str, Array]:
@@ -207,6 +309,49 @@ def _check_free(controller: Controller, gains: tuple[str, ...], free: Sequence[s
     if unknown:
         raise ValueError(f"tune: free names {unknown}, which are not among the tuned gains {list(gains)}")
     return free
+
+
+def _check_bounds(
+    controller: Controller, gains: tuple[str, ...], free: tuple[str, ...], bounds: dict | None
+) -> dict[str, tuple[Array, Array]]:
+    """`bounds` (gain name -> `(low, high)`) checked against the tuned gains, as arrays of each
+    gain's dtype (a vector gain's broadcast to its shape); a `ValueError` naming the gain and the
+    values otherwise. Whether the starting gains lie inside is checked by `to_theta`."""
+    if bounds is None:
+        return {}
+    if not isinstance(bounds, dict):
+        raise ValueError(f"tune: bounds must be a dict of gain name -> (low, high); got {type(bounds).__name__}")
+    out = {}
+    for n, b in bounds.items():
+        if n not in gains:
+            raise ValueError(f"tune: bounds names {n!r}, which is not among the tuned gains {list(gains)}")
+        if not (isinstance(b, tuple | list) and len(b) == 2):
+            raise ValueError(f"tune: bounds[{n!r}] must be a pair (low, high); got {b!r}")
+        try:
+            lo, hi = (np.asarray(x, dtype=float) for x in b)
+        except (TypeError, ValueError):
+            raise ValueError(f"tune: bounds[{n!r}] must be a pair of numbers (low, high); got {b!r}") from None
+        shape = np.shape(getattr(controller, n))
+        matrix = n not in free and len(shape) == 2
+        if matrix and (lo.ndim or hi.ndim):
+            raise ValueError(
+                f"tune: bounds[{n!r}] of a matrix gain bound its eigenvalues: low and high must be numbers; got {b!r}"
+            )
+        try:
+            lo, hi = np.broadcast_to(lo, () if matrix else shape), np.broadcast_to(hi, () if matrix else shape)
+        except ValueError:
+            raise ValueError(f"tune: bounds[{n!r}] must broadcast to the shape {shape} of {n}; got {b!r}") from None
+        if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi))):
+            raise ValueError(f"tune: bounds[{n!r}] must be finite; got low {lo.tolist()}, high {hi.tolist()}")
+        if not np.all(lo < hi):
+            raise ValueError(f"tune: bounds[{n!r}] must have low < high; got low {lo.tolist()}, high {hi.tolist()}")
+        if n not in free and not np.all(lo > 0):
+            raise ValueError(
+                f"tune: bounds[{n!r}] must be positive (the gain {n} is tuned in log space); got low {lo.tolist()}"
+            )
+        dtype = jnp.result_type(getattr(controller, n))
+        out[n] = (jnp.asarray(lo, dtype), jnp.asarray(hi, dtype))
+    return out
 
 
 def _check_gain_names(controller: Controller, gains: Sequence[str] | None) -> tuple[str, ...]:
@@ -532,14 +677,16 @@ class _Problem(eqx.Module):
     alpha: float = eqx.field(static=True)
     batched: bool = eqx.field(static=True)
     mode: str = eqx.field(static=True, default="reverse")
+    bounds: dict[str, tuple[Array, Array]] = eqx.field(default_factory=dict)  # data: new bounds compile nothing
 
 
-def _values(theta: dict[str, Array], free: Sequence[str]) -> dict[str, Array]:
-    return {n: v if n in free else from_theta(v) for n, v in theta.items()}
+def _values(theta: dict[str, Array], free: Sequence[str], bounds: dict | None = None) -> dict[str, Array]:
+    bounds = {} if bounds is None else bounds
+    return {n: from_theta(v, bounds=bounds.get(n), signed=n in free) for n, v in theta.items()}
 
 
 def _objective(theta: dict[str, Array], problem: _Problem) -> Array:
-    c = with_gains(problem.controller, _values(theta, problem.free))
+    c = with_gains(problem.controller, _values(theta, problem.free, problem.bounds))
     per = batch_loss(c, problem.plant, problem.loss, problem.q0, problem.qd0, problem.run, truncate=problem.truncate)
     return _reduce(per, problem.risk, problem.alpha) if problem.batched else per
 
@@ -687,6 +834,7 @@ def tune(
     truncate: int | None = None,
     clip_norm: float | None = None,
     free: Sequence[str] | None = None,
+    bounds: dict[str, tuple[ArrayLike, ArrayLike]] | None = None,
     max_rollouts: int | None = None,
     mode: str = "auto",
     progress: Callable[[int, float, float], None] | None = None,
@@ -712,6 +860,13 @@ def tune(
     - `clip_norm`: clip the gradient to this global norm.
     - `free`: the tuned fields optimized as they are, signed, without the positive
       parameterization (default [`signed_fields`][]: a feedforward's coefficients).
+    - `bounds`: gain name -> `(low, high)`: the tuned gain stays strictly between them (a
+      vector gain's entries, bounds broadcast to its shape; a matrix gain's eigenvalues, bounds
+      numbers), through a smooth map of its parameters ([`from_theta`][]: a scaled `tanh` in
+      the log-gain space, the plain one for a signed field). Positive for a gain tuned in log
+      space; the starting gains must lie strictly inside. Bounds are data: other bounds of the
+      same names compile nothing. Use them to keep gains the integrator resolves (see the
+      README's tuning section: `Kd dt <= 0.5`, `Kp dt^2 <= 0.25` for computed torque).
     - `mode`: how the gradient is taken: `"reverse"` (backpropagation through the rollouts,
       diffrax's checkpointed adjoint: cost independent of the number of parameters),
       `"forward"` (one forward-mode tangent per parameter, batched, with diffrax's
@@ -750,8 +905,9 @@ def tune(
     run = as_run(run, options, "tune")  # validated before compiling
 
     free = _check_free(controller, gains, free)
+    bounds = _check_bounds(controller, gains, free, bounds)
     theta0 = {
-        n: (jnp.asarray(getattr(controller, n)) if n in free else to_theta(getattr(controller, n), n)).astype(
+        n: to_theta(getattr(controller, n), n, bounds=bounds.get(n), signed=n in free).astype(
             getattr(controller, n).dtype
         )
         for n in gains
@@ -768,7 +924,7 @@ def tune(
             )
         run = dataclasses.replace(run, adjoint=diffrax.ForwardMode())
     problem = _Problem(
-        controller, plant, loss, q0, qd0, run, gains, free, truncate, risk, float(alpha), B is not None, mode
+        controller, plant, loss, q0, qd0, run, gains, free, truncate, risk, float(alpha), B is not None, mode, bounds
     )
     runs = 1 if B is None else B
     theta = theta0
@@ -815,7 +971,7 @@ def tune(
 
     finite = np.where(np.isfinite(losses), losses, np.inf)
     best = int(np.argmin(finite))
-    best_gains = _values(thetas[best], free)
+    best_gains = _values(thetas[best], free, bounds)
     return TuneResult(
         controller=with_gains(controller, best_gains),
         gains=best_gains,
@@ -828,7 +984,7 @@ def tune(
         seconds=seconds,
         compile_seconds=compile_s,
         method="gradient",
-        gains_history=tuple({n: np.asarray(v) for n, v in _values(th, free).items()} for th in thetas),
+        gains_history=tuple({n: np.asarray(v) for n, v in _values(th, free, bounds).items()} for th in thetas),
         seconds_history=np.asarray(clock),
         mode=mode,
     )
