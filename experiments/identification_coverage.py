@@ -26,8 +26,10 @@ parameter: the median |relative error| over the seeds, the fraction of seeds tha
 warning, and among the seeds that did not, the fraction with |error| <= 2 standard errors,
 and the errors in units of the reported std (`z_mean`, `z_spread`: a spread above 1 is a
 standard error that is too small). For least squares also `torque_noise_std` per joint: the
-std the seeds drew, what the log's second differences give, and what the covariance used
-(medians over the seeds).
+std the seeds drew, what the log's own estimate gives (`torque_noise_std`: what of the torque's
+second differences the logged angles do not explain; here the log's encoder is not the one the
+controller read, so nothing in the log explains the controller's rough torque and the estimate
+stays an upper bound), and what the covariance used (medians over the seeds).
 """
 
 from __future__ import annotations
@@ -133,7 +135,7 @@ def summarize(a_true, est, std, warned) -> dict:
 
 
 def _noise_levels(r) -> np.ndarray:
-    """The torque-noise std per joint that the log's second differences give, and the one the
+    """The torque-noise std per joint that the log's own estimate gives, and the one the
     least-squares covariance used (after its correction by the fitted residual), `(2, 2)`."""
     sigma_e = np.asarray(r.info["noise"]["sigma_e"], float)
     return np.stack([sigma_e, sigma_e * np.asarray(r.info["noise_scale"], float)])
@@ -142,7 +144,7 @@ def _noise_levels(r) -> np.ndarray:
 def _level_summary(levels, true_std) -> dict:
     """The medians over the seeds of `_noise_levels`, beside the torque noise the seeds drew."""
     med = np.median(np.asarray(levels), axis=0) if levels else np.full((2, 2), np.nan)
-    return dict(drawn=np.asarray(true_std).tolist(), second_differences=med[0].tolist(), covariance=med[1].tolist())
+    return dict(drawn=np.asarray(true_std).tolist(), log_estimate=med[0].tolist(), covariance=med[1].tolist())
 
 
 def _stat(f, x) -> float | None:

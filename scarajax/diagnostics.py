@@ -6,7 +6,8 @@ judge it against what the log itself says about its noise:
 - [`noise_floor`][]: the encoder step $\delta$ found in the angles (the smallest increment of
   which every increment is a multiple), the angle-noise std $\sigma_q = \max(\delta/\sqrt{12},
   \text{what a short smoother removes}, 10^{-9}\max(1, |q|))$ and the white torque-noise std
-  $\sigma_e$ (robust second differences).
+  $\sigma_e$ ([`torque_noise_std`][]: what of the torque's second differences the motion does
+  not explain).
 - [`noise_response`][]: those noises, drawn a few times from fixed keys, pushed through the
   exact regression pipeline (differentiation, regressor, centring, parallel filter) by
   forward-mode differentiation. They give the residual that noise alone leaves (the *noise
@@ -15,9 +16,9 @@ judge it against what the log itself says about its noise:
 - [`hac_covariance`][]: the sandwich covariance with a Bartlett (Newey-West) window over the
   residual's correlation length: the residual of a filtered regression (and of any model
   error) is correlated in time, and the textbook $s^2(A^TA)^{-1}$ is then wrong either way.
-- [`residual_checks`][]: the residual against its noise floor (overall and where in time it
-  exceeds it), a Ljung-Box whiteness test calibrated on the simulated noise, and flat torque
-  runs (saturation).
+- [`residual_checks`][]: the residual against its noise floor, what the simulated noise leaves
+  after the same fit (overall, and where in time it exceeds the noise's local level), a
+  Ljung-Box whiteness test calibrated on the simulated noise, and flat torque runs (saturation).
 
 **Identifiability against the noise floor.** A direction $v$ of the parameters is excited when
 the regressor's signal along it stands well above the noise it picks up: the generalized
@@ -37,7 +38,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array
 
-from .equation_error import Band, regression_rows, torque_noise_std
+from .equation_error import Band, regression_rows
 from .filtering import savgol_coefficients, savgol_filter
 
 EXCITED_SNR = 10.0  # generalized eigenvalue (signal / noise energy) below which a direction is not identified
@@ -47,6 +48,8 @@ WHITENESS_P = 1e-3  # Ljung-Box p-value below which the residual is not what noi
 NOISE_DRAWS = 8
 MATERIAL = 1e-4  # residual RMS relative to the torque's below which no excess is reported
 _REL_FLOOR = 1e-9  # angle-noise floor of exact logs, relative to max(1, |q|)
+TORQUE_NOISE_WINDOW = 150  # samples per window of torque_noise_std's local regression
+TORQUE_NOISE_LAGS = 4  # its angle second differences at lags -4..4, both joints
 
 
 class NoiseFloor(NamedTuple):
@@ -70,6 +73,56 @@ def _quantization_step(x: np.ndarray) -> float:
     return step if np.mean(np.abs(k - np.round(k)) < 1e-3) > 0.99 else 0.0
 
 
+def torque_noise_std(tau: np.ndarray, q: np.ndarray | None = None) -> np.ndarray:
+    r"""Robust per-joint std $\hat\sigma_e$ of the white measurement noise in a logged torque
+    `tau (n, 2)`: what of its second difference $\Delta^2\tau$ the angles `q (n, 2)` do not explain.
+
+    For white noise $\mathrm{Var}\,\Delta^2 e = 6\sigma^2$, and a smooth torque adds next to
+    nothing to $\Delta^2\tau$. But a closed-loop controller's torque is rough at the sample rate:
+    it reacts to every encoder step it reads. That torque is real (it moves the arm and leaves
+    no residual), yet on the coverage experiment's MuJoCo logs it made the plain median second
+    difference 11 and 4.7 times the drawn noise. The controller's torque is a function of the
+    angles it reads, locally a linear one of their recent second differences (its gains change
+    with the configuration, slowly). So, in windows of `TORQUE_NOISE_WINDOW` samples,
+    $\Delta^2\tau_k$ is regressed on $\Delta^2 q_{k+l}$ of both joints, $|l| \le$
+    `TORQUE_NOISE_LAGS`, and a constant. The lags after $k$ also take up the arm's response to
+    a torque that was really applied (no noise either). What is left is the noise, which no
+    motion explains, and what a local linear model misses. Its robust scale gives
+    $\hat\sigma_e$: the median absolute residual over $0.6745$, times
+    $\sqrt{W/(W-p)}$ for the $p$ fitted coefficients, over $\sqrt 6$.
+
+    Measured on MuJoCo logs of a digital computed-torque loop (`mujoco_log`, 2^16-count
+    encoder, drawn noise 0.738 and 0.085 N m): 0.743 and 0.090 N m, where the plain median
+    gave 7.96 and 0.40. Where the log's angles are not the ones the controller read (another
+    encoder), nothing in the log explains the controller's torque. The estimate then stays
+    an upper bound, near the plain median: noise floors built on it are lenient, never strict.
+
+    Without `q`, or for a log shorter than two windows, it is the plain robust second
+    difference $\mathrm{med}|\Delta^2\tau| / (0.6745\sqrt 6)$. Hand-written: it is a
+    batched small least squares, which no library offers as such."""
+    tau = np.asarray(tau, np.float64)
+    d2t = tau[2:] - 2 * tau[1:-1] + tau[:-2]
+    L, W = TORQUE_NOISE_LAGS, TORQUE_NOISE_WINDOW
+    if q is None or d2t.shape[0] < 2 * W + 2 * L:
+        return np.median(np.abs(d2t), axis=0) / (0.6745 * np.sqrt(6.0))
+    q = np.asarray(q, np.float64)
+    d2q = q[2:] - 2 * q[1:-1] + q[:-2]
+    m = d2t.shape[0] - 2 * L
+    X = np.concatenate([d2q[L + lag : L + lag + m] for lag in range(-L, L + 1)], axis=1)
+    nw = m // W
+    Xw = X[: nw * W].reshape(nw, W, -1)
+    Xw = np.concatenate([Xw, np.ones((nw, W, 1))], axis=2)
+    Yw = d2t[L : L + nw * W].reshape(nw, W, 2)
+    # unit columns per window (a joint that does not move leaves zero columns), a tiny ridge
+    norm = np.sqrt(np.sum(Xw**2, axis=1, keepdims=True))
+    Xw = Xw / np.where(norm > 0, norm, 1.0)
+    p = Xw.shape[2]
+    G = np.einsum("wki,wkj->wij", Xw, Xw) + 1e-9 * np.eye(p)
+    beta = np.linalg.solve(G, np.einsum("wki,wkj->wij", Xw, Yw))
+    r = (Yw - Xw @ beta).reshape(-1, 2)
+    return np.median(np.abs(r), axis=0) / 0.6745 * np.sqrt(W / (W - p)) / np.sqrt(6.0)
+
+
 def noise_floor(dataset) -> NoiseFloor:
     """The log's own noise levels (see the module docstring); concrete data only."""
     q = np.asarray(dataset.q, np.float64)
@@ -85,7 +138,7 @@ def noise_floor(dataset) -> NoiseFloor:
         rough = np.median(np.abs(q - qs)[3:-3], axis=0) / 0.6745 / np.sqrt(1 - c0)
     rel = _REL_FLOOR * max(1.0, float(np.max(np.abs(q))))
     sigma_q = np.maximum.reduce([delta / np.sqrt(12.0), rough, np.full(2, rel)])
-    return NoiseFloor(delta=delta, sigma_q=sigma_q, sigma_e=torque_noise_std(tau))
+    return NoiseFloor(delta=delta, sigma_q=sigma_q, sigma_e=torque_noise_std(tau, q))
 
 
 def noise_response(dataset, band: Band, torque_hold: str, floor: NoiseFloor, draws: int = NOISE_DRAWS):
@@ -195,8 +248,10 @@ def residual_checks(
     r: np.ndarray, dr: np.ndarray, t: np.ndarray, band: Band, tau_logged: np.ndarray, t_logged: np.ndarray
 ) -> ResidualChecks:
     """Compare the residual `r (m, 2)` (unweighted, N m) at sample times `t (m,)` with the
-    noise-only residuals `dr (draws, m, 2)`; `tau_logged`, `t_logged`: the raw log, for the
-    saturation check."""
+    noise-only residuals `dr (draws, m, 2)` (what the modelled noise leaves after the same
+    fit); `tau_logged`, `t_logged`: the raw log, for the saturation check. Where in time is
+    judged against the noise's own local level (the angle noise's share of the residual
+    changes with the motion)."""
     warnings = []
     rms = np.sqrt(np.mean(r**2, axis=0))
     floor = np.sqrt(np.mean(dr**2, axis=(0, 1)))
@@ -218,7 +273,8 @@ def residual_checks(
     if m >= 2 * win:
         kernel = np.ones(win) / win
         for j in range(2):
-            local = np.convolve(r[:, j] ** 2, kernel, mode="same") / floor[j] ** 2
+            noise = np.mean([np.convolve(d[:, j] ** 2, kernel, mode="same") for d in dr], axis=0)
+            local = np.convolve(r[:, j] ** 2, kernel, mode="same") / np.maximum(noise, floor[j] ** 2 * 1e-6)
             if not material[j]:
                 continue
             # above the floor, and standing out from the rest of the log (a fit that spreads a
@@ -281,6 +337,7 @@ __all__ = [
     "noise_floor",
     "noise_response",
     "residual_checks",
+    "torque_noise_std",
 ]
 
 

@@ -154,15 +154,6 @@ def _widest_window(phi: float, order: int, n: int) -> int | None:
     return hi if resolved_fraction(hi, order) >= phi else lo
 
 
-def torque_noise_std(tau: np.ndarray) -> np.ndarray:
-    r"""Robust per-joint std of the white part of a logged torque: the median absolute second
-    difference, $\hat\sigma = \mathrm{med}|\Delta^2\tau| / (0.6745\sqrt6)$ (for white noise
-    $\mathrm{Var}\,\Delta^2 e = 6\sigma^2$; the median ignores the few samples of a step or a
-    transient, and a smooth torque adds next to nothing)."""
-    d2 = tau[2:] - 2 * tau[1:-1] + tau[:-2]
-    return np.median(np.abs(d2), axis=0) / (0.6745 * np.sqrt(6.0))
-
-
 def centred_torque(tau: Array) -> Array:
     r"""$(\tau_{k-1} + \tau_k)/2$, the mean of the torques held on either side of $t_k$ (the
     first sample keeps $\tau_0$): what a held torque answers to in the zero-phase filtered
@@ -335,4 +326,4 @@ def regression_rows(dataset, band: Band, torque_hold: str) -> tuple[Float[Array,
     return Y, y
 
 
-__all__ = ["Band", "centred_torque", "choose_band", "regression_rows", "resolved_fraction", "torque_noise_std"]
+__all__ = ["Band", "centred_torque", "choose_band", "regression_rows", "resolved_fraction"]

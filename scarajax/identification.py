@@ -537,7 +537,9 @@ def _equation_error(dataset, hold, assumed, band, weights, variance, on_unidenti
     warns = list(ls.warnings)
     ex_ok = np.asarray(ls.identifiable)
     r = np.asarray((A @ ls.a - y).reshape(-1, 2))
-    dr = np.asarray(jnp.einsum("dkji,i->dkj", dY, jnp.where(ls.identifiable, ls.a, 0.0)) - dy)
+    # what noise alone leaves after the same fit (the fit spreads one joint's noise over both
+    # joints' rows): the reference the residual is judged against
+    dr = _after_fit(jnp.einsum("dkji,i->dkj", dY, jnp.where(ls.identifiable, ls.a, 0.0)) - dy, A, ls.info["pinv"], w)
     first = band.first_row(dataset.qdd is not None)
     t_rows = np.asarray(dataset.t)[first : first + m]
     checks = residual_checks(r, dr, t_rows, band, np.asarray(dataset.tau), np.asarray(dataset.t))
@@ -616,12 +618,14 @@ def _noise_model_covariance(dataset, band, hold, ls, A, y, w, floor, parts):
     residual after the same fit, they solve $\overline{r_j^2} = \sum_i c_i G_{ij}$. The fit
     spreads each joint's noise over both joints' residuals (the coupled inertia terms project
     joint 1's torque noise onto joint 2's rows), so a joint's residual is not a measure of its
-    own noise alone. The log's torque-noise estimate (second differences) also counts the
-    controller's high-frequency torque, which is real torque and leaves no residual: on the
-    coverage experiment's MuJoCo logs it is 11 times the true noise on joint 1 and 4.7 times
-    on joint 2, and scaling each joint by its own residual ratio (what this did before)
-    attributed joint 1's overstated leakage to joint 2: its noise was taken too low and the
-    standard error of $D_2$ 15 % low (README, identification coverage). Where the split has no
+    own noise alone. The log's torque-noise estimate
+    ([`torque_noise_std`][scarajax.diagnostics.torque_noise_std]) can only be an upper bound
+    where the log's angles are not the ones a controller read (its rough torque is real torque
+    and leaves no residual): on the coverage experiment's MuJoCo logs the plain second
+    differences gave 11 times the true noise on joint 1 and 4.7 times on joint 2, and scaling
+    each joint by its own residual ratio (what this did before) attributed joint 1's overstated
+    leakage to joint 2: its noise was taken too low and the standard error of $D_2$ 15 % low
+    (README, identification coverage). Where the split has no
     positive solution (a joint's residual below what the other's noise alone leaves), both take
     the common ratio
     $\overline{r_j^2} / \sum_i G_{ij}$ of their own residual."""
@@ -638,10 +642,7 @@ def _noise_model_covariance(dataset, band, hold, ls, A, y, w, floor, parts):
     P = ls.info["pinv"]  # restricted to the excited directions when some are not
     G = np.zeros((2, 2))  # G[i, j]: joint i's noise in joint j's fitted residual (mean square)
     for i, (dY, dy) in enumerate(parts):
-        dr = jnp.einsum("dkji,i->dkj", dY, a) - dy
-        for d in np.asarray(dr):
-            dd = jnp.asarray(d).reshape(-1)
-            G[i] += np.mean(np.asarray(dd - A @ (P @ (A.T @ (w * dd)))).reshape(-1, 2) ** 2, axis=0) / dr.shape[0]
+        G[i] = np.mean(_after_fit(jnp.einsum("dkji,i->dkj", dY, a) - dy, A, P, w) ** 2, axis=(0, 1))
     r = np.asarray((A @ ls.a - y).reshape(-1, 2))
     ms = np.mean(r**2, axis=0)
     c2 = _split_noise(G, ms)
@@ -656,6 +657,13 @@ def _noise_model_covariance(dataset, band, hold, ls, A, y, w, floor, parts):
     meat = jnp.einsum("inj,j,knj->ik", Ge, c * se**2, Ge) + jnp.einsum("inj,j,knj->ik", Gq, c * sq**2, Gq)
     cov = P @ meat @ P.T
     return 0.5 * (cov + cov.T), scale
+
+
+def _after_fit(d, A: Array, P: Array, w: Array) -> np.ndarray:
+    """Noise-only residuals `d (draws, m, 2)` after the same (weighted) fit as the estimate:
+    minus their projection `A P A^T W d` on the regressor, `(draws, m, 2)`."""
+    flat = jnp.asarray(d).reshape(d.shape[0], -1).T  # (2m, draws), rows as in A
+    return np.asarray((flat - A @ (P @ (A.T @ (w[:, None] * flat)))).T).reshape(d.shape)
 
 
 def _split_noise(G: np.ndarray, ms: np.ndarray) -> np.ndarray:
