@@ -91,9 +91,10 @@ def torque_noise_std(tau: np.ndarray, q: np.ndarray | None = None) -> np.ndarray
     $\hat\sigma_e$: the median absolute residual over $0.6745$, times
     $\sqrt{W/(W-p)}$ for the $p$ fitted coefficients, over $\sqrt 6$.
 
-    Measured on MuJoCo logs of a digital computed-torque loop (`mujoco_log`, 2^16-count
-    encoder, drawn noise 0.738 and 0.085 N m): 0.743 and 0.090 N m, where the plain median
-    gave 7.96 and 0.40. Where the log's angles are not the ones the controller read (another
+    Measured on a MuJoCo log of a digital computed-torque loop (`mujoco_log` of
+    `random_arm(key(0))`, seed 3, the coverage experiment's excitation, 10 s at 1 kHz, 2^16-count
+    encoder, drawn noise 0.738 and 0.085 N m): 0.741 and 0.090 N m, where the plain median gave
+    7.96 and 0.40. Where the log's angles are not the ones the controller read (another
     encoder), nothing in the log explains the controller's torque. The estimate then stays
     an upper bound, near the plain median: noise floors built on it are lenient, never strict.
 
