@@ -169,9 +169,9 @@ def _cmd_identify(args: argparse.Namespace) -> int:
 
     if args.method != "least_squares":
         _note(args, f"compiling the {args.method.replace('_', '-')} fit (once, before its iterations) ...")
-    # output error's iterations take seconds each on a long log: each reported on stderr
-    iterations = args.method == "output_error" and not getattr(args, "quiet", False)
-    report = reporting_progress(_IterationLines("output error")) if iterations else nullcontext()
+    # the iterative fits (output error's iterations take seconds each on a long log) report on stderr
+    iterations = args.method != "least_squares" and not getattr(args, "quiet", False)
+    report = reporting_progress(_IterationLines(args.method.replace("_", " "))) if iterations else nullcontext()
     with warnings.catch_warnings(), report:
         warnings.simplefilter("ignore", IdentificationWarning)
         r = identify(ds, args.method, **kw)
@@ -370,8 +370,9 @@ class _IterationLines:
         now = self.clock()
         if self.last is None or k <= 1 or k >= steps or now - self.last >= self.every:  # each fit's first line
             self.last = now
-            line = f"  {self.what}: iteration {k:3d}/{steps}  cost {cost:.6e}  step {step:.3e}"
-            print(line, file=sys.stderr, flush=True)
+            from .output_error import progress_line
+
+            print("  " + progress_line(self.what, k, steps, cost, step), file=sys.stderr, flush=True)
 
 
 def _provenance(args, inputs: dict, **used) -> dict:

@@ -119,6 +119,7 @@ from .output_error import (
     RESIDUAL_MODELS,
     TORQUE_HOLDS,
     OutputErrorOptions,
+    current_progress,
     default_segment,
     minimize,
     output_error_fit,
@@ -779,6 +780,12 @@ def identify(
     return _identify_output_error(dataset, fit, oe, a0)
 
 
+# the gradient method's iterations per compiled chunk (`minimize(..., chunk=)`): each is one
+# 7-parameter least-squares step, cheap next to the dispatch of a chunk, so chunks of up to 25
+# (the largest divisor of `steps`); progress is reported after each chunk
+GRADIENT_CHUNK = 25
+
+
 def _identify_gradient(fit: _EquationError, variance, physical, a0, optimizer, steps) -> IdentificationResult:
     """Equation error by an optax optimizer (default L-BFGS, 300 steps) in column-normalized
     coordinates (units of N m at the data's scale), optionally physically consistent."""
@@ -799,7 +806,9 @@ def _identify_gradient(fit: _EquationError, variance, physical, a0, optimizer, s
     else:
         x0 = jnp.zeros(7, A.dtype) if a0 is None else jnp.asarray(a0, A.dtype) * col / yscale / jnp.sqrt(yw.shape[0])
     loss = lambda x: jnp.mean(((Aw @ to_a(x) - yw) / yscale) ** 2)  # noqa: E731
-    x, losses = jax.jit(lambda x0: minimize(loss, x0, optimizer, steps))(x0)
+    hook = current_progress()  # inside `reporting_progress`: `hook(k, steps, loss, step)` between chunks
+    report = None if hook is None else (lambda k, value, step: hook(k, steps, value, step))
+    x, losses = minimize(loss, x0, optimizer, steps, chunk=GRADIENT_CHUNK, progress=report)
     a = to_a(x)
     sol = _svd_solve(A, y, w, 1e-7)
     r = A @ a - y

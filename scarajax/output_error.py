@@ -14,6 +14,8 @@ from __future__ import annotations
 import contextlib
 import contextvars
 import dataclasses
+import functools
+import types
 from collections.abc import Callable, Iterator
 
 import equinox as eqx
@@ -27,32 +29,100 @@ from .dynamics import forward_dynamics
 from .params import consistent_from_theta, theta_from_consistent
 
 
-def minimize(loss, x0, optimizer, steps: int, *, progress: Callable | None = None):
-    """Run an optax optimizer for `steps` iterations in one `lax.scan`; returns (x, losses).
+def _chunk_length(steps: int, chunk: int) -> int:
+    """The largest divisor of `steps` not above `chunk`: every chunk the same compiled program."""
+    return max(k for k in range(1, min(chunk, steps) + 1) if steps % k == 0)
+
+
+@eqx.filter_jit
+def _run_chunk(body, carry, length: int):
+    return jax.lax.scan(lambda c, _: body(c), carry, length=length)
+
+
+def _strong(x):
+    """A number or array as a strongly typed JAX array (the carry of every chunk the same type)."""
+    if not eqx.is_array_like(x):
+        return x
+    x = jnp.asarray(x)
+    return jnp.asarray(x, x.dtype)
+
+
+def iterate(body: Callable, carry, steps: int, *, chunk: int | None = None, progress: Callable | None = None):
+    """`steps` iterations of `carry, (cost, step, out) = body(carry)`; returns the last carry
+    and the stacked `(cost, step, out)` of the iterations (`cost`, `step`: scalars each).
+
+    The one loop of every iterative fit ([`minimize`][], output error's Levenberg-Marquardt).
+    - `chunk=None`: one `lax.scan`; traceable (jit or `jax.vmap` the caller), no progress.
+    - `chunk=K`: driven from Python on concrete values. One compiled program runs `k`
+      iterations (`k` the largest divisor of `steps` at most `K`, so one program serves every
+      chunk) and returns its carry; between chunks Python calls `progress(i, cost, step)` for
+      each of the chunk's iterations (1-based). No host callback enters the compiled program,
+      which the persistent compilation cache would refuse to store. A `body` that is a plain
+      function is closure-converted (its closed-over arrays become arguments of the program,
+      not constants in it); an `eqx.Module` body keeps its compiled chunk across calls.
+    The iterations are the same either way; with `chunk`, a `progress` only watches them (the
+    results are bit-identical with and without it).
+    """
+    if isinstance(steps, bool) or not isinstance(steps, int | np.integer) or steps < 1:
+        raise ValueError(f"iterate: steps must be an integer >= 1; got steps={steps!r}")
+    if chunk is None:
+        if progress is not None:
+            raise ValueError(f"iterate: progress is called between chunks: give chunk; got progress={progress!r}")
+        return jax.lax.scan(lambda c, _: body(c), carry, length=steps)
+    if isinstance(chunk, bool) or not isinstance(chunk, int | np.integer) or chunk < 1:
+        raise ValueError(f"iterate: chunk must be an integer >= 1 or None; got chunk={chunk!r}")
+    if progress is not None and not callable(progress):
+        raise ValueError(f"iterate: progress must be a function or None; got progress={progress!r}")
+    k = _chunk_length(int(steps), int(chunk))
+    carry = jax.tree.map(_strong, carry)
+    if isinstance(body, types.FunctionType) and body.__closure__:
+        body = eqx.filter_closure_convert(body, carry)
+    outs = []
+    for i in range(int(steps) // k):
+        carry, out = _run_chunk(body, carry, k)
+        outs.append(out)
+        if progress is not None:
+            costs, moves = jax.device_get(out[:2])
+            for j in range(k):
+                progress(i * k + j + 1, float(costs[j]), float(moves[j]))
+    return carry, jax.tree.map(lambda *xs: jnp.concatenate(xs), *outs)
+
+
+class _OptaxStep(eqx.Module):
+    """One iteration of an optax optimizer on `loss` (a pytree: an `eqx.Module`, or a
+    closure-converted function)."""
+
+    loss: Callable
+    optimizer: optax.GradientTransformationExtraArgs = eqx.field(static=True)
+    line_search: bool = eqx.field(static=True)
+
+    def __call__(self, carry):
+        x, state = carry
+        if self.line_search:
+            value, grad = optax.value_and_grad_from_state(self.loss)(x, state=state)
+        else:
+            value, grad = jax.value_and_grad(self.loss)(x)
+        updates, state = self.optimizer.update(grad, state, x, value=value, grad=grad, value_fn=self.loss)
+        return (optax.apply_updates(x, updates), state), (value, optax.tree_utils.tree_l2_norm(updates), None)
+
+
+def minimize(loss, x0, optimizer, steps: int, *, chunk: int | None = None, progress: Callable | None = None):
+    """Run an optax optimizer for `steps` iterations (through [`iterate`][]); returns (x, losses).
 
     Line-search optimizers (L-BFGS) get the value and the objective through optax's extra
     arguments and reuse the value and gradient they stored; others simply ignore them.
-    `progress`: `None`, or `progress(k, value, step)` called on the host after iteration `k`
-    (1-based) with the loss before it and the norm of its update (see [`OutputErrorOptions`][]).
+    `chunk=None`: one `lax.scan` (traceable). `chunk=K`: driven from Python in chunks of at
+    most `K` iterations, `progress(k, value, step)` called between them for each iteration `k`
+    (1-based) with the loss before it and the norm of its update.
     """
     optimizer = optax.with_extra_args_support(optimizer)
     state0 = optimizer.init(x0)
-    if optax.tree_utils.tree_get_all_with_path(state0, "value"):
-        value_and_grad = optax.value_and_grad_from_state(loss)
-    else:
-        plain = jax.value_and_grad(loss)
-        value_and_grad = lambda x, state: plain(x)  # noqa: E731
-
-    def step(carry, k):
-        x, state = carry
-        value, grad = value_and_grad(x, state=state)
-        updates, state = optimizer.update(grad, state, x, value=value, grad=grad, value_fn=loss)
-        if progress is not None:
-            jax.debug.callback(progress, k, value, optax.tree_utils.tree_l2_norm(updates))
-        return (optax.apply_updates(x, updates), state), value
-
-    ks = None if progress is None else jnp.arange(1, steps + 1)  # without a hook, the loop as it was
-    (x, _), losses = jax.lax.scan(step, (x0, state0), ks, length=steps)
+    line_search = bool(optax.tree_utils.tree_get_all_with_path(state0, "value"))
+    if chunk is not None and isinstance(loss, types.FunctionType) and loss.__closure__:
+        loss = eqx.filter_closure_convert(loss, x0)  # its closed-over arrays: arguments of the chunk
+    (x, _), (losses, _, _) = iterate(
+        _OptaxStep(loss, optimizer, line_search), (x0, state0), steps, chunk=chunk, progress=progress
+    )
     return x, losses
 
 
@@ -134,13 +204,15 @@ class OutputErrorOptions(eqx.Module):
     - `physical`: keep the estimate physically consistent.
     - `residual_model`: `"input_noise"` (default) or `"white"` (the module docstring).
     - `progress`: `None` (default), or a function `progress(iteration, steps, cost, step)`
-      called on the host after each iteration (through `jax.debug.callback`, so the fit stays
-      one compiled program and its results are the same with or without it): the iteration
-      (1-based, counted over both phases of the input-noise model), the number of iterations,
-      the objective before the iteration (its whitening changes between the phases) and the
-      norm of the step taken in the scaled unknowns (0 for a rejected Levenberg-Marquardt
-      step). For a single fit, not a `vmap`ped batch. [`reporting_progress`][] sets it for the
-      fits inside a block (how `scarajax identify` prints its progress).
+      called from Python after each iteration of a fit run by [`output_error_fit_jit`][] (the
+      iterations run in compiled chunks, [`iterate`][], and the hook is called between them,
+      so no host callback enters the compiled fit and its results are the same with or
+      without it): the iteration (1-based, counted over both phases of the input-noise
+      model), the number of iterations, the objective before the iteration (its whitening
+      changes between the phases) and the norm of the step taken in the scaled unknowns (0
+      for a rejected Levenberg-Marquardt step). [`reporting_progress`][] sets it for the fits
+      inside a block (how `scarajax identify` prints its progress). The pure
+      [`output_error_fit`][] refuses it.
     """
 
     window: int | None = eqx.field(static=True, default=None)
@@ -220,14 +292,18 @@ class _Shooting(eqx.Module):
         return jax.vmap(one)(z, self.taus, self.tau_next, self.qs)  # (S, L, 2), (S, L, 2, 7), (S, L, 2, 4)
 
 
+class _JointWhite(eqx.Module):
+    """Per-joint weights `w (2,)` (white angle noise) applied to `(S, L, 2, ...)` arrays."""
+
+    w: jax.Array
+
+    def __call__(self, X):
+        return X * self.w.reshape((1, 1, 2) + (1,) * (X.ndim - 3))
+
+
 def _white_of(r):
     """Per-joint weights from the residual (white angle noise)."""
-    w = 1.0 / jnp.sqrt(floor_variance(jnp.mean(r**2, axis=(0, 1))))
-
-    def apply(X):
-        return X * w.reshape((1, 1, 2) + (1,) * (X.ndim - 3))
-
-    return apply
+    return _JointWhite(1.0 / jnp.sqrt(floor_variance(jnp.mean(r**2, axis=(0, 1)))))
 
 
 def _normal_equations(r, Ja, Jz, white):
@@ -262,50 +338,92 @@ def _lm_step(H, lam, b):
     return da, dz
 
 
-def _levenberg_marquardt(pb: _Shooting, xa, z, white_fixed, b, n_steps, progress=None):
-    """Levenberg-Marquardt (Marquardt's diagonal scaling) on the score equation
-    J^T W^T W r = b; `white_fixed=None`: per-joint weights re-estimated at each iteration.
-    `progress(k, cost, step)`: see [`minimize`][] (the step is 0 when rejected)."""
+class _LMIteration(eqx.Module):
+    """One Levenberg-Marquardt iteration (Marquardt's diagonal scaling) on the score equation
+    J^T W^T W r = b; `white=None`: per-joint weights re-estimated at each iteration. The carry
+    is `(xa, z, lam)`; reports the objective before the iteration and the norm of the step
+    taken (0 when rejected), with the residual RMS per joint and whether it was accepted."""
 
-    def iteration(carry, k):
+    pb: _Shooting
+    white: Callable | None
+    b: jax.Array
+
+    def __call__(self, carry):
+        pb, b = self.pb, self.b
         xa, z, lam = carry
         r, Ja, Jz = pb.linearize(xa, z)
-        white = _white_of(r) if white_fixed is None else white_fixed
+        white = _white_of(r) if self.white is None else self.white
         H, loss = _normal_equations(r, Ja, Jz, white)
         da, dz = _lm_step(H, lam, b)
         # accept when the objective whose stationary point solves the score equation decreases
         loss_new = jnp.sum(white(pb.residuals(xa + da, z + dz)) ** 2) - 2 * b @ da
         ok = jnp.isfinite(loss_new) & (loss_new < loss)
-        if progress is not None:
-            moved = jnp.where(ok, jnp.sqrt(jnp.sum(da**2) + jnp.sum(dz**2)), 0.0)
-            jax.debug.callback(progress, k, loss, moved)
+        moved = jnp.where(ok, jnp.sqrt(jnp.sum(da**2) + jnp.sum(dz**2)), 0.0)
         xa, z = jnp.where(ok, xa + da, xa), jnp.where(ok, z + dz, z)
         lam = jnp.clip(jnp.where(ok, lam / 3, lam * 4), 1e-12, 1e12)
-        return (xa, z, lam), (jnp.sqrt(jnp.mean(r**2, axis=(0, 1))), ok)
-
-    ks = None if progress is None else jnp.arange(1, n_steps + 1)  # without a hook, the loop as it was
-    (xa, z, _), (rms, ok) = jax.lax.scan(iteration, (xa, z, jnp.asarray(1e-3, xa.dtype)), ks, length=n_steps)
-    return xa, z, rms, ok
+        return (xa, z, lam), (loss, moved, (jnp.sqrt(jnp.mean(r**2, axis=(0, 1))), ok))
 
 
-def _first_order(pb: _Shooting, optimizer, xa, z, white, b, n_steps, progress=None):
-    """An optax optimizer on the same objective, whitening fixed."""
+class _FirstOrderLoss(eqx.Module):
+    """The objective of the score equation with the whitening fixed, from the start `xa0`."""
 
-    def loss(x):
-        return (jnp.sum(white(pb.residuals(x["a"], x["z"])) ** 2) - 2 * b @ (x["a"] - xa)) / pb.qs.size
+    pb: _Shooting
+    white: Callable
+    b: jax.Array
+    xa0: jax.Array
 
-    x, losses = minimize(loss, dict(a=xa, z=z), optimizer, n_steps, progress=progress)
+    def __call__(self, x):
+        return (jnp.sum(self.white(self.pb.residuals(x["a"], x["z"])) ** 2) - 2 * self.b @ (x["a"] - self.xa0)) / (
+            self.pb.qs.size
+        )
+
+
+OE_CHUNK = 1  # output error's iterations per compiled chunk when driven from Python (see `_Drive`)
+
+
+class _Drive:
+    """How a fit's stages run. `chunk=None`: inside the caller's trace, the fit one program
+    (`output_error_fit`). `chunk=K`: driven from Python, each stage (preparation, the noise
+    model, the uncertainty) its own compiled program and the iterations in chunks of
+    `iterate`, `progress(iteration, total, cost, step)` called between them. Output
+    error's chunk is one iteration (`OE_CHUNK`): each is a simulation of the whole log with
+    its Jacobians (tens of ms on a 2 s log at 1 kHz, seconds on a minute's), which the
+    dispatch of a chunk adds next to nothing to, and each then reports as it ends."""
+
+    def __init__(self, chunk: int | None = None, progress: Callable | None = None, total: int = 0):
+        self.chunk, self.progress, self.total = chunk, progress, total
+
+    def stage(self, f):
+        return f if self.chunk is None else _compiled(f)
+
+    def hook(self, done: int) -> Callable | None:
+        return _phase_progress(self.progress, done, self.total)
+
+
+@functools.cache
+def _compiled(f):
+    return eqx.filter_jit(f)
+
+
+def _white_at(pb: _Shooting, xa, z):
+    return _white_of(pb.residuals(xa, z))
+
+
+def _solve(pb: _Shooting, optimizer, xa, z, white, b, n_steps, drive: _Drive, done: int):
+    """`n_steps` iterations from `(xa, z)` of the score equation with the whitening `white`
+    (`None`: per-joint weights from the residual, re-estimated by Levenberg-Marquardt; an
+    optax `optimizer` keeps those of the start). Returns `(xa, z, rms (n, 2), accepted (n,))`."""
+    if optimizer is None:
+        carry = (xa, z, jnp.asarray(1e-3, xa.dtype))
+        (xa, z, _), (_, _, (rms, ok)) = iterate(
+            _LMIteration(pb, white, b), carry, n_steps, chunk=drive.chunk, progress=drive.hook(done)
+        )
+        return xa, z, rms, ok
+    white = drive.stage(_white_at)(pb, xa, z) if white is None else white
+    loss = _FirstOrderLoss(pb, white, b, xa)
+    x, losses = minimize(loss, dict(a=xa, z=z), optimizer, n_steps, chunk=drive.chunk, progress=drive.hook(done))
     rms = jnp.broadcast_to(jnp.sqrt(jnp.abs(losses))[:, None], (n_steps, 2))
     return x["a"], x["z"], rms, jnp.ones(n_steps, bool)
-
-
-def _solve(pb: _Shooting, optimizer, xa, z, white, b, n_steps, progress=None):
-    """`n_steps` iterations from `(xa, z)` of the score equation with the whitening `white`
-    (`None`: per-joint weights from the residual, re-estimated by Levenberg-Marquardt)."""
-    if optimizer is None:
-        return _levenberg_marquardt(pb, xa, z, white, b, n_steps, progress)
-    white = _white_of(pb.residuals(xa, z)) if white is None else white
-    return _first_order(pb, optimizer, xa, z, white, b, n_steps, progress)
 
 
 def _phase_progress(progress: Callable | None, done: int, steps: int) -> Callable | None:
@@ -352,61 +470,12 @@ def _uncertainty(pb: _Shooting, xa, z, white, b):
 _INPUT_NOISE_GUARD = 1.25  # the input-noise fit may leave at most this much more angle residual
 
 
-def _fit_white(pb: _Shooting, o: OutputErrorOptions, x0a, z0):
-    zero = jnp.zeros(7, x0a.dtype)
-    xa, z, rms_history, accepted = _solve(
-        pb, o.optimizer, x0a, z0, None, zero, o.steps, _phase_progress(o.progress, 0, o.steps)
-    )
-    u = _uncertainty(pb, xa, z, _white_of(pb.residuals(xa, z)), zero)
-    return xa, z, zero, u, jnp.asarray(True), rms_history, accepted
-
-
-def _fit_input_noise(pb: _Shooting, o: OutputErrorOptions, x0a, z0, *, tau, q_meas, q_s, window):
-    """Two phases: the white model (robust from a poor start), then, from its estimate, the
-    input-noise whitening along that simulation with the errors-in-variables correction."""
-    n, dtype = q_meas.shape[0], q_meas.dtype
-    h = window // 2
-    # the white part of the logged torque, its sensor noise, from the second differences
-    # (E (e_{k+1} - 2 e_k + e_{k-1})^2 = 6 s_e^2; a smooth torque adds next to nothing)
-    s_e2 = floor_variance(jnp.mean((tau[2:] - 2 * tau[1:-1] + tau[:-2]) ** 2, axis=0) / 6)
-    # the angle noise: what the smoothing filter removes, E (q - smooth q)^2 = (1 - c0) s_q^2
-    c0 = _savgol_smoothing_weights(window, o.order)[h]
-    s_q2 = floor_variance(jnp.mean((q_meas - q_s)[h : n - h] ** 2, axis=0) / (1 - c0))
-    kalman = _kalman_whitener(_segment_linearization_fn(pb.to_a, pb.dt, pb.torque_hold, pb.v_scale), s_e2, s_q2, dtype)
-    zero = jnp.zeros(7, dtype)
-    n1 = o.steps - o.steps // 2
-    xa1, z1, rms1, ok1 = _solve(pb, o.optimizer, x0a, z0, None, zero, n1, _phase_progress(o.progress, 0, o.steps))
-    _, _, Jz1 = pb.linearize(xa1, z1)
-    xa1_c, z1_c = jax.lax.stop_gradient(xa1), jax.lax.stop_gradient(z1)
-    white1 = kalman(xa1_c, z1_c, pb.taus, pb.tau_next)
-    b = _noise_score(pb.segment_residual, white1, xa1_c, z1_c, Jz1, pb.taus, pb.tau_next, pb.qs, s_e2)
-    xa, z, rms2, ok2 = _solve(
-        pb, o.optimizer, xa1, z1, white1, b, o.steps - n1, _phase_progress(o.progress, n1, o.steps)
-    )
-    # a guard: the input-noise phase corrects a bias of some tenths of a per cent; when it
-    # moves the simulation away from the log instead (a torque-noise estimate inflated by
-    # real, unlogged torque chatter), the white-model estimate of phase 1 is kept
-    u2 = _uncertainty(pb, xa, z, white1, b)
-    u1 = _uncertainty(pb, xa1, z1, _white_of(pb.residuals(xa1, z1)), zero)
-    kept = jnp.all(u2["rms"] <= _INPUT_NOISE_GUARD * u1["rms"]) & jnp.all(jnp.isfinite(u2["cov"]))
-    u = jax.tree.map(lambda x2, x1: jnp.where(kept, x2, x1), u2, u1)
-    xa, z, b = jnp.where(kept, xa, xa1), jnp.where(kept, z, z1), jnp.where(kept, b, zero)
-    return xa, z, b, u, kept, jnp.concatenate([rms1, rms2]), jnp.concatenate([ok1, ok2])
-
-
-def output_error_fit(ds, a_start, *, dt: float, options: OutputErrorOptions, qd_log=None) -> dict:
-    """Multiple-shooting output error of the log `ds` (uniform sample step `dt`, s) from the
-    estimate `a_start (7,)`, with the settings `options` (its `torque_hold` given); pure (jit /
-    vmap). `qd_log`: measured velocities for the segments' initial states (default: filtered).
-    Returns a dict of arrays: `a, cov, std, std_gauss_newton, residual_rms, rms_history,
-    accepted, noise_bias, whitened_rms, input_noise_kept`."""
+def _prepare(ds, a_start, qd_log, *, dt: float, options: OutputErrorOptions):
+    """The log cut into shooting segments, the scaled start `x0a`, the segments' initial
+    states `z0 (S, 4)`, and (input-noise model) the torque and angle noise variances."""
     from .filtering import differentiate
 
     o = options
-    if not isinstance(o, OutputErrorOptions):
-        raise ValueError(f"output_error_fit: options must be an OutputErrorOptions; got {type(o).__name__}")
-    if o.torque_hold is None:
-        raise ValueError("output_error_fit: options.torque_hold must be given ('zoh' or 'sample'); got None")
     q_meas = jnp.asarray(ds.q)
     tau = jnp.asarray(ds.tau)
     n = q_meas.shape[0]
@@ -433,11 +502,31 @@ def output_error_fit(ds, a_start, *, dt: float, options: OutputErrorOptions, qd_
     z0 = jnp.concatenate([q_s[:used:L], qd_init[:used:L] / v_scale], axis=1)  # (S, 4) segment initial states
     x0a = theta_from_consistent(a_start) if o.physical else a_start / pb.a_scale
     if o.residual_model == "white":
-        xa, z, b, u, kept, rms_history, accepted = _fit_white(pb, o, x0a, z0)
-    else:
-        xa, z, b, u, kept, rms_history, accepted = _fit_input_noise(
-            pb, o, x0a, z0, tau=tau, q_meas=q_meas, q_s=q_s, window=window
-        )
+        return pb, x0a, z0, None
+    h = window // 2
+    # the white part of the logged torque, its sensor noise, from the second differences
+    # (E (e_{k+1} - 2 e_k + e_{k-1})^2 = 6 s_e^2; a smooth torque adds next to nothing)
+    s_e2 = floor_variance(jnp.mean((tau[2:] - 2 * tau[1:-1] + tau[:-2]) ** 2, axis=0) / 6)
+    # the angle noise: what the smoothing filter removes, E (q - smooth q)^2 = (1 - c0) s_q^2
+    c0 = _savgol_smoothing_weights(window, o.order)[h]
+    s_q2 = floor_variance(jnp.mean((q_meas - q_s)[h : n - h] ** 2, axis=0) / (1 - c0))
+    return pb, x0a, z0, (s_e2, s_q2)
+
+
+def _noise_model(pb: _Shooting, xa1, z1, noise):
+    """The input-noise whitening along the simulation from `(xa1, z1)` and the noise score `b`."""
+    s_e2, s_q2 = noise
+    kalman = _kalman_whitener(
+        _segment_linearization_fn(pb.to_a, pb.dt, pb.torque_hold, pb.v_scale), s_e2, s_q2, pb.qs.dtype
+    )
+    _, _, Jz1 = pb.linearize(xa1, z1)
+    xa1_c, z1_c = jax.lax.stop_gradient(xa1), jax.lax.stop_gradient(z1)
+    white1 = kalman(xa1_c, z1_c, pb.taus, pb.tau_next)
+    b = _noise_score(pb.segment_residual, white1, xa1_c, z1_c, Jz1, pb.taus, pb.tau_next, pb.qs, s_e2)
+    return white1, b
+
+
+def _result(pb: _Shooting, xa, z, b, u, kept, rms_history, accepted) -> dict:
     cov = u["cov"]
     return dict(
         a=pb.to_a(xa),
@@ -453,17 +542,80 @@ def output_error_fit(ds, a_start, *, dt: float, options: OutputErrorOptions, qd_
     )
 
 
-_output_error_fit_compiled = eqx.filter_jit(output_error_fit)  # compiled once per log shape and settings
+def _finish_white(pb: _Shooting, xa, z, rms_history, accepted) -> dict:
+    zero = jnp.zeros(7, xa.dtype)
+    u = _uncertainty(pb, xa, z, _white_of(pb.residuals(xa, z)), zero)
+    return _result(pb, xa, z, zero, u, jnp.asarray(True), rms_history, accepted)
+
+
+def _finish_input_noise(pb: _Shooting, xa, z, b, white1, xa1, z1, rms_history, accepted) -> dict:
+    # a guard: the input-noise phase corrects a bias of some tenths of a per cent; when it
+    # moves the simulation away from the log instead (a torque-noise estimate inflated by
+    # real, unlogged torque chatter), the white-model estimate of phase 1 is kept
+    zero = jnp.zeros(7, xa.dtype)
+    u2 = _uncertainty(pb, xa, z, white1, b)
+    u1 = _uncertainty(pb, xa1, z1, _white_of(pb.residuals(xa1, z1)), zero)
+    kept = jnp.all(u2["rms"] <= _INPUT_NOISE_GUARD * u1["rms"]) & jnp.all(jnp.isfinite(u2["cov"]))
+    u = jax.tree.map(lambda x2, x1: jnp.where(kept, x2, x1), u2, u1)
+    xa, z, b = jnp.where(kept, xa, xa1), jnp.where(kept, z, z1), jnp.where(kept, b, zero)
+    return _result(pb, xa, z, b, u, kept, rms_history, accepted)
+
+
+def _fit(ds, a_start, qd_log, dt: float, o: OutputErrorOptions, drive: _Drive) -> dict:
+    """The fit, its stages run by `drive`. White model: one phase. Input-noise model: two
+    phases, the white model (robust from a poor start), then, from its estimate, the
+    input-noise whitening along that simulation with the errors-in-variables correction."""
+    o = dataclasses.replace(o, progress=None)  # the hook is the drive's: the compiled stages never see it
+    pb, x0a, z0, noise = drive.stage(_prepare)(ds, a_start, qd_log, dt=dt, options=o)
+    zero = jnp.zeros(7, x0a.dtype)
+    if o.residual_model == "white":
+        xa, z, rms_history, accepted = _solve(pb, o.optimizer, x0a, z0, None, zero, o.steps, drive, 0)
+        return drive.stage(_finish_white)(pb, xa, z, rms_history, accepted)
+    n1 = o.steps - o.steps // 2
+    xa1, z1, rms1, ok1 = _solve(pb, o.optimizer, x0a, z0, None, zero, n1, drive, 0)
+    white1, b = drive.stage(_noise_model)(pb, xa1, z1, noise)
+    xa, z, rms2, ok2 = _solve(pb, o.optimizer, xa1, z1, white1, b, o.steps - n1, drive, n1)
+    history = jnp.concatenate([rms1, rms2]), jnp.concatenate([ok1, ok2])
+    return drive.stage(_finish_input_noise)(pb, xa, z, b, white1, xa1, z1, *history)
+
+
+def _check_options(o, func: str) -> None:
+    if not isinstance(o, OutputErrorOptions):
+        raise ValueError(f"{func}: options must be an OutputErrorOptions; got {type(o).__name__}")
+    if o.torque_hold is None:
+        raise ValueError(f"{func}: options.torque_hold must be given ('zoh' or 'sample'); got None")
+
+
+def output_error_fit(ds, a_start, *, dt: float, options: OutputErrorOptions, qd_log=None) -> dict:
+    """Multiple-shooting output error of the log `ds` (uniform sample step `dt`, s) from the
+    estimate `a_start (7,)`, with the settings `options` (its `torque_hold` given); pure (jit /
+    vmap: the fit is one program). `qd_log`: measured velocities for the segments' initial
+    states (default: filtered). Returns a dict of arrays: `a, cov, std, std_gauss_newton,
+    residual_rms, rms_history, accepted, noise_bias, whitened_rms, input_noise_kept`.
+
+    A pure fit reports no progress (`options.progress` is refused): [`output_error_fit_jit`][]
+    runs the same iterations driven from Python and reports them."""
+    _check_options(options, "output_error_fit")
+    if options.progress is not None:
+        raise ValueError(
+            "output_error_fit: a pure fit reports no progress (its iterations run inside one compiled "
+            f"program): use output_error_fit_jit for options.progress; got progress={options.progress!r}"
+        )
+    return _fit(ds, a_start, qd_log, dt, options, _Drive())
+
+
 _PROGRESS: contextvars.ContextVar[Callable | None] = contextvars.ContextVar("output_error_progress", default=None)
 
 
 @contextlib.contextmanager
 def reporting_progress(progress: Callable) -> Iterator[None]:
-    """Inside the block, every output-error fit run through [`output_error_fit_jit`][] (that of
-    [`identify`][scarajax.identification.identify]) whose options have no `progress` of their
-    own reports to `progress(iteration, steps, cost, step)` (see [`OutputErrorOptions`][]).
+    """Inside the block, every iterative fit of [`identify`][scarajax.identification.identify]
+    reports to `progress(iteration, steps, cost, step)` (see [`OutputErrorOptions`][]): output
+    error's (run through [`output_error_fit_jit`][], unless its options have a `progress` of
+    their own) and the gradient method's ([`current_progress`][] gives the hook).
 
-    A fit with a hook compiles apart from one without; outside the block nothing changes."""
+    The hook is called from Python between compiled chunks of iterations ([`iterate`][]), so
+    the results are the same with and without it; outside the block nothing changes."""
     if not callable(progress):
         raise ValueError(f"reporting_progress: progress must be a function; got {progress!r}")
     token = _PROGRESS.set(progress)
@@ -473,13 +625,27 @@ def reporting_progress(progress: Callable) -> Iterator[None]:
         _PROGRESS.reset(token)
 
 
+def progress_line(what: str, iteration: int, steps: int, cost: float, step: float) -> str:
+    """One line of an iterative fit's progress, as `scarajax identify` and the demo print it
+    (`what`: the fit's name): `"output error: iteration   3/10  cost 1.234568e-02  step 4.567e-03"`."""
+    return f"{what}: iteration {iteration:3d}/{steps}  cost {cost:.6e}  step {step:.3e}"
+
+
+def current_progress() -> Callable | None:
+    """The hook of the innermost [`reporting_progress`][] block, or `None` outside one."""
+    return _PROGRESS.get()
+
+
 def output_error_fit_jit(ds, a_start, *, dt: float, options: OutputErrorOptions, qd_log=None) -> dict:
-    """[`output_error_fit`][], compiled once per log shape and settings; inside
-    [`reporting_progress`][], with that block's hook unless `options` has one."""
-    hook = _PROGRESS.get()
-    if hook is not None and isinstance(options, OutputErrorOptions) and options.progress is None:
-        options = dataclasses.replace(options, progress=hook)
-    return _output_error_fit_compiled(ds, a_start, dt=dt, options=options, qd_log=qd_log)
+    """[`output_error_fit`][] driven from Python (on concrete inputs): each stage a compiled
+    program (compiled once per log shape and settings) and the iterations in chunks of
+    `OE_CHUNK` ([`iterate`][]), progress reported between them to `options.progress` or,
+    inside [`reporting_progress`][], that block's hook. No program holds a host callback, so
+    the persistent compilation cache keeps them all; with or without a hook the fit runs the
+    same programs on the same numbers (bit-identical results)."""
+    _check_options(options, "output_error_fit_jit")
+    hook = options.progress if options.progress is not None else _PROGRESS.get()
+    return _fit(ds, a_start, qd_log, dt, options, _Drive(OE_CHUNK, hook, options.steps))
 
 
 def _segment_linearization_fn(to_a, dt, torque_hold, v_scale):
@@ -532,22 +698,30 @@ def _kalman_whitener(linearization, s_e2, s_q2, dtype):
     def whitener(xa, z, taus, tau_next):
         F, B = jax.vmap(linearization, in_axes=(None, 0, 0, 0))(xa, z, taus, tau_next)
         K, W = jax.vmap(gains)(F, B)
+        return _KalmanWhite(K, W, F)
 
+    return whitener
+
+
+class _KalmanWhite(eqx.Module):
+    """The Kalman whitening of `_kalman_whitener` along one simulation: its gains `K (S,
+    L, 4, 2)`, innovation scalings `W (S, L, 2, 2)` and transitions `F (S, L, 4, 4)`."""
+
+    K: jax.Array
+    W: jax.Array
+    F: jax.Array
+
+    def __call__(self, X):  # (S, L, 2, ...) -> whitened, same shape
         def filt(K_s, W_s, F_s, X):  # X (L, 2, c)
             def step(xh, inp):
                 K_l, W_l, F_l, X_l = inp
                 nu = X_l - xh[:2]
                 return F_l @ (xh + K_l @ nu), W_l @ nu
 
-            return jax.lax.scan(step, jnp.zeros((4, X.shape[-1]), dtype), (K_s, W_s, F_s, X))[1]
+            return jax.lax.scan(step, jnp.zeros((4, X.shape[-1]), self.K.dtype), (K_s, W_s, F_s, X))[1]
 
-        def apply(X):  # (S, L, 2, ...) -> whitened, same shape
-            Xc = X.reshape(X.shape[:3] + (-1,))
-            return jax.vmap(filt)(K, W, F, Xc).reshape(X.shape)
-
-        return apply
-
-    return whitener
+        Xc = X.reshape(X.shape[:3] + (-1,))
+        return jax.vmap(filt)(self.K, self.W, self.F, Xc).reshape(X.shape)
 
 
 _NOISE_PROBES = 4

@@ -54,6 +54,7 @@ from .files import jsonable as _jsonable
 from .identification import identify
 from .losses import Effort, Overshoot, TrackingError
 from .montecarlo import monte_carlo
+from .output_error import progress_line, reporting_progress
 from .params import BASE_PARAMETER_NAMES, base_parameters, default_arm
 from .provenance import provenance
 from .simulation import RunConfig, simulate
@@ -330,7 +331,11 @@ def _identification_stage(ds, a_true, cfg: dict, stages: StageClock, quiet: bool
     with stages.stage("least squares"):
         ls = jax.block_until_ready(identify(ds, "least_squares"))
     _log("      compiling the output-error fit (first run only) ...", quiet)
-    with stages.stage("output error"):
+
+    def progress(k, steps, cost, step):  # each iteration, as it ends
+        _log("      " + progress_line("output error", k, steps, cost, step), quiet)
+
+    with stages.stage("output error"), contextlib.nullcontext() if quiet else reporting_progress(progress):
         oe = jax.block_until_ready(identify(ds, "output_error", steps=cfg["oe_steps"]))  # starts at LS
     ident = dict(truth=_params(a_true))
     for name, r in (("least_squares", ls), ("output_error", oe)):
