@@ -5,9 +5,9 @@ judge it against what the log itself says about its noise:
 
 - [`noise_floor`][]: the encoder step $\delta$ found in the angles (the smallest increment of
   which every increment is a multiple), the angle-noise std $\sigma_q = \max(\delta/\sqrt{12},
-  \text{what a short smoother removes}, 10^{-9}\max(1, |q|))$ and the white torque-noise std
-  $\sigma_e$ ([`torque_noise_std`][]: what of the torque's second differences the motion does
-  not explain).
+  \text{what a short smoother removes (its winsorized RMS)}, 10^{-9}\max(1, |q|))$ and the
+  white torque-noise std $\sigma_e$ ([`torque_noise_std`][]: what of the torque's second
+  differences the motion does not explain).
 - [`noise_response`][]: those noises, drawn a few times from fixed keys, pushed through the
   exact regression pipeline (differentiation, regressor, centring, parallel filter) by
   forward-mode differentiation. They give the residual that noise alone leaves (the *noise
@@ -136,7 +136,14 @@ def noise_floor(dataset) -> NoiseFloor:
     if q.shape[0] >= 7:
         c0 = float(savgol_coefficients(7, 4)[3])  # centre weight of the 7-sample order-4 smoother
         qs = np.asarray(savgol_filter(q, 7, 4))
-        rough = np.median(np.abs(q - qs)[3:-3], axis=0) / 0.6745 / np.sqrt(1 - c0)
+        # the RMS of what the smoother removes, winsorized at its 0.5 and 99.5 % points (a step
+        # or a transient's few samples): the median absolute value with the Gaussian constant
+        # misreads quantization noise, whose values are few and discrete (on the coverage
+        # experiment's 2^16-count logs it gave 2.8e-5 or 4.2e-5 rad from seed to seed, for
+        # delta / sqrt(12) = 2.77e-5; this gives 2.7-2.8e-5, and within 3 % with white noise added)
+        d = (q - qs)[3:-3]
+        lo, hi = np.percentile(d, [0.5, 99.5], axis=0)
+        rough = np.sqrt(np.mean(np.clip(d, lo, hi) ** 2, axis=0) / (1 - c0))
     rel = _REL_FLOOR * max(1.0, float(np.max(np.abs(q))))
     sigma_q = np.maximum.reduce([delta / np.sqrt(12.0), rough, np.full(2, rel)])
     return NoiseFloor(delta=delta, sigma_q=sigma_q, sigma_e=torque_noise_std(tau, q))
