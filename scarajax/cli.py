@@ -142,6 +142,14 @@ def _cmd_identify(args: argparse.Namespace) -> int:
     _guard(args, inputs={"--data": args.data}, outputs={"--out": (args.out, "json")})
     if args.data is None and (args.topic is not None or args.joints is not None):
         raise ValueError("--topic and --joints choose what to read from a ROS bag: give the bag with --data")
+    # options of the iterative methods are refused where they do not apply, never ignored
+    uses = {"--physical": ("gradient", "output_error"), "--steps": ("gradient", "output_error")}
+    uses["--segment"] = ("output_error",)
+    given = {"--physical": args.physical or None, "--steps": args.steps, "--segment": args.segment}
+    unused = [flag for flag, v in given.items() if v is not None and args.method not in uses[flag]]
+    if unused:
+        need = " or ".join(uses[unused[0]])
+        raise ValueError(f"{', '.join(unused)}: not used by --method {args.method} (only by --method {need})")
     if args.data is None:
         seconds = 2.0 if args.quick else args.seconds
         _check_size("--seconds", 1, int(seconds / 1e-3))

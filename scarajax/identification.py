@@ -761,6 +761,16 @@ def identify(
         a0 = _check_start(a0, "a0", "identify")
     _check_option(variance, _VARIANCES, "variance", "identify")
     _check_option(residual_model, RESIDUAL_MODELS, "residual_model", "identify")
+    # the iterative methods' options are refused where they do not apply, never ignored
+    options = dict(physical=physical or None, a0=a0, optimizer=optimizer, steps=steps, segment=segment)
+    options["residual_model"] = None if residual_model == "input_noise" else residual_model
+    for name, value in options.items():
+        only_oe = name in ("segment", "residual_model")
+        if value is not None and not (method == "output_error" if only_oe else method != "least_squares"):
+            which = "output error" if only_oe else "the iterative methods (gradient, output_error)"
+            raise ValueError(
+                f"identify: {name} applies to {which} only, not to method={method!r}; got {name}={value!r}"
+            )
     hold, assumed = resolve_torque_hold(torque_hold, dataset)
     if method == "output_error":  # its settings checked before anything runs
         settings = dict(window=window, order=3 if order is None else order, segment=segment, optimizer=optimizer)
