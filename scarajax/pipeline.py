@@ -346,6 +346,8 @@ def _identification_stage(ds, a_true, cfg: dict, stages: StageClock, quiet: bool
             max_rel_error=float(_rel(r.a, a_true).max()),
             consistent=bool(r.consistent),
             condition_number=float(r.condition_number),
+            trusted=bool(r.trusted),
+            warnings=list(r.warnings),
         )
     a_hat = oe.a if bool(oe.consistent) and np.all(np.isfinite(np.asarray(oe.a))) else ls.a
     ident["model_used"] = "output_error" if a_hat is oe.a else "least_squares"
@@ -584,6 +586,13 @@ def report(results: dict) -> str:
         f"{percent(oe['max_rel_error'])}. Physically consistent: LS {'yes' if ls['consistent'] else 'NO'}, "
         f"OE {'yes' if oe['consistent'] else 'NO'}. The controller below uses the "
         f"{idn['model_used'].replace('_', ' ')} estimate.",
+        "",
+        *[  # the checks' verdict (results files written before it was recorded have none)
+            f"Verdict, {name}: "
+            + ("no check found a problem." if r["trusted"] else "DO NOT TRUST AS IT IS: " + "; ".join(r["warnings"]))
+            for name, r in (("least squares", ls), ("output error", oe))
+            if "trusted" in r
+        ],
         "",
         *figure(
             "identification.png",

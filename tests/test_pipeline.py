@@ -54,6 +54,7 @@ def test_pipeline_does_its_job(demo):
     _, r, _ = demo
     ident = r["identification"]
     assert ident["least_squares"]["max_rel_error"] < 0.02 and ident["output_error"]["max_rel_error"] < 0.02
+    assert ident["least_squares"]["trusted"] and ident["output_error"]["trusted"], ident
     tu = r["tuning"]
     assert tu["final_loss_models"] < 0.5 * tu["initial_loss_models"]
     assert all(x > 0 for v in tu["tuned_gains"].values() for x in v)
@@ -277,6 +278,13 @@ def test_report_from_recorded_results(tmp_path):
     text = report(r)
     assert "rose slightly after tuning" in text and "its effort term grew by" in text
     assert f"{number(r['tuning']['loss_on_true_arm']['untuned'])} -> {number(ev['total'])}" in text
+
+    # the identification checks' verdict is shown, and a distrusted estimate says so and why
+    for name in ("least_squares", "output_error"):
+        r["identification"][name].update(trusted=True, warnings=[])
+    assert "Verdict, least squares: no check found a problem." in report(r)
+    r["identification"]["output_error"].update(trusted=False, warnings=["joint 2: residual 5.1x the noise floor"])
+    assert "Verdict, output error: DO NOT TRUST AS IT IS: joint 2: residual 5.1x the noise floor" in report(r)
 
     for f in r["figures"]:  # stand-in images: the HTML twin embeds every one
         (tmp_path / f).write_bytes(_png("blue") if f.endswith(".png") else _gif())
