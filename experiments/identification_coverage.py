@@ -20,6 +20,12 @@ noise. The other cells change one thing each:
 | `sampled_torque` | a continuous-time controller; the log holds instantaneous torque samples |
 | `counts_2^12` | a 4096-count encoder |
 | `noise_0.5%`, `noise_2%` | the torque noise |
+| `controller_encoder` | the log's encoder is the one the controller reads (each seed simulated anew) |
+
+In every other cell the log's encoder is not the controller's, so nothing in the log explains
+the controller's rough torque and the log's torque-noise estimate is an upper bound (lenient
+noise floors); in `controller_encoder`, as on a robot that logs what its controller reads, it is
+the noise's own level, and the residual checks are at their strictest.
 
 For every method (`least_squares`, `output_error`, both with `identify`'s defaults) and
 parameter: the median |relative error| over the seeds, the fraction of seeds that raised a
@@ -51,7 +57,9 @@ from scarajax.references import mujoco_log  # noqa: E402
 NAMES = sj.BASE_PARAMETER_NAMES
 METHODS = ("least_squares", "output_error")
 ARM_KEY = 0
-BASE = dict(duration=10.0, rate=1000.0, torque="held", transient=False, counts=2**16, noise=0.01, move=False)
+BASE = dict(
+    duration=10.0, rate=1000.0, torque="held", transient=False, counts=2**16, noise=0.01, move=False, own_encoder=False
+)
 CELLS = {
     "steady": {},
     "transient": dict(transient=True),
@@ -62,6 +70,7 @@ CELLS = {
     "counts_2^12": dict(counts=2**12),
     "noise_0.5%": dict(noise=0.005),
     "noise_2%": dict(noise=0.02),
+    "controller_encoder": dict(own_encoder=True),
 }
 QUICK_CELLS = ("steady", "point_to_point")
 
@@ -75,21 +84,22 @@ def _reference(move: bool, duration: float):
     return ref
 
 
-def _run(p, cfg):
-    """One exact closed-loop run of the cell (angles and torque as the plant had them)."""
-    _, truth = mujoco_log(
+def _run(p, cfg, noise: float = 0.0, seed: int = 0):
+    """One closed-loop run of the cell: `(dataset, truth)`, the dataset measured through the
+    encoder the controller reads and with torque noise `noise`, the truth exact (angles and
+    torque as the plant had them)."""
+    return mujoco_log(
         p,
         duration=cfg["duration"],
         rate=cfg["rate"],
         controller="computed_torque",
         reference=_reference(cfg["move"], cfg["duration"]),
         counts_per_rev=cfg["counts"],
-        torque_noise=0.0,
+        torque_noise=noise,
         transient=cfg["transient"],
-        seed=0,
+        seed=seed,
         torque=cfg["torque"],
     )
-    return truth
 
 
 def _measure(truth, cfg, seed: int) -> sj.Dataset:
@@ -169,13 +179,14 @@ def main(
         cfg = {**BASE, **change}
         if quick:
             cfg["duration"] = min(cfg["duration"], 3.0)
-        truth = _run(p, cfg)
+        _, truth = _run(p, cfg)
         cell = dict(settings=cfg)
         for method in methods:
             t0 = time.perf_counter()
             est, std, warned, examples, levels = [], [], [], {}, []
             for s in range(n_seeds):
-                r, w = _fit(_measure(truth, cfg, s), method)
+                ds = _run(p, cfg, cfg["noise"], seed=s + 1)[0] if cfg["own_encoder"] else _measure(truth, cfg, s)
+                r, w = _fit(ds, method)
                 if r is None:
                     est.append(np.full(7, np.nan))
                     std.append(np.full(7, np.inf))
