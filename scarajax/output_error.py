@@ -51,7 +51,8 @@ def iterate(body: Callable, carry, steps: int, *, chunk: int | None = None, prog
     """`steps` iterations of `carry, (cost, step, out) = body(carry)`; returns the last carry
     and the stacked `(cost, step, out)` of the iterations (`cost`, `step`: scalars each).
 
-    The one loop of every iterative fit ([`minimize`][], output error's Levenberg-Marquardt).
+    The one loop of every iterative fit ([`minimize`][], output error's Levenberg-Marquardt):
+
     - `chunk=None`: one `lax.scan`; traceable (jit or `jax.vmap` the caller), no progress.
     - `chunk=K`: driven from Python on concrete values. One compiled program runs `k`
       iterations (`k` the largest divisor of `steps` at most `K`, so one program serves every
@@ -60,6 +61,7 @@ def iterate(body: Callable, carry, steps: int, *, chunk: int | None = None, prog
       which the persistent compilation cache would refuse to store. A `body` that is a plain
       function is closure-converted (its closed-over arrays become arguments of the program,
       not constants in it); an `eqx.Module` body keeps its compiled chunk across calls.
+
     The iterations are the same either way; with `chunk`, a `progress` only watches them (the
     results are bit-identical with and without it).
     """
