@@ -28,6 +28,12 @@ overshoot^2, float64.
   mode's steps become faster is the threshold of `mode="auto"`
   (`scarajax.tuning.FORWARD_MAX_PARAMETERS`).
 
+Also reported: the controller's traces (calls of its `__call__` under `jit`) in the first call
+and in tracing one rollout and then a batched one of the same structure under another `jit`
+(the vector field is traced once per structure, see `scarajax.simulation`), and how each
+compilation splits into tracing and lowering against XLA's compilation
+(`scarajax.tuning.COMPILE_SECONDS`), in wall and CPU seconds.
+
 quick=True: B = 4 arms, 200 steps of 5 ms, 5 optimizer steps, one feedforward size. The machine
 is shared: the figures are one run's, and the forward and reverse rows are measured in the
 same run for that reason.
@@ -35,6 +41,7 @@ same run for that reason.
 
 from __future__ import annotations
 
+import contextlib
 import platform
 import sys
 import time
@@ -64,13 +71,49 @@ def case(B: int, key: int, omega: float):
     return sj.ComputedTorque(ref, 1.1 * sj.base_parameters(p), Kp=Kp, Kd=Kd), plants
 
 
+@contextlib.contextmanager
+def counting_calls(cls):
+    """Counts the calls of `cls.__call__` while it is open (under `jit` every call is a trace of
+    the controller), restored after: a measuring harness, not a way to use the class."""
+    count, original = [0], cls.__call__
+
+    def counted(self, *args, **kwargs):
+        count[0] += 1
+        return original(self, *args, **kwargs)
+
+    cls.__call__ = counted
+    try:
+        yield count
+    finally:
+        cls.__call__ = original
+
+
+def simulate_traces(c, plants, run) -> dict:
+    """The controller's traces, and the CPU seconds, of tracing one rollout, then one batched
+    rollout of the same structure under another `jit`."""
+    out = {}
+    for name, f in (
+        ("one_rollout", lambda c: sj.simulate(sj.default_arm(), c, jnp.zeros(2), jnp.zeros(2), run).q),
+        ("batched_again", lambda c: jax.vmap(lambda p: sj.simulate(p, c, jnp.zeros(2), jnp.zeros(2), run).q)(plants)),
+    ):
+        with counting_calls(type(c)) as count:
+            cpu = time.process_time()
+            jax.jit(f).trace(c)
+            out[name] = dict(controller_traces=count[0], trace_cpu_s=time.process_time() - cpu)
+    return out
+
+
 def timed_tune(c, plants, run, steps, mode="auto", lr=0.25):
     traces = dict(tuning.TRACES)
+    split = dict(tuning.COMPILE_SECONDS)
     t, cpu = time.perf_counter(), time.process_time()
-    r = sj.tune(c, plants, LOSS, optax.adam(lr), steps=steps, q0=jnp.zeros(2), run=run, mode=mode)
+    with counting_calls(type(c)) as count:
+        r = sj.tune(c, plants, LOSS, optax.adam(lr), steps=steps, q0=jnp.zeros(2), run=run, mode=mode)
     wall, cpu = time.perf_counter() - t, time.process_time() - cpu
     traced = {k: v - traces.get(k, 0) for k, v in tuning.TRACES.items() if v != traces.get(k, 0)}
     return r, dict(
+        controller_traces=count[0],
+        compile_split={k: v - split.get(k, 0.0) for k, v in tuning.COMPILE_SECONDS.items()},
         compile_s=r.compile_seconds,
         wall_s=wall,
         cpu_s=cpu,
@@ -111,6 +154,7 @@ def main(quick: bool = False, out: str | None = None) -> dict:
     tuning.clear_cache()
     c1, plants1 = case(B, 1, 4.0)
     r1, first = timed_tune(c1, plants1, run, steps)
+    rollout_traces = simulate_traces(c1, plants1, run)
     c2, plants2 = case(B, 2, 6.0)
     _, second = timed_tune(c2, plants2, run, steps)
     r3, third = timed_tune(c1, plants1, run, steps)
@@ -131,6 +175,7 @@ def main(quick: bool = False, out: str | None = None) -> dict:
         first_call_reverse_mode=reverse,
         forward_vs_reverse_loss_max_rel=reverse_rel,  # the first call ran in forward mode
         by_parameter_count=counts,
+        rollout_traces=rollout_traces,
         forward_max_parameters=tuning.FORWARD_MAX_PARAMETERS,
         machine=dict(platform=platform.platform(), threads=_bench.threads(), jax=jax.__version__),
     )
@@ -156,6 +201,14 @@ def main(quick: bool = False, out: str | None = None) -> dict:
         f" {first['cpu_s'] - second['cpu_s']:.1f}, reverse {reverse['cpu_s'] - reverse_again['cpu_s']:.1f}"
     )
     print(f"reverse mode's loss history against the first's: max relative difference {reverse_rel:.1e}")
+    for name, r in (("first", first), ("mode='reverse'", reverse)):
+        sp = {k: r["compile_split"].get(k, 0.0) for k in ("trace", "trace_cpu", "xla", "xla_cpu")}
+        print(
+            f"{name} call's compilation: trace and lowering {sp['trace']:.2f} s ({sp['trace_cpu']:.2f} CPU),"
+            f" XLA {sp['xla']:.2f} s ({sp['xla_cpu']:.2f} CPU); controller traced {r['controller_traces']}x"
+        )
+    for name, r in rollout_traces.items():
+        print(f"tracing {name}: controller traced {r['controller_traces']}x, {r['trace_cpu_s']:.2f} CPU s")
     print(f"results in {path}")
     return results
 

@@ -535,6 +535,11 @@ _COMPILED: collections.OrderedDict = collections.OrderedDict()
 TRACES: collections.Counter = collections.Counter()
 """How many times each compiled step of this module has been traced (a step traced again is
 a step compiled again): `TRACES["gradient"]`, `TRACES["linesearch"]`, `TRACES["losses"]`."""
+COMPILE_SECONDS: collections.Counter = collections.Counter()
+"""Where this module's compilations spent their time, summed over all of them: `"trace"`
+(tracing the step and lowering it to XLA's input, wall seconds) and `"xla"` (XLA compiling
+it), each also as process CPU seconds (`"trace_cpu"`, `"xla_cpu"`), which a shared machine's
+load changes less."""
 
 
 def clear_cache() -> None:
@@ -649,9 +654,14 @@ def _compiled(fn: Callable, *args) -> tuple[Callable, float]:
     if key is not None and key in _COMPILED:
         _COMPILED.move_to_end(key)
         return _COMPILED[key], 0.0
-    t = time.perf_counter()
-    compiled = eqx.filter_jit(fn).lower(*args).compile()
+    t, cpu = time.perf_counter(), time.process_time()
+    lowered = eqx.filter_jit(fn).lower(*args)
+    t_mid, cpu_mid = time.perf_counter(), time.process_time()
+    compiled = lowered.compile()
     seconds = time.perf_counter() - t
+    COMPILE_SECONDS.update(
+        trace=t_mid - t, trace_cpu=cpu_mid - cpu, xla=time.perf_counter() - t_mid, xla_cpu=time.process_time() - cpu_mid
+    )
     if key is not None:
         _COMPILED[key] = compiled
         while len(_COMPILED) > _CACHE_SIZE:
