@@ -1,6 +1,7 @@
 """Where the gradient through rollouts wins: a tuning study across the number of parameters.
 
     python experiments/tuning_study.py [--quick] [--out DIR] [--only ct_full,adaptive] [--seeds N]
+        [--methods lbfgs,lbfgs_bounded]
 
 Four problems on the default arm, each tuned on the same B training arms (+-20 % on every
 physical parameter, up to 0.5 kg of payload, drawn per seed) and judged on held-out arms drawn
@@ -20,7 +21,9 @@ Methods, at the same budget of closed-loop rollouts on the training arms (48 eva
 the B = 16 arms, 768 rollouts): the gradient (optax Adam; L-BFGS with optax's zoom line
 search, every evaluation of its line search counted; `lbfgs_val`, L-BFGS on 12 of the 16 arms
 keeping the iterate with the lowest loss on the other 4, early stopping on a validation split,
-its validation runs counted), random search (uniform in a box of the
+its validation runs counted; `lbfgs_bounded`, L-BFGS with the gains bounded by `sj.tune`'s
+`bounds` to what the RK4 step resolves, `step_bounds`, on the computed-torque problems),
+random search (uniform in a box of the
 same unconstrained parameters: `Problem`'s box), and CMA-ES (`cma`, started at the same point
 as the gradient, in coordinates scaled by the box's half-widths). A gradient step counts as
 the B rollouts it simulates (forward and backward); wall times are reported beside. The
@@ -64,8 +67,11 @@ MOVE_LOSS = sj.TrackingError() + 1e-6 * sj.Effort() + 10.0 * sj.Overshoot()
 TASK_LOSS = sj.TrackingError() + 1e-6 * sj.Effort()
 TAU_MAX = (80.0, 40.0)
 POP = 8  # candidates per batched evaluation (random search, CMA-ES, held-out)
-METHODS = ("adam", "lbfgs", "lbfgs_val", "random_search", "cma_es")
-GRADIENT = ("adam", "lbfgs", "lbfgs_val")
+METHODS = ("adam", "lbfgs", "lbfgs_val", "lbfgs_bounded", "random_search", "cma_es")
+GRADIENT = ("adam", "lbfgs", "lbfgs_val", "lbfgs_bounded")
+BOUNDED = ("lbfgs_bounded",)  # run on the problems with step bounds (`step_bounds`) only
+STEP_BOUND = 0.5
+"""The bound on `|s| dt` for every pole `s` of the nominal closed loop (see `step_bounds`)."""
 N_VALIDATION = 4  # of the B training arms, held apart by lbfgs_val to pick its iterate
 WALL_FRACTIONS = (0.25, 0.5, 1.0)  # of Adam's wall time, where every method is judged again
 WALL_EVALS_FACTOR = 10  # the baselines' cap at equal wall time, in rollout budgets
@@ -81,9 +87,10 @@ class Problem:
     half of it on the diagonal of a log-Cholesky factor (which holds `log sqrt(K_ii)`) and
     `+-sqrt(high) / 2` on its off-diagonal entries."""
 
-    def __init__(self, name, controller, fields, free, run, loss, q0, lr, box):
+    def __init__(self, name, controller, fields, free, run, loss, q0, lr, box, bounds=None):
         self.name, self.controller, self.fields, self.free = name, controller, fields, free
         self.run, self.loss, self.q0, self.lr = run, loss, q0, lr
+        self.step_bounds = bounds  # `sj.tune`'s bounds for the bounded methods (None: not run)
         theta0 = {n: self.to_theta(n, getattr(controller, n)) for n in fields}
         self.shapes = {n: np.shape(v) for n, v in theta0.items()}
         self.x0 = self.flat(theta0)
@@ -153,6 +160,17 @@ def matrix(K):
     return np.diag(K) if K.ndim == 1 else K
 
 
+def step_bounds(dt: float) -> dict[str, tuple[float, float]]:
+    r"""Computed torque's gains that the RK4 step `dt` resolves: with the model exact the error
+    obeys $\ddot e + K_d \dot e + K_p e = 0$, whose poles have $|s| \le \max(K_d, \sqrt{K_p})$
+    (for a matrix gain, its eigenvalues), so `Kd dt <= STEP_BOUND` and `Kp dt^2 <= STEP_BOUND^2`
+    keep every pole at `|s| dt <= STEP_BOUND = 0.5`: a fifth of RK4's stability limit on the
+    negative real axis (2.79), room for the model error that scales the effective gains per arm
+    (`M_hat / M`), and an RK4 step that is accurate there (local error ~(0.5)^5 / 120 = 3e-4 of the
+    step's change). The lower bounds are far below any useful gain (0.01 s^-2, 0.01 s^-1)."""
+    return {"Kp": (1e-2, (STEP_BOUND / dt) ** 2), "Kd": (1e-2, STEP_BOUND / dt)}
+
+
 def problems(quick: bool):
     p = sj.default_arm()
     a = sj.base_parameters(p)
@@ -167,7 +185,16 @@ def problems(quick: bool):
     gains = [("ct_diag", Kp, Kd)] + ([] if quick else [("ct_full", matrix(Kp), matrix(Kd))])
     out = [
         Problem(
-            name, sj.ComputedTorque(ref, 1.1 * a, Kp=P, Kd=D), ("Kp", "Kd"), (), move_run, MOVE_LOSS, q0, 0.2, ct_box
+            name,
+            sj.ComputedTorque(ref, 1.1 * a, Kp=P, Kd=D),
+            ("Kp", "Kd"),
+            (),
+            move_run,
+            MOVE_LOSS,
+            q0,
+            0.2,
+            ct_box,
+            bounds=step_bounds(move_run.dt),
         )
         for name, P, D in gains
     ]
@@ -214,10 +241,10 @@ def problems(quick: bool):
 # The methods: each returns the parameters it holds along the run, with rollouts and seconds
 
 
-def run_gradient(pb, plants, optimizer, budget_evals, B, best_so_far=True):
-    """A gradient method through `sj.tune` for `budget_evals` evaluations of the B arms; its
-    parameters at each entry are the best so far on the training arms (`best_so_far`) or the
-    iterate itself."""
+def run_gradient(pb, plants, optimizer, budget_evals, B, best_so_far=True, bounds=None):
+    """A gradient method through `sj.tune` for `budget_evals` evaluations of the B arms (with
+    `bounds` on the gains if given); its parameters at each entry are the best so far on the
+    training arms (`best_so_far`) or the iterate itself."""
     r = sj.tune(
         pb.controller,
         plants,
@@ -228,6 +255,7 @@ def run_gradient(pb, plants, optimizer, budget_evals, B, best_so_far=True):
         run=pb.run,
         gains=pb.fields,
         free=pb.free,
+        bounds=bounds,
         max_rollouts=budget_evals * B,
     )
     xs = [pb.flat({n: pb.to_theta(n, g[n]) for n in pb.fields}) for g in r.gains_history]
@@ -360,9 +388,16 @@ def held_out(pb, test_plants, xs, B, run=None):
     return [float(v) if np.isfinite(v) else float("nan") for v in out]
 
 
-def main(quick: bool = False, out: str | None = None, only: str | None = None, seeds: int | None = None) -> dict:
+def main(
+    quick: bool = False,
+    out: str | None = None,
+    only: str | None = None,
+    seeds: int | None = None,
+    methods: str | None = None,
+) -> dict:
     """`only`: a comma-separated list of the problems to run (default all); `seeds`: how many
-    seeds (default 3, 1 quick)."""
+    seeds (default 3, 1 quick); `methods`: a comma-separated list of the methods to run (default
+    all; Adam always runs: its wall time is the equal-wall-time budget)."""
     path = out_dir("tuning_study", out)
     B, n_test, budget, n_seeds = (4, 8, 8, 1) if quick else (16, 64, 48, 3)
     seeds = list(range(n_seeds if seeds is None else seeds))
@@ -373,6 +408,12 @@ def main(quick: bool = False, out: str | None = None, only: str | None = None, s
         if unknown:
             raise ValueError(f"tuning_study: --only names {unknown}; the problems are {[pb.name for pb in chosen]}")
         chosen = [pb for pb in chosen if pb.name in names]
+    wanted = METHODS
+    if methods is not None:
+        unknown = sorted(set(methods.split(",")) - set(METHODS))
+        if unknown:
+            raise ValueError(f"tuning_study: --methods names {unknown}; the methods are {list(METHODS)}")
+        wanted = [m for m in METHODS if m == "adam" or m in methods.split(",")]
     checkpoints = [budget // 4, budget // 2, budget]
     p = sj.default_arm()
     test_plants_all = sj.sample_plants(p, UNCERTAINTY, jax.random.key(1000), n_test)
@@ -390,17 +431,24 @@ def main(quick: bool = False, out: str | None = None, only: str | None = None, s
     )
     for pb in chosen:
         print(f"--- {pb.name}: {pb.dim} parameters", flush=True)
-        rec = dict(dim=pb.dim, methods={m: [] for m in METHODS})
+        methods = [m for m in wanted if pb.step_bounds is not None or m not in BOUNDED]
+        rec = dict(dim=pb.dim, methods={m: [] for m in methods}, bounds=pb.step_bounds)
         for seed in seeds:
             plants = sj.sample_plants(p, UNCERTAINTY, jax.random.key(seed), B)
             runs = {"adam": run_gradient(pb, plants, optax.adam(pb.lr), budget, B)}
             # equal wall time: the baselines go on past the rollout budget for as long as Adam
             # took (compilation excluded), up to WALL_EVALS_FACTOR times the budget
             wall = runs["adam"]["seconds"][-1]
-            runs["lbfgs"] = run_gradient(pb, plants, optax.lbfgs(), budget, B)
-            runs["lbfgs_val"] = run_validated(pb, plants, optax.lbfgs(), budget, B, N_VALIDATION if B > 4 else 1)
+            if "lbfgs" in methods:
+                runs["lbfgs"] = run_gradient(pb, plants, optax.lbfgs(), budget, B)
+            if "lbfgs_val" in methods:
+                n_val = N_VALIDATION if B > 4 else 1
+                runs["lbfgs_val"] = run_validated(pb, plants, optax.lbfgs(), budget, B, n_val)
+            if "lbfgs_bounded" in methods:
+                runs["lbfgs_bounded"] = run_gradient(pb, plants, optax.lbfgs(), budget, B, bounds=pb.step_bounds)
             for kind in ("random_search", "cma_es"):
-                runs[kind] = run_population(pb, plants, budget, seed, kind, wall, WALL_EVALS_FACTOR * budget)
+                if kind in methods:
+                    runs[kind] = run_population(pb, plants, budget, seed, kind, wall, WALL_EVALS_FACTOR * budget)
             for m, r in runs.items():
                 # held-out loss of the parameters held at each checkpoint budget of rollouts,
                 # and at a quarter, a half and all of Adam's wall time (-1: the starting point)
@@ -441,9 +489,9 @@ def main(quick: bool = False, out: str | None = None, only: str | None = None, s
             # held-out arms with half the RK4 step; a loss that changes is the integrator's
             # (gains past what the step resolves), not the arm's
             fine = dataclasses.replace(pb.run, dt=pb.run.dt / 2, save_every=2 * pb.run.save_every)
-            finals = [rec["methods"][m][-1] for m in METHODS]
-            xs_final = [runs[m]["x"][last(runs[m]["rollouts"], budget * B)] for m in METHODS]
-            for m, e, v in zip(METHODS, finals, held_out(pb, test_plants_all, xs_final, B, run=fine), strict=True):
+            finals = [rec["methods"][m][-1] for m in methods]
+            xs_final = [runs[m]["x"][last(runs[m]["rollouts"], budget * B)] for m in methods]
+            for m, e, v in zip(methods, finals, held_out(pb, test_plants_all, xs_final, B, run=fine), strict=True):
                 e["held_out_half_dt"] = v
                 print(
                     f"{pb.name:12s} seed {seed} {m:14s} held-out with dt/2 {v:10.4g}"
@@ -468,24 +516,27 @@ def main(quick: bool = False, out: str | None = None, only: str | None = None, s
                 any_diverged=any(e["diverged"] for e in entries),
             )
         rec["summary"] = summary
-        grad_best = min(summary[m]["held_out_final_mean"] for m in GRADIENT)
-        base_best = min(summary[m]["held_out_final_mean"] for m in ("random_search", "cma_es"))
+        grads = [m for m in GRADIENT if m in summary]
+        bases = [m for m in ("random_search", "cma_es") if m in summary]
         rec["winner"] = min(summary, key=lambda m: summary[m]["held_out_final_mean"])
-        rec["gradient_over_best_baseline"] = grad_best / base_best
-        rec["gradient_wins"] = bool(grad_best < base_best)
-        # per seed too: the best gradient method against the best baseline of the same seed
-        per_seed = [
-            min(summary[m]["held_out_final_per_seed"][i] for m in GRADIENT)
-            < min(summary[m]["held_out_final_per_seed"][i] for m in ("random_search", "cma_es"))
-            for i in range(len(seeds))
-        ]
-        rec["gradient_wins_per_seed"] = per_seed
-        # at equal wall time (Adam's): every method's held-out loss where Adam's run ended
-        at_wall = {m: summary[m]["held_out_at_wall_mean"][-1] for m in METHODS}
+        at_wall = {m: summary[m]["held_out_at_wall_mean"][-1] for m in methods}
         rec["winner_at_wall"] = min(at_wall, key=at_wall.get)
-        rec["gradient_wins_at_wall"] = bool(
-            min(at_wall[m] for m in GRADIENT) < min(at_wall["random_search"], at_wall["cma_es"])
-        )
+        if bases:  # (none with --methods naming gradient methods only: no verdict)
+            grad_best = min(summary[m]["held_out_final_mean"] for m in grads)
+            base_best = min(summary[m]["held_out_final_mean"] for m in bases)
+            rec["gradient_over_best_baseline"] = grad_best / base_best
+            rec["gradient_wins"] = bool(grad_best < base_best)
+            # per seed too: the best gradient method against the best baseline of the same seed
+            rec["gradient_wins_per_seed"] = [
+                min(summary[m]["held_out_final_per_seed"][i] for m in grads)
+                < min(summary[m]["held_out_final_per_seed"][i] for m in bases)
+                for i in range(len(seeds))
+            ]
+            # at equal wall time (Adam's): every method's held-out loss where Adam's run ended
+            rec["gradient_wins_at_wall"] = bool(min(at_wall[m] for m in grads) < min(at_wall[m] for m in bases))
+        else:
+            rec.update(gradient_over_best_baseline=None, gradient_wins=None, gradient_wins_per_seed=None)
+            rec["gradient_wins_at_wall"] = None
         results["problems"][pb.name] = rec
 
     figures = plot(results, path, checkpoints, B)
@@ -499,10 +550,10 @@ def main(quick: bool = False, out: str | None = None, only: str | None = None, s
     print(f"{'problem':12s} {'dim':>4s} {head}  winner   grad/best-baseline")
     for name, r in results["problems"].items():
         s = r["summary"]
-        cells = " ".join(f"{s[m]['held_out_final_mean']:14.4g}" for m in METHODS)
+        cells = " ".join(f"{s[m]['held_out_final_mean']:14.4g}" if m in s else f"{'-':>14s}" for m in METHODS)
         print(
             f"{name:12s} {r['dim']:4d} {r['initial_held_out']:14.4g} {cells}  {r['winner']:8s} "
-            f"{r['gradient_over_best_baseline']:.3f}"
+            + ("-" if r["gradient_over_best_baseline"] is None else f"{r['gradient_over_best_baseline']:.3f}")
         )
     print("\nheld-out loss (mean over seeds) at equal wall time: Adam's, compilation excluded")
     print(f"{'problem':12s} {'wall s':>7s} " + " ".join(f"{m:>22s}" for m in METHODS) + "  winner")
@@ -510,14 +561,25 @@ def main(quick: bool = False, out: str | None = None, only: str | None = None, s
         s = r["summary"]
         wall = np.mean([e["wall_budget_s"] for e in r["methods"]["adam"]])
         cells = " ".join(
-            f"{s[m]['held_out_at_wall_mean'][-1]:11.4g} ({s[m]['rollouts_at_wall_mean']:6.0f} r)" for m in METHODS
+            f"{s[m]['held_out_at_wall_mean'][-1]:11.4g} ({s[m]['rollouts_at_wall_mean']:6.0f} r)"
+            if m in s
+            else f"{'-':>22s}"
+            for m in METHODS
         )
         print(f"{name:12s} {wall:7.1f} {cells}  {r['winner_at_wall']}")
+    print("\nthe resolution check: held-out loss (mean over seeds) of the final gains with dt, and with dt/2")
+    print(f"{'problem':12s} " + " ".join(f"{m:>22s}" for m in METHODS))
+    for name, r in results["problems"].items():
+        s = r["summary"]
+        cells = " ".join(
+            f"{s[m]['held_out_final_mean']:10.4g} / {s[m]['held_out_half_dt_mean']:9.4g}" if m in s else f"{'-':>22s}"
+            for m in METHODS
+        )
+        print(f"{name:12s} {cells}")
+    summaries = [r["summary"] for r in results["problems"].values()]
     print(
         f"{'wall s':32s} "
-        + " ".join(
-            f"{np.mean([r['summary'][m]['wall_s_mean'] for r in results['problems'].values()]):14.1f}" for m in METHODS
-        )
+        + " ".join(f"{np.mean([s[m]['wall_s_mean'] for s in summaries if m in s]):14.1f}" for m in METHODS)
         + "  (mean over problems, compilation excluded)"
     )
     print(f"results in {path}")
@@ -528,7 +590,7 @@ def plot(results, path, checkpoints, B):
     probs = results["problems"]
     fig, axes = plt.subplots(2, len(probs), figsize=(4.2 * len(probs), 7), squeeze=False)
     for j, (name, r) in enumerate(probs.items()):
-        for m in METHODS:
+        for m in r["methods"]:
             entries = r["methods"][m]
             ho = np.mean([e["held_out"] for e in entries], axis=0)
             ro = np.mean([e["held_out_rollouts"] for e in entries], axis=0)
@@ -556,5 +618,6 @@ if __name__ == "__main__":
     cli(
         main,
         option("--only", default=None, help="comma-separated problems to run (default: all)"),
+        option("--methods", default=None, help="comma-separated methods to run (default: all; adam always runs)"),
         option("--seeds", type=int, default=None, help="number of seeds (default 3; 1 with --quick)"),
     )
