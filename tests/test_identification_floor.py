@@ -99,6 +99,16 @@ def test_a_torque_gain_error_is_flagged(log7):
 
 
 @pytest.mark.slow
+def test_unmodelled_coulomb_friction_is_flagged(log7):
+    """Coulomb friction of 2 % of each joint's RMS torque, which the model has no term for."""
+    ds, truth = log7
+    tau = np.asarray(ds.tau)
+    coulomb = 0.02 * np.sqrt(np.mean(tau**2, axis=0)) * np.sign(truth["qd"])
+    r = _quiet(ds.replace(tau=tau + coulomb))
+    assert any("what the log's noise leaves" in w for w in r.warnings), r.warnings
+
+
+@pytest.mark.slow
 def test_a_one_sample_torque_delay_is_flagged(log7):
     ds, _ = log7
     tau = np.asarray(ds.tau)
