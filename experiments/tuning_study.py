@@ -579,7 +579,12 @@ def main(
     summaries = [r["summary"] for r in results["problems"].values()]
     print(
         f"{'wall s':32s} "
-        + " ".join(f"{np.mean([s[m]['wall_s_mean'] for s in summaries if m in s]):14.1f}" for m in METHODS)
+        + " ".join(
+            f"{np.mean([s[m]['wall_s_mean'] for s in summaries if m in s]):14.1f}"
+            if any(m in s for s in summaries)
+            else f"{'-':>14s}"
+            for m in METHODS
+        )
         + "  (mean over problems, compilation excluded)"
     )
     print(f"results in {path}")
