@@ -1,18 +1,23 @@
 """Progress of output error (`OutputErrorOptions.progress`, `reporting_progress`, the lines of
-`scarajax identify --method output_error` on stderr): reported every iteration, in order, and
-the fit's results are the same with and without it."""
+`scarajax identify --method output_error` on stderr): reported every iteration, in order; the
+fit's results are the same with and without it, and the same (to rounding) as the pure fit's
+one program; no program of a reporting fit escapes the persistent compilation cache."""
 
 import contextlib
 import io
 import json
+import os
+import subprocess
+import sys
 
+import equinox as eqx
 import jax
 import numpy as np
 import pytest
 
 import scarajax as sj
 from scarajax.cli import PROGRESS_SECONDS, main
-from scarajax.output_error import output_error_fit_jit, reporting_progress
+from scarajax.output_error import output_error_fit, output_error_fit_jit, reporting_progress
 
 
 def _run(argv):
@@ -120,3 +125,72 @@ def _assert_same(a, b, where="results"):
         assert a == pytest.approx(b, rel=_RTOL_RUNS, abs=1e-300), where
     else:
         assert a == b, where
+
+
+# The fit driven from Python (its stages and chunks compiled apart) and the pure fit (one
+# program) run the same arithmetic; XLA may fuse the two programs differently, so they are
+# compared to rounding (on CPU they agreed to the bit on the logs tried).
+_RTOL_PROGRAMS = 1e-10
+
+
+@pytest.mark.slow  # four output-error fits compile (driven and pure, two settings)
+@pytest.mark.parametrize(
+    "settings",
+    [dict(residual_model="input_noise"), dict(residual_model="white", optimizer="adam")],
+    ids=["levenberg_marquardt_input_noise", "adam_white"],
+)
+def test_driven_fit_is_the_pure_fit(settings):
+    """A random arm's noisy log: the fit `identify` runs (stages and chunks driven from Python,
+    a hook watching) gives the pure, one-program fit's numbers, for the structured
+    Levenberg-Marquardt and for an optax optimizer; the hook sees every iteration."""
+    import optax
+
+    keys = jax.random.split(jax.random.key(11), 3)
+    _, _, ds = sj.excitation_experiment(1.0, keys[0], keys[1], arm=sj.random_arm(keys[2]))
+    a0 = sj.identify(ds, "least_squares", on_unidentifiable="warn").a
+    if settings.get("optimizer") == "adam":
+        settings = dict(settings, optimizer=optax.adam(1e-3))
+    options = sj.OutputErrorOptions(steps=5, torque_hold="zoh", segment=100, **settings)
+    calls = []
+    with reporting_progress(lambda *args: calls.append(args)):
+        driven = output_error_fit_jit(ds, a0, dt=float(ds.dt), options=options)
+    pure = eqx.filter_jit(output_error_fit)(ds, a0, dt=float(ds.dt), options=options)
+    assert [c[:2] for c in calls] == [(k, 5) for k in range(1, 6)]
+    for name, v in pure.items():
+        np.testing.assert_allclose(driven[name], v, rtol=_RTOL_PROGRAMS, atol=1e-300, err_msg=name)
+
+
+_CACHE_RUN = """
+import json, sys
+import jax
+events = []
+jax.monitoring.register_event_listener(lambda name, **kw: events.append(name))
+from scarajax.cli import main
+rc = main(sys.argv[1:])
+hits = events.count("/jax/compilation_cache/cache_hits")
+compiled = events.count("/jax/compilation_cache/compile_requests_use_cache") - hits
+print(json.dumps(dict(rc=rc, hits=hits, compiled=compiled)), file=sys.stderr)
+"""
+
+
+@pytest.mark.slow  # scarajax identify --method output_error twice, each in a fresh process
+def test_a_second_run_loads_the_fit_from_the_cache(tmp_path):
+    """`SCARAJAX_CACHE=DIR scarajax identify --data LOG --method output_error` (progress on)
+    twice, each in a fresh process: the second compiles nothing, every program (the fit's
+    stages and chunks among them) loads from the cache, and the progress lines still come."""
+    keys = jax.random.split(jax.random.key(2), 3)
+    _, _, ds = sj.excitation_experiment(0.6, keys[0], keys[1], arm=sj.random_arm(keys[2]))
+    ds.to_csv(tmp_path / "log.csv")
+    script = tmp_path / "run.py"
+    script.write_text(_CACHE_RUN)
+    env = {k: v for k, v in os.environ.items() if not k.startswith("JAX_")}  # not the test suite's cache
+    env["SCARAJAX_CACHE"] = str(tmp_path / "cache")
+    argv = [sys.executable, str(script), "identify", "--data", str(tmp_path / "log.csv"), "--method", "output_error"]
+    runs = []
+    for _ in range(2):
+        done = subprocess.run([*argv, "--steps", "4"], capture_output=True, text=True, env=env, timeout=900)
+        assert done.returncode == 0, done.stderr
+        assert "output error: iteration   4/4" in done.stderr, done.stderr
+        runs.append(json.loads(done.stderr.strip().splitlines()[-1]))
+    assert runs[0]["compiled"] > 0, runs
+    assert runs[1]["compiled"] == 0 and runs[1]["hits"] >= runs[0]["compiled"], runs
