@@ -20,7 +20,15 @@ warnings raised (recorded with `warnings.catch_warnings`) and any exception (its
 - `f_absurd_cell`: the steady log written as CSV with one torque cell set to 1e300, read back;
   `f_absurd_cell_in_memory`: the same cell set in the `Dataset` itself (`replace`);
   `f_large_cell`: one cell at 1e6 N m instead;
-- `g_steady_250hz`, `g_steady_100hz`: the steady MuJoCo log at 250 Hz and 100 Hz.
+- `g_steady_250hz`, `g_steady_100hz`: the steady MuJoCo log at 250 Hz and 100 Hz;
+- `h_ct_clean`: MuJoCo, random arm 1 under a digital computed-torque loop that reads the
+  logged encoder, tracking an optimized excitation, 1 kHz; then the same log with a model
+  error that no standard error can cover: `h_ct_gain_2pct` (joint 1's torque sensor 2 % high),
+  `h_ct_delay_1_sample` (the torque logged one sample late), `h_ct_coulomb_2pct` (Coulomb
+  friction of 2 % of each joint's RMS torque, which the model has no term for). Each must carry
+  a warning.
+
+`--cases PREFIX[,PREFIX]` runs only the cases whose names start so (`--cases h`).
 
 `--quick` (a smoke test) runs only `c`, `e_at_rest` and `f_absurd_cell`, with 2 s logs; each
 `identify` call compiles anew, about 10 s for least squares and 30 s for output error.
@@ -39,7 +47,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import jax  # noqa: E402
 import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
-from _common import cli, out_dir, periodic_reference, write_json  # noqa: E402
+from _common import cli, option, out_dir, periodic_reference, write_json  # noqa: E402
 
 import scarajax as sj  # noqa: E402
 import scarajax.cli  # noqa: E402
@@ -188,12 +196,37 @@ def _print_case(name, case):
             print(f"   {'':<22}warning: {w[:300]}")
 
 
-def main(quick: bool = False, out: str | None = None) -> dict:
+def _computed_torque_log(seconds: float, seed: int):
+    """`(dataset, truth)`: random arm 1 in MuJoCo under a digital computed-torque loop reading
+    the logged encoder, tracking an optimized excitation."""
+    exc = sj.random_excitation(jax.random.key(1), q_center=(0.3, 0.6), scale=0.35)
+    ref, _ = sj.optimize_excitation(exc, duration=seconds)
+    p = sj.random_arm(jax.random.key(1))
+    return mujoco_log(
+        p, duration=seconds, controller="computed_torque", reference=ref, counts_per_rev=COUNTS,
+        torque_noise=TORQUE_NOISE, seed=seed,
+    )  # fmt: skip
+
+
+def _model_error(seconds: float, kind: str):
+    ds, truth = _computed_torque_log(seconds, 11)
+    tau = np.asarray(ds.tau)
+    if kind == "gain":
+        tau = tau * np.array([1.02, 1.0])
+    elif kind == "delay":
+        tau = np.concatenate([tau[:1], tau[:-1]])
+    elif kind == "coulomb":
+        tau = tau + 0.02 * np.sqrt(np.mean(tau**2, axis=0)) * np.sign(truth["qd"])
+    return ds.replace(tau=tau), {}
+
+
+def main(quick: bool = False, out: str | None = None, cases_only: str | None = None) -> dict:
     path = out_dir("identification_cases", out)
     seconds = 2.0 if quick else 10.0
     p_rand = sj.random_arm(jax.random.key(ARM_KEY))
     a_rand = np.asarray(sj.base_parameters(p_rand), float)
     a_default = np.asarray(sj.base_parameters(sj.default_arm()), float)
+    a_ct = np.asarray(sj.base_parameters(sj.random_arm(jax.random.key(1))), float)
     mj = dict(duration=seconds, counts_per_rev=COUNTS, torque_noise=TORQUE_NOISE, seed=SEED)
     cases = {}
     with tempfile.TemporaryDirectory() as tmp:
@@ -229,9 +262,18 @@ def main(quick: bool = False, out: str | None = None) -> dict:
              a_rand, lambda: (steady_log(250.0), {})),
             ("g_steady_100hz", f"the steady MuJoCo log at 100 Hz, {seconds:g} s",
              a_rand, lambda: (steady_log(100.0), {})),
+            ("h_ct_clean", f"MuJoCo, random arm 1, computed torque reading the logged encoder, 1 kHz, {seconds:g} s",
+             a_ct, lambda: _model_error(seconds, "none")),
+            ("h_ct_gain_2pct", "the same log, joint 1's torque 2 % high",
+             a_ct, lambda: _model_error(seconds, "gain")),
+            ("h_ct_delay_1_sample", "the same log, the torque logged one sample late",
+             a_ct, lambda: _model_error(seconds, "delay")),
+            ("h_ct_coulomb_2pct", "the same log plus Coulomb friction of 2 % of each joint's RMS torque",
+             a_ct, lambda: _model_error(seconds, "coulomb")),
         ]  # fmt: skip
+        prefixes = tuple(cases_only.split(",")) if cases_only else None
         for name, description, a_true, make in specs:
-            if quick and name not in QUICK_CASES:
+            if quick and name not in QUICK_CASES or prefixes and not name.startswith(prefixes):
                 continue
             case = dict(description=description, a_true=a_true.tolist())
             try:
@@ -256,4 +298,4 @@ def main(quick: bool = False, out: str | None = None) -> dict:
 
 
 if __name__ == "__main__":
-    cli(main)
+    cli(main, option("--cases", dest="cases_only", default=None, help="comma-separated name prefixes (default: all)"))
