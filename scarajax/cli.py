@@ -792,6 +792,28 @@ def _plot_run(tr, path, title) -> None:
     print(f"figure written to {path}")
 
 
+def _bounds_of(items: list[str] | None) -> dict[str, tuple[float, float]] | None:
+    """`--bound GAIN=LOW:HIGH` (repeated) as `tune`'s `bounds`; a `ValueError` naming the flag."""
+    from .files import parse_number
+
+    if not items:
+        return None
+    out = {}
+    for text in items:
+        name, eq, span = text.partition("=")
+        lo, colon, hi = span.partition(":")
+        try:
+            pair = (parse_number(lo), parse_number(hi))
+        except ValueError:
+            pair = None
+        if not (eq and colon and name.strip()) or pair is None:
+            raise ValueError(f"--bound must be GAIN=LOW:HIGH with numbers (e.g. Kd=1:500); got {text!r}")
+        if name.strip() in out:
+            raise ValueError(f"--bound names {name.strip()} twice")
+        out[name.strip()] = pair
+    return out
+
+
 def _cmd_tune(args: argparse.Namespace) -> int:
     import jax
     import jax.numpy as jnp
@@ -804,6 +826,7 @@ def _cmd_tune(args: argparse.Namespace) -> int:
     if args.controller not in TUNABLE:
         raise ValueError(f"--controller must be one of {TUNABLE} for tune; got {args.controller!r}")
     _guard(args, inputs={"--model": args.model}, outputs={"--out": (args.out, "json")})
+    bounds = _bounds_of(args.bound)
     if args.quick:
         _quick_horizon(args)
         args.steps = min(args.steps, 5)
@@ -843,6 +866,7 @@ def _cmd_tune(args: argparse.Namespace) -> int:
         alpha=args.alpha,
         truncate=args.truncate,
         clip_norm=args.clip,
+        bounds=bounds,
         progress=progress,
     )
     print(f"loss {r.initial_loss:.5g} -> {r.final_loss:.5g} in {r.seconds:.1f} s (+ {r.compile_seconds:.1f} s compile)")
@@ -854,7 +878,7 @@ def _cmd_tune(args: argparse.Namespace) -> int:
     if args.out:
         used = _used(args, c, a_hat)
         used["initial_gains"] = used.pop("gains")
-        d = dict(controller=args.controller, finite=finite, **r.as_dict())
+        d = dict(controller=args.controller, finite=finite, bounds=bounds, **r.as_dict())
         d["provenance"] = _provenance(args, {"--model": args.model}, **used)
         _write_json(args.out, d)
     return 0 if finite else EXIT_DIVERGED
@@ -1179,6 +1203,13 @@ def build_parser() -> argparse.ArgumentParser:
     tun.add_argument("--overshoot", type=_real_arg, default=10.0, help="weight of the overshoot penalty (default 10)")
     tun.add_argument("--truncate", type=_int_arg, default=None, help="truncated backpropagation: steps per segment")
     tun.add_argument("--clip", type=_real_arg, default=None, help="clip the gradient to this norm")
+    tun.add_argument(
+        "--bound",
+        action="append",
+        default=None,
+        metavar="GAIN=LOW:HIGH",
+        help="keep a tuned gain (a matrix gain's eigenvalues) strictly inside LOW..HIGH, e.g. Kd=1:500 (repeatable)",
+    )
     tun.set_defaults(func=_cmd_tune, save_every=5)
 
     mc = sub.add_parser(

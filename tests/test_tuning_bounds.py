@@ -185,3 +185,38 @@ def test_a_matrix_gain_takes_scalar_bounds_on_its_eigenvalues(setup):
         tune(cm, p, optax.adam(0.1), 1, bounds={"Kp": (np.ones(2), 50.0)})
     with pytest.raises(ValueError, match=r"gain Kp starts outside its bounds: its eigenvalues \[25.0, 25.0\]"):
         tune(cm, p, optax.adam(0.1), 1, bounds={"Kp": (30.0, 50.0)})
+
+
+@pytest.mark.parametrize(
+    "bound, words",
+    [
+        ("Kd=5", ["--bound", "GAIN=LOW:HIGH", "'Kd=5'"]),
+        ("Kd=a:b", ["--bound", "'Kd=a:b'"]),
+        ("Ki=1:5", ["'Ki'", "not among the tuned gains"]),
+        ("Kd=5:2", ["bounds['Kd']", "low < high"]),
+    ],
+)
+def test_scarajax_tune_refuses_a_bad_bound_by_name(tmp_path, monkeypatch, capsys, bound, words):
+    from scarajax import cli
+
+    monkeypatch.chdir(tmp_path)
+    assert cli.main(["tune", "--quick", "--bound", bound]) == 2
+    err = capsys.readouterr().err
+    for w in words:
+        assert w in err, (w, err)
+
+
+@pytest.mark.slow  # compiles a tuning step
+def test_scarajax_tune_keeps_the_gains_inside_its_bounds(tmp_path, monkeypatch):
+    import json
+
+    from scarajax import cli
+
+    monkeypatch.chdir(tmp_path)
+    argv = ["tune", "--quick", "--bound", "Kd=1:25", "--bound", "Kp=10:150", "--out", "b.json"]
+    assert cli.main(argv) == 0
+    d = json.loads((tmp_path / "b.json").read_text())
+    assert d["bounds"] == {"Kd": [1.0, 25.0], "Kp": [10.0, 150.0]}
+    for n, (lo, hi) in d["bounds"].items():
+        assert all(lo < g < hi for g in d["gains"][n]), (n, d["gains"][n])
+    assert d["final_loss"] < d["initial_loss"]
