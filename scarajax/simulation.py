@@ -509,17 +509,22 @@ class _StaticKey:
 
 
 def _traced_once(fn: Callable) -> Callable:
-    """`fn` with its trace reused wherever it is called again on inputs of the same structure.
+    """`fn` with its trace reused wherever it is called again, within one run, on inputs of the
+    same structure.
 
     Why: the closed-loop vector field (the controller and the dynamics) is traced by diffrax
     once to check the term, once per RK4 stage in its shape probe of the step and once per stage
     in the step itself: nine traces of the same function per solve (measured: ten traces of the
-    controller per rollout with the saved torques), and as many again in every other rollout of
-    the same structure (the tuning step, a demo's runs). Called through a module-level
-    `jax.jit` with `inline=True`, it is traced once per structure (JAX caches the trace by the
-    function, the static part and the abstract values of the arrays) and its equations are
-    copied into the enclosing trace, so the program, and every number, is the one traced
-    inline. Inputs whose non-array part cannot be hashed are traced as before.
+    controller per rollout with the saved torques). Called through a `jax.jit` with
+    `inline=True`, it is traced once per structure (JAX caches the trace by the function, the
+    static part and the abstract values of the arrays) and its equations are copied into the
+    enclosing trace, so the program, and every number, is the one traced inline. Inputs whose
+    non-array part cannot be hashed are traced as before.
+
+    Each run makes its own (`_run_continuous`, `_run_sampled`), so that the cache lives only as
+    long as one trace of the run: a module-level one reused traces across runs whose static
+    parts compare equal but behave differently (a function reading a global that changed, a
+    mutated object a controller holds, a static `-0.0` after `0.0`) and returned stale results.
     """
 
     def staged(key, dynamic):
@@ -560,9 +565,6 @@ def _field(t, cols, plant, controller, tau_max, max_state, layout: _Layout):
     return (*cols[2:4], *(jnp.where(ok, v, jnp.zeros_like(v)) for v in dy))
 
 
-_field_traced_once = _traced_once(_field)
-
-
 def _plant_field(x, args, max_state):
     """The held-torque plant of a sampled-data interval, on its state split in its four
     components as in continuous mode (see `_Layout`)."""
@@ -572,14 +574,12 @@ def _plant_field(x, args, max_state):
     return tuple(jnp.where(ok, v, jnp.zeros_like(v)) for v in (v1, v2, qdd[0], qdd[1]))
 
 
-_plant_field_traced_once = _traced_once(_plant_field)
-
-
-def _continuous_field(plant, controller, tau_max, max_state, layout: _Layout):
-    """The closed-loop vector field of one arm, on its split state (traced once per structure)."""
+def _continuous_field(plant, controller, tau_max, max_state, layout: _Layout, field: Callable = _field):
+    """The closed-loop vector field of one arm, on its split state (`field`: `_field`, or the
+    run's `_traced_once(_field)`)."""
 
     def f(t, cols, args=None):
-        return _field_traced_once(t, cols, plant, controller, tau_max, max_state, layout)
+        return field(t, cols, plant, controller, tau_max, max_state, layout)
 
     return f
 
@@ -588,10 +588,6 @@ def _post_of(plant, controller, tau_max, t, y):
     q, qd, z = y
     tau, _ = controller(t, q, qd, z)
     return _saturate(tau, tau_max), controller.diagnostics(t, q, qd, z)
-
-
-_post = _traced_once(_post_of)
-"""Torque and diagnostics at a saved (continuous-mode) state (traced once per structure)."""
 
 
 class _Integration(NamedTuple):
@@ -850,8 +846,10 @@ def _run_continuous(plant, controller, y0, batch, run: RunConfig, how: _Integrat
     lead = () if batch is None else (batch[1],)
     layout = _Layout.of(y0, len(lead))
 
+    field, post_of = _traced_once(_field), _traced_once(_post_of)  # traced once in this run
+
     def vf_single(t, cols, p, c):
-        return _continuous_field(p, c, tau_max, max_state, layout)(t, cols)
+        return _continuous_field(p, c, tau_max, max_state, layout, field)(t, cols)
 
     if batch is None:
         vf = lambda t, y, args: vf_single(t, y, plant, controller)  # noqa: E731
@@ -863,7 +861,7 @@ def _run_continuous(plant, controller, y0, batch, run: RunConfig, how: _Integrat
     ys = layout.merge(ys, (run.horizon.n_saves + 1, *lead))
 
     def post(p, c, yy):
-        return jax.vmap(lambda t, y: _post(p, c, tau_max, t, y))(ts, yy)
+        return jax.vmap(lambda t, y: post_of(p, c, tau_max, t, y))(ts, yy)
 
     if batch is None:
         tau, info = post(plant, controller, ys)
@@ -938,8 +936,10 @@ def _solve_sampled(plant, controller, y0, batch, run: RunConfig, how: _Integrati
     else:
         max_steps_sampled = 4 if isinstance(stepsize_controller, diffrax.ConstantStepSize) else 4096
 
+    plant_field_once = _traced_once(_plant_field)  # traced once in this run
+
     def plant_field(t, x, args):
-        return _plant_field_traced_once(x, args, max_state)
+        return plant_field_once(x, args, max_state)
 
     def sample(p, c, idx, t, k, y, q_prev):
         """One controller sample and one plant interval for one arm."""

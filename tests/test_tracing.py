@@ -1,6 +1,7 @@
-"""The closed-loop vector field is traced once per structure: a rollout traces its controller
-twice (the field and the saved torques) instead of once per diffrax probe and RK4 stage, a
-second rollout of the same structure not at all, and the numbers are the ones traced inline."""
+"""The closed-loop vector field is traced once per run: a rollout traces its controller twice
+(the field and the saved torques) instead of once per diffrax probe and RK4 stage, the numbers
+are the ones traced inline, and a later run never reuses an earlier run's trace (a controller
+whose behaviour changed between runs while its static part compares equal)."""
 
 import equinox as eqx
 import jax
@@ -51,18 +52,18 @@ def final_angle(p, c):
     return eqx.filter_jit(lambda p, c: sj.simulate(p, c, jnp.zeros(2), jnp.zeros(2), t1=T1, dt=DT).q[-1])(p, c)
 
 
-def test_a_rollout_traces_its_controller_twice_and_a_second_one_never():
+def test_a_rollout_traces_its_controller_twice():
     p = sj.default_arm()
     TRACES["n"] = 0
     c = CountingPD(jnp.array([40.0, 30.0]), jnp.array([6.0, 5.0]))
     q1 = final_angle(p, c)
     assert TRACES["n"] == 2  # the vector field (all probes and stages) and the saved torques
     q2 = final_angle(sj.random_arm(jax.random.key(3)), CountingPD(jnp.array([20.0, 10.0]), jnp.array([3.0, 2.0])))
-    assert TRACES["n"] == 2  # another jit, other values, the same structure: no trace
-    assert not np.allclose(q1, q2)  # the values are data, not baked into the cached trace
-    # a static field is structure: another value is traced anew and acts
+    assert TRACES["n"] == 4  # another run: traced anew (its own cache), twice
+    assert not np.allclose(q1, q2)
+    # a static field acts
     q3 = final_angle(p, CountingPD(c.Kp, c.Kd, sign=-1.0))
-    assert TRACES["n"] == 4 and not np.allclose(q1, q3)
+    assert TRACES["n"] == 6 and not np.allclose(q1, q3)
     # an unhashable static part is traced as before (once per probe and stage) and works
     TRACES["n"] = 0
     c = UnhashablePD(jnp.array([40.0, 30.0]), Unhashable([0.5, -0.3]))
@@ -70,10 +71,58 @@ def test_a_rollout_traces_its_controller_twice_and_a_second_one_never():
     assert TRACES["n"] > 2 and np.all(np.isfinite(q4))
 
 
+DAMPING = {"d": 3.0}
+
+
+def damping(qd):
+    return DAMPING["d"] * qd
+
+
+class LawPD(Controller):
+    """A PD law whose damping is a plain function: a static leaf whose behaviour can change."""
+
+    law: object = eqx.field(static=True)
+
+    def __call__(self, t, q, qd, z):
+        return 40.0 * (jnp.array([0.5, -0.3]) - q) - self.law(qd), z
+
+
+@pytest.mark.parametrize("static", [False, True])
+def test_a_later_run_never_reuses_a_stale_trace(static):
+    """The same controller, its damping function reading a setting changed between two runs, or
+    a static 0.0 then -0.0 (equal, yet `copysign` tells them apart): each run gives what a run
+    traced afresh gives (a cache shared across runs returned the first run's numbers)."""
+    p = sj.default_arm()
+
+    def run(c):
+        return np.asarray(sj.simulate(p, c, jnp.zeros(2), jnp.zeros(2), t1=T1, dt=DT).q[-1])
+
+    if not static:
+        c = LawPD(damping)
+        DAMPING["d"] = 3.0
+        first = run(c)
+        DAMPING["d"] = 12.0
+        second = run(c)
+        fresh = run(LawPD(lambda qd: 12.0 * qd))
+    else:
+
+        class Signed(CountingPD):
+            def __call__(self, t, q, qd, z):
+                tau, z = super().__call__(t, q, qd, z)
+                return tau + jnp.copysign(5.0, self.sign), z
+
+        first = run(Signed(jnp.array([40.0, 30.0]), jnp.array([6.0, 5.0]), sign=0.0))
+        second = run(Signed(jnp.array([40.0, 30.0]), jnp.array([6.0, 5.0]), sign=-0.0))
+        fresh = np.asarray(
+            jax.jit(lambda: sj.simulate(p, Signed(jnp.array([40.0, 30.0]), jnp.array([6.0, 5.0]), sign=-0.0),
+                                        jnp.zeros(2), jnp.zeros(2), t1=T1, dt=DT).q[-1])()
+        )  # fmt: skip
+    assert not np.allclose(first, second)
+    np.testing.assert_allclose(second, fresh, rtol=1e-12, atol=1e-14)
+
+
 def _uncached(monkeypatch):
-    monkeypatch.setattr(simulation, "_field_traced_once", simulation._field)
-    monkeypatch.setattr(simulation, "_post", simulation._post_of)
-    monkeypatch.setattr(simulation, "_plant_field_traced_once", simulation._plant_field)
+    monkeypatch.setattr(simulation, "_traced_once", lambda fn: fn)
 
 
 @pytest.mark.parametrize("mode", ["continuous", pytest.param("sampled", marks=pytest.mark.slow)])
