@@ -30,7 +30,7 @@ overshoot^2, float64.
 
 Also reported: the controller's traces (calls of its `__call__` under `jit`) in the first call
 and in tracing one rollout and then a batched one of the same structure under another `jit`
-(the vector field is traced once per structure, see `scarajax.simulation`), and how each
+(the vector field is traced once per run, see `scarajax.simulation`), and how each
 compilation splits into tracing and lowering against XLA's compilation
 (`scarajax.tuning.COMPILE_SECONDS`), in wall and CPU seconds.
 
