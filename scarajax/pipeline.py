@@ -326,7 +326,8 @@ def _excitation_stage(out: Path, cfg: dict, k_exc, k_meas, stages: StageClock, q
 
 def _identification_stage(ds, a_true, cfg: dict, stages: StageClock, quiet: bool):
     """Stage 2: least squares, then output error from its estimate; the model tuning uses
-    (output error's when it is physically consistent and finite, else least squares')."""
+    (output error's when it passes every check and is physically consistent and finite, else
+    least squares' when it does; if neither does, output error's when consistent, flagged)."""
     _log("[2/4] identification: least squares, then output error from the LS estimate", quiet)
     with stages.stage("least squares"):
         ls = jax.block_until_ready(identify(ds, "least_squares"))
@@ -347,10 +348,25 @@ def _identification_stage(ds, a_true, cfg: dict, stages: StageClock, quiet: bool
             consistent=bool(r.consistent),
             condition_number=float(r.condition_number),
             trusted=bool(r.trusted),
-            warnings=list(r.warnings),
+            # what stands against it: the checks' findings, and any parameter not identified
+            warnings=list(r.warnings)
+            + [
+                f"{k} not identified by the log"
+                for k, ok in zip(BASE_PARAMETER_NAMES, np.asarray(r.identifiable), strict=True)
+                if not ok
+            ],
         )
-    a_hat = oe.a if bool(oe.consistent) and np.all(np.isfinite(np.asarray(oe.a))) else ls.a
-    ident["model_used"] = "output_error" if a_hat is oe.a else "least_squares"
+
+    def usable(r):  # a trusted, physically consistent, finite estimate
+        return bool(r.trusted) and bool(r.consistent) and bool(np.all(np.isfinite(np.asarray(r.a))))
+
+    # output error's when it passes every check, else least squares' when it does; if neither
+    # does, output error's when consistent, and the report says that no estimate was trusted
+    if usable(oe) or not usable(ls) and bool(oe.consistent) and np.all(np.isfinite(np.asarray(oe.a))):
+        a_hat, ident["model_used"] = oe.a, "output_error"
+    else:
+        a_hat, ident["model_used"] = ls.a, "least_squares"
+    ident["model_trusted"] = usable(oe) if ident["model_used"] == "output_error" else usable(ls)
     return ident, a_hat
 
 
@@ -585,7 +601,8 @@ def report(results: dict) -> str:
         f"Worst relative error: least squares {percent(ls['max_rel_error'])}, output error "
         f"{percent(oe['max_rel_error'])}. Physically consistent: LS {'yes' if ls['consistent'] else 'NO'}, "
         f"OE {'yes' if oe['consistent'] else 'NO'}. The controller below uses the "
-        f"{idn['model_used'].replace('_', ' ')} estimate.",
+        f"{idn['model_used'].replace('_', ' ')} estimate"
+        + ("." if idn.get("model_trusted", True) else ", although no estimate passed every check (see the verdicts)."),
         "",
         *[  # the checks' verdict (results files written before it was recorded have none)
             f"Verdict, {name}: "

@@ -226,7 +226,13 @@ def test_demo_output_error_stage_prints_its_iterations(monkeypatch, capsys, quie
                 hook(k, 2, 5.0 / k, 0.5 / k)
         a = np.asarray(sj.base_parameters(sj.default_arm()))
         return types.SimpleNamespace(
-            a=a, std=0.01 * a, consistent=True, condition_number=3.0, trusted=True, warnings=()
+            a=a,
+            std=0.01 * a,
+            consistent=True,
+            condition_number=3.0,
+            trusted=True,
+            warnings=(),
+            identifiable=np.ones(7, bool),
         )
 
     monkeypatch.setattr(pipeline, "identify", identify)

@@ -298,3 +298,37 @@ def _gif():
     buf = io.BytesIO()
     Image.new("P", (2, 2)).save(buf, format="GIF")
     return buf.getvalue()
+
+
+@pytest.mark.parametrize("oe_trusted, ls_trusted, used, trusted", [
+    (True, True, "output_error", True),
+    (False, True, "least_squares", True),
+    (False, False, "output_error", False),
+])  # fmt: skip
+def test_the_demo_tunes_on_a_trusted_estimate(monkeypatch, oe_trusted, ls_trusted, used, trusted):
+    """The model tuning stands on is one whose checks passed, when there is one; otherwise the
+    report says no estimate was trusted, and a parameter not identified is named."""
+    import types
+
+    import numpy as np
+
+    import scarajax as sj
+    from scarajax import pipeline
+
+    a = np.asarray(sj.base_parameters(sj.default_arm()))
+
+    def identify(ds, method, **kw):
+        ok = oe_trusted if method == "output_error" else ls_trusted
+        ident = np.ones(7, bool) if ok else np.array([True] * 6 + [False])
+        scale = 1.01 if method == "output_error" else 1.02
+        return types.SimpleNamespace(
+            a=scale * a, std=0.01 * a, consistent=True, condition_number=3.0, trusted=ok, warnings=(),
+            identifiable=ident,
+        )  # fmt: skip
+
+    monkeypatch.setattr(pipeline, "identify", identify)
+    ident, a_hat = pipeline._identification_stage(None, a, {"oe_steps": 2}, pipeline.StageClock(), True)
+    assert ident["model_used"] == used and ident["model_trusted"] == trusted
+    np.testing.assert_allclose(a_hat, (1.01 if used == "output_error" else 1.02) * a)
+    if not oe_trusted:
+        assert ident["output_error"]["warnings"] == ["g2 not identified by the log"]
