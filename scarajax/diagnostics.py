@@ -88,8 +88,10 @@ def torque_noise_std(tau: np.ndarray, q: np.ndarray | None = None) -> np.ndarray
     `TORQUE_NOISE_LAGS`, and a constant. The lags after $k$ also take up the arm's response to
     a torque that was really applied (no noise either). What is left is the noise, which no
     motion explains, and what a local linear model misses. Its robust scale gives
-    $\hat\sigma_e$: the median absolute residual over $0.6745$, times
-    $\sqrt{W/(W-p)}$ for the $p$ fitted coefficients, over $\sqrt 6$.
+    $\hat\sigma_e$: the median absolute residual over $0.6745$ and $\sqrt 6$, each window's
+    residuals scaled by $\sqrt{W/(W - \mathrm{tr}\,H)}$ for the degrees of freedom its fit
+    used ($H$ its hat matrix: with smooth exact angles the lagged columns are nearly collinear,
+    and counting all $p$ coefficients made the estimate 7 % high).
 
     Measured on a MuJoCo log of a digital computed-torque loop (`mujoco_log` of
     `random_arm(key(0))`, seed 3, the coverage experiment's excitation, 10 s at 1 kHz, 2^16-count
@@ -102,6 +104,10 @@ def torque_noise_std(tau: np.ndarray, q: np.ndarray | None = None) -> np.ndarray
     difference $\mathrm{med}|\Delta^2\tau| / (0.6745\sqrt 6)$. Hand-written: it is a
     batched small least squares, which no library offers as such."""
     tau = np.asarray(tau, np.float64)
+    for name, x in (("tau", tau), ("q", q)):
+        if x is not None and not np.all(np.isfinite(x)):
+            row = int(np.argwhere(~np.isfinite(np.asarray(x, np.float64)))[0][0])
+            raise ValueError(f"torque_noise_std: {name} has a non-finite value at row {row}")
     d2t = tau[2:] - 2 * tau[1:-1] + tau[:-2]
     L, W = TORQUE_NOISE_LAGS, TORQUE_NOISE_WINDOW
     if q is None or d2t.shape[0] < 2 * W + 2 * L:
@@ -118,10 +124,12 @@ def torque_noise_std(tau: np.ndarray, q: np.ndarray | None = None) -> np.ndarray
     norm = np.sqrt(np.sum(Xw**2, axis=1, keepdims=True))
     Xw = Xw / np.where(norm > 0, norm, 1.0)
     p = Xw.shape[2]
-    G = np.einsum("wki,wkj->wij", Xw, Xw) + 1e-9 * np.eye(p)
+    S = np.einsum("wki,wkj->wij", Xw, Xw)
+    G = S + 1e-9 * np.eye(p)
     beta = np.linalg.solve(G, np.einsum("wki,wkj->wij", Xw, Yw))
-    r = (Yw - Xw @ beta).reshape(-1, 2)
-    return np.median(np.abs(r), axis=0) / 0.6745 * np.sqrt(W / (W - p)) / np.sqrt(6.0)
+    used = np.trace(np.linalg.solve(G, S), axis1=1, axis2=2)  # tr H per window
+    r = (Yw - Xw @ beta) * np.sqrt(W / (W - used))[:, None, None]
+    return np.median(np.abs(r.reshape(-1, 2)), axis=0) / 0.6745 / np.sqrt(6.0)
 
 
 def noise_floor(dataset) -> NoiseFloor:

@@ -76,6 +76,14 @@ def test_torque_noise_estimate_on_synthetic_signals():
     # a log shorter than two windows: the plain robust second difference
     short = tau[:TORQUE_NOISE_WINDOW]
     np.testing.assert_array_equal(torque_noise_std(short, qm[:TORQUE_NOISE_WINDOW]), torque_noise_std(short))
+    # exact smooth angles (nearly collinear lagged columns): the fit's degrees of freedom, not p
+    e = sigma * rng.standard_normal((n, 2))
+    np.testing.assert_allclose(torque_noise_std(np.sin(t)[:, None] + e, q), sigma, rtol=0.06)
+    # non-finite input is refused, naming the row
+    bad = tau.copy()
+    bad[123, 1] = np.nan
+    with pytest.raises(ValueError, match="tau has a non-finite value at row 123"):
+        torque_noise_std(bad, qm)
     # a joint that never moves leaves zero columns, and a finite estimate
     still = qm.copy()
     still[:, 1] = 0.3
