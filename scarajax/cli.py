@@ -1208,7 +1208,7 @@ def build_parser() -> argparse.ArgumentParser:
         action="append",
         default=None,
         metavar="GAIN=LOW:HIGH",
-        help="keep a tuned gain (a matrix gain's eigenvalues) strictly inside LOW..HIGH, e.g. Kd=1:500 (repeatable)",
+        help="keep a tuned gain (a matrix gain's eigenvalues) inside LOW..HIGH, e.g. Kd=1:500 (repeatable)",
     )
     tun.set_defaults(func=_cmd_tune, save_every=5)
 

@@ -12,14 +12,15 @@ also makes an optimizer's steps relative changes, suiting gains that span decade
 symmetric positive definite matrix gain as $K = L L^T$ with $L$ lower triangular and
 $L_{ii} = e^{\theta_{ii}}$.
 
-**Bounded gains.** `tune(..., bounds={"Kd": (lo, hi)})` keeps a gain strictly inside
-`(lo, hi)` (a matrix gain: its eigenvalues) through a smooth map of the same number of
-parameters, a scaled $\tanh$ in the log-gain space ([`from_theta`][]), rather than by
-projecting after each step: the bound is then part of the objective, so every optimizer works
-unchanged, forward and reverse mode take the same gradient of it, and a line search
-(`optax.lbfgs`) sees the loss it searches along and curvature pairs that are true ones (a
-projection would move its iterates off its search line behind its back). Near the centre of
-the bounds the map is the unbounded one; its slope falls to zero at the bounds, so an optimizer
+**Bounded gains.** `tune(..., bounds={"Kd": (lo, hi)})` keeps a gain inside `[lo, hi]` (a matrix
+gain: its eigenvalues; strictly inside until the map saturates, which in float32 or far past a
+bound in float64 can round onto the bound, and in float32 an ulp past it) through a smooth map
+of the same number of parameters, a scaled $\tanh$ in the log-gain space ([`from_theta`][]),
+rather than by projecting after each step: the bound is then part of the objective, so every
+optimizer works unchanged, forward and reverse mode take the same gradient of it, and a line
+search (`optax.lbfgs`) sees the loss it searches along and curvature pairs that are true ones (a
+projection would move its iterates off its search line behind its back). Near the centre of the
+bounds the map is the unbounded one; its slope falls to zero at the bounds, so an optimizer
 pushing a gain outward stops short of them. Its use: gains the fixed-step integrator still
 resolves (an RK4 step of 1 ms becomes unstable near `Kd dt = 2.8`).
 
@@ -260,7 +261,8 @@ def from_theta(theta: Array, *, bounds: tuple | None = None, signed: bool = Fals
     definite) gain; differentiable.
 
     **Bounds.** With `bounds = (lo, hi)` (scalars, or arrays broadcasting to a vector gain's
-    shape), the gain lies strictly between them, through a scaled $\tanh$ in the log-gain space:
+    shape), the gain lies between them (to rounding: see the module docstring), through a scaled
+    $\tanh$ in the log-gain space:
     $\log K = c + r \tanh((\theta - c) / r)$ with $c, r$ the centre and half-width of
     $[\log lo, \log hi]$ (of $[lo, hi]$ for a signed field). Near the centre it is the unbounded
     map ($\mathrm{d} \log K / \mathrm{d}\theta = 1$ there, so an optimizer's step keeps its
@@ -870,7 +872,7 @@ def tune(
     - `clip_norm`: clip the gradient to this global norm.
     - `free`: the tuned fields optimized as they are, signed, without the positive
       parameterization (default [`signed_fields`][]: a feedforward's coefficients).
-    - `bounds`: gain name -> `(low, high)`: the tuned gain stays strictly between them (a
+    - `bounds`: gain name -> `(low, high)`: the tuned gain stays between them, to rounding (a
       vector gain's entries, bounds broadcast to its shape; a matrix gain's eigenvalues, bounds
       numbers), through a smooth map of its parameters ([`from_theta`][]: a scaled `tanh` in
       the log-gain space, the plain one for a signed field). Positive for a gain tuned in log
