@@ -29,9 +29,14 @@ from .dynamics import forward_dynamics
 from .params import consistent_from_theta, theta_from_consistent
 
 
-def _chunk_length(steps: int, chunk: int) -> int:
-    """The largest divisor of `steps` not above `chunk`: every chunk the same compiled program."""
-    return max(k for k in range(1, min(chunk, steps) + 1) if steps % k == 0)
+def _chunk_plan(steps: int, chunk: int) -> list[int]:
+    """The chunk lengths: the largest divisor of `steps` not above `chunk` (every chunk the same
+    compiled program) when it is at least half of `chunk`, else chunks of `chunk` and one of the
+    remainder (two programs, rather than `steps` one-iteration chunks for a prime `steps`)."""
+    k = max(k for k in range(1, min(chunk, steps) + 1) if steps % k == 0)
+    if 2 * k >= min(chunk, steps):
+        return [k] * (steps // k)
+    return [chunk] * (steps // chunk) + ([steps % chunk] if steps % chunk else [])
 
 
 @eqx.filter_jit
@@ -56,7 +61,8 @@ def iterate(body: Callable, carry, steps: int, *, chunk: int | None = None, prog
     - `chunk=None`: one `lax.scan`; traceable (jit or `jax.vmap` the caller), no progress.
     - `chunk=K`: driven from Python on concrete values. One compiled program runs `k`
       iterations (`k` the largest divisor of `steps` at most `K`, so one program serves every
-      chunk) and returns its carry; between chunks Python calls `progress(i, cost, step)` for
+      chunk; where that divisor is below `K / 2`, chunks of `K` and one of the remainder: two
+      programs) and returns its carry; between chunks Python calls `progress(i, cost, step)` for
       each of the chunk's iterations (1-based). No host callback enters the compiled program,
       which the persistent compilation cache would refuse to store. A `body` that is a plain
       function is closure-converted (its closed-over arrays become arguments of the program,
@@ -75,18 +81,19 @@ def iterate(body: Callable, carry, steps: int, *, chunk: int | None = None, prog
         raise ValueError(f"iterate: chunk must be an integer >= 1 or None; got chunk={chunk!r}")
     if progress is not None and not callable(progress):
         raise ValueError(f"iterate: progress must be a function or None; got progress={progress!r}")
-    k = _chunk_length(int(steps), int(chunk))
+    plan = _chunk_plan(int(steps), int(chunk))
     carry = jax.tree.map(_strong, carry)
     if isinstance(body, types.FunctionType) and body.__closure__:
         body = eqx.filter_closure_convert(body, carry)
-    outs = []
-    for i in range(int(steps) // k):
+    outs, done = [], 0
+    for k in plan:
         carry, out = _run_chunk(body, carry, k)
         outs.append(out)
         if progress is not None:
             costs, moves = jax.device_get(out[:2])
             for j in range(k):
-                progress(i * k + j + 1, float(costs[j]), float(moves[j]))
+                progress(done + j + 1, float(costs[j]), float(moves[j]))
+        done += k
     return carry, jax.tree.map(lambda *xs: jnp.concatenate(xs), *outs)
 
 

@@ -85,6 +85,27 @@ def test_chunks_share_one_program_and_cover_every_iteration(caplog):
     assert float(x) == float(x_s)
 
 
+def test_a_prime_step_count_runs_in_two_programs_not_one_per_iteration(caplog):
+    """311 iterations in chunks of at most 25: its largest divisor is 1, so chunks of 25 and one
+    of 11 (two programs, 13 dispatches), not 311 one-iteration chunks; every iteration once,
+    the one-scan results."""
+    rate = jnp.asarray(0.9)
+
+    def body(c):
+        x, k = c
+        return (rate * x + 1.0, k + 1), (x, jnp.abs(x), k)
+
+    seen = []
+    with jax.log_compiles(True), caplog.at_level("DEBUG"):
+        (x, k), (costs, _, ks) = iterate(body, (0.0, 0), 311, chunk=25, progress=lambda *a: seen.append(a))
+    traced = [r for r in caplog.records if "Finished tracing" in r.getMessage() and "_run_chunk" in r.getMessage()]
+    assert len(traced) == 2, [r.getMessage() for r in traced]
+    assert int(k) == 311 and np.asarray(ks).tolist() == list(range(311))
+    assert [a[0] for a in seen] == list(range(1, 312))
+    (_, _), (costs_s, _, _) = jax.lax.scan(lambda c, _: body(c), (0.0, 0), length=311)
+    np.testing.assert_array_equal(costs, costs_s)
+
+
 def test_bad_settings_name_the_argument():
     body = lambda c: (c, (c, c, None))  # noqa: E731
     with pytest.raises(ValueError, match=r"iterate: chunk must be an integer >= 1 or None; got chunk=0"):
