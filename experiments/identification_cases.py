@@ -272,6 +272,10 @@ def main(quick: bool = False, out: str | None = None, cases_only: str | None = N
              a_ct, lambda: _model_error(seconds, "coulomb")),
         ]  # fmt: skip
         prefixes = tuple(cases_only.split(",")) if cases_only else None
+        names = [spec[0] for spec in specs if not quick or spec[0] in QUICK_CASES]
+        unmatched = [x for x in prefixes or () if not any(n.startswith(x) for n in names)]
+        if unmatched:
+            raise SystemExit(f"--cases: no case starts with {unmatched} (the cases{' of --quick' * quick}: {names})")
         for name, description, a_true, make in specs:
             if quick and name not in QUICK_CASES or prefixes and not name.startswith(prefixes):
                 continue

@@ -33,9 +33,8 @@ warning, and among the seeds that did not, the fraction with |error| <= 2 standa
 and the errors in units of the reported std (`z_mean`, `z_spread`: a spread above 1 is a
 standard error that is too small). For least squares also `torque_noise_std` per joint: the
 std the seeds drew, what the log's own estimate gives (`torque_noise_std`: what of the torque's
-second differences the logged angles do not explain; here the log's encoder is not the one the
-controller read, so nothing in the log explains the controller's rough torque and the estimate
-stays an upper bound), and what the covariance used (medians over the seeds).
+second differences the logged angles do not explain: an upper bound in every cell but
+`controller_encoder`, see above), and what the covariance used (medians over the seeds).
 """
 
 from __future__ import annotations
