@@ -61,10 +61,13 @@ def test_chunked_minimize_is_the_scan_and_the_hook_changes_nothing(seed, optimiz
         np.testing.assert_allclose(x_h, x_ref, rtol=1e-6, atol=1e-8)
 
 
-def test_chunks_share_one_program_and_cover_every_iteration(caplog):
+@pytest.mark.parametrize("steps, chunk, programs", [(12, 5, 1), (311, 25, 2)])
+def test_chunks_share_their_programs_and_cover_every_iteration(caplog, steps, chunk, programs):
     """`steps` not a multiple of `chunk`: chunks of the largest divisor below it (4 of 12 for
-    5), all one compiled program (traced once), every iteration run exactly once, in order;
-    the results those of one `lax.scan`. The carry may hold Python numbers."""
+    5), all one compiled program (traced once); where that divisor is below half the chunk (311,
+    a prime, at 25), chunks of 25 and one of 11: two programs, 13 dispatches, not 311. Every
+    iteration runs exactly once, in order; the results are those of one `lax.scan`. The carry
+    may hold Python numbers."""
     rate = jnp.asarray(0.5)
 
     def body(c):  # a closure over an array
@@ -73,37 +76,16 @@ def test_chunks_share_one_program_and_cover_every_iteration(caplog):
 
     seen = []
     with jax.log_compiles(True), caplog.at_level("DEBUG"):
-        (x, k), (costs, moves, ks) = iterate(body, (0.0, 0), 12, chunk=5, progress=lambda *a: seen.append(a))
+        (x, k), (costs, moves, ks) = iterate(body, (0.0, 0), steps, chunk=chunk, progress=lambda *a: seen.append(a))
     traced = [r for r in caplog.records if "Finished tracing" in r.getMessage() and "_run_chunk" in r.getMessage()]
-    assert len(traced) == 1, [r.getMessage() for r in traced]
-    assert int(k) == 12 and np.asarray(ks).tolist() == list(range(12))
-    assert [a[0] for a in seen] == list(range(1, 13))
+    assert len(traced) == programs, [r.getMessage() for r in traced]
+    assert int(k) == steps and np.asarray(ks).tolist() == list(range(steps))
+    assert [a[0] for a in seen] == list(range(1, steps + 1))
     np.testing.assert_array_equal([a[1] for a in seen], costs)
-    (x_s, _), (costs_s, moves_s, _) = jax.lax.scan(lambda c, _: body(c), (0.0, 0), length=12)
+    (x_s, _), (costs_s, moves_s, _) = jax.lax.scan(lambda c, _: body(c), (0.0, 0), length=steps)
     np.testing.assert_array_equal(costs, costs_s)
     np.testing.assert_array_equal(moves, moves_s)
     assert float(x) == float(x_s)
-
-
-def test_a_prime_step_count_runs_in_two_programs_not_one_per_iteration(caplog):
-    """311 iterations in chunks of at most 25: its largest divisor is 1, so chunks of 25 and one
-    of 11 (two programs, 13 dispatches), not 311 one-iteration chunks; every iteration once,
-    the one-scan results."""
-    rate = jnp.asarray(0.9)
-
-    def body(c):
-        x, k = c
-        return (rate * x + 1.0, k + 1), (x, jnp.abs(x), k)
-
-    seen = []
-    with jax.log_compiles(True), caplog.at_level("DEBUG"):
-        (x, k), (costs, _, ks) = iterate(body, (0.0, 0), 311, chunk=25, progress=lambda *a: seen.append(a))
-    traced = [r for r in caplog.records if "Finished tracing" in r.getMessage() and "_run_chunk" in r.getMessage()]
-    assert len(traced) == 2, [r.getMessage() for r in traced]
-    assert int(k) == 311 and np.asarray(ks).tolist() == list(range(311))
-    assert [a[0] for a in seen] == list(range(1, 312))
-    (_, _), (costs_s, _, _) = jax.lax.scan(lambda c, _: body(c), (0.0, 0), length=311)
-    np.testing.assert_array_equal(costs, costs_s)
 
 
 def test_bad_settings_name_the_argument():
