@@ -27,6 +27,7 @@ from .control.linear import place_poles as place_poles
 from .control.linear import static_gain as static_gain
 from .control.linear import transfer_function as transfer_function
 from .control.sliding_example import SecondOrderSlidingExample as SecondOrderSlidingExample
+from .cpu import configure_cpu as configure_cpu
 from .dataset import Dataset as Dataset
 from .dynamics import METHODS as METHODS
 from .dynamics import coriolis_centrifugal as coriolis_centrifugal

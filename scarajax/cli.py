@@ -65,6 +65,18 @@ def _enable_cache(args: argparse.Namespace) -> None:
         print(f"scarajax: note: no compilation cache ({err})", file=sys.stderr)
 
 
+def _configure_cpu() -> None:
+    """One JAX device per CPU core and XLA's wider vectors (`scarajax.cpu`), unless
+    `SCARAJAX_CPU=off`. Skipped where JAX has already computed (`main` called in a process that
+    used JAX before): those settings only take effect before the first computation."""
+    from .cpu import configure_cpu
+
+    try:
+        configure_cpu()
+    except RuntimeError:
+        pass
+
+
 def _cmd_info(args: argparse.Namespace) -> int:
     import numpy as np
 
@@ -1321,6 +1333,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     started = time.perf_counter()  # the demo's timing table counts the start-up from here
     parser = build_parser()
     import jax
+
+    _configure_cpu()
 
     x64 = jax.config.jax_enable_x64  # restored on return: main() may be called in-process
     command = "scarajax"

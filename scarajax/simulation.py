@@ -47,7 +47,7 @@ damped arm backwards in time, which is unstable.
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from typing import Any, ClassVar, Literal, NamedTuple
 
 import diffrax
@@ -55,10 +55,12 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
 from jaxtyping import Array, ArrayLike, Bool, Float, Int, PyTree
 
 from ._checks import as_float, concrete_or_none, given_settings
 from .control.base import Controller, Target
+from .cpu import batch_devices
 from .dynamics import forward_dynamics, forward_dynamics_components
 from .params import ArmParams
 from .tracking import error_of
@@ -742,6 +744,7 @@ def simulate_batch(
     run: RunConfig | None = None,
     *,
     in_axes: tuple[Any, Any, Any, Any] = (0, None, None, None),
+    devices: Sequence[jax.Device] | None = None,
     **options,
 ) -> Trajectory:
     """[`simulate`][] for a batch, as one diffrax solve whose state is the whole batch.
@@ -759,6 +762,14 @@ def simulate_batch(
     mode, the batch runs as `jax.vmap` of the single-arm solve: every member keeps its own
     step size and solver status, so a stiff member is flagged (`solver_ok` false or
     `diverged`) without changing the others, which equal `jax.vmap(simulate)`.
+
+    `devices`: the batch axis is sharded over these, each running its part as an independent
+    program, when the batch gives each at least `MIN_SHARD` members (default:
+    [`batch_devices`][], the CPU's devices after [`configure_cpu`][], else no sharding).
+    Sharded and unsharded runs agree to rounding (a shard's compiled loops can differ in
+    their last bits; see [`configure_cpu`][]). Not done inside a mesh context of the
+    caller's (`jax.set_mesh`, `shard_map`): there the caller's sharding rules. One device
+    turns it off.
     """
     if len(in_axes) != 4:
         raise ValueError(f"simulate_batch: in_axes must have 4 entries (plant, controller, q0, qd0); got {in_axes!r}")
@@ -778,7 +789,47 @@ def simulate_batch(
     if len(sizes) != 1:
         raise ValueError(f"simulate_batch: batched arguments must share one batch size; got sizes {sorted(sizes)}")
     run = as_run(run, options, "simulate_batch")
-    return _simulate(plant, controller, q0, qd0, (in_axes, sizes.pop()), run)
+    B = sizes.pop()
+    mesh = _batch_mesh(devices, B)
+    if mesh is not None:
+        plant, controller, q0, qd0 = (
+            _shard(x, ax, mesh) for x, ax in zip((plant, controller, q0, qd0), in_axes, strict=True)
+        )
+    return _simulate(plant, controller, q0, qd0, (in_axes, B), run)
+
+
+MIN_SHARD = 32
+"""The fewest batch members per device for which [`simulate_batch`][] shards its batch: below
+it the devices' coordination costs more than it saves (measured, passive rollouts, 2 CPU
+devices: 0.6x unsharded at 8 members each, even at 32, 3.3x at 128, 1.6x at 2048)."""
+
+
+def _batch_mesh(devices, B: int) -> Mesh | None:
+    """The one-axis mesh `simulate_batch` shards a batch of `B` over, or `None` (see there)."""
+    if devices is None:
+        devices = batch_devices()
+        if devices is None or jax.process_count() > 1 or not jax.sharding.get_abstract_mesh().empty:
+            return None
+    else:
+        devices = list(devices)
+        if not devices or not all(isinstance(d, jax.Device) for d in devices):
+            raise ValueError(f"simulate_batch: devices must be a non-empty sequence of jax devices; got {devices!r}")
+    if len(devices) < 2 or B < MIN_SHARD * len(devices):
+        return None
+    return Mesh(np.array(devices), ("batch",))
+
+
+def _shard(x: PyTree, axes: Any, mesh: Mesh) -> PyTree:
+    """`x` with the batch axis of each array leaf (its `axes`, as in `in_axes`) sharded over `mesh`."""
+
+    def place(ax, sub):
+        if ax is None:
+            return sub
+        spec = PartitionSpec(*([None] * ax), "batch")
+        sharding = NamedSharding(mesh, spec)
+        return jax.tree.map(lambda v: jax.lax.with_sharding_constraint(v, sharding) if eqx.is_array(v) else v, sub)
+
+    return jax.tree.map(place, axes, x, is_leaf=lambda n: n is None)
 
 
 def _simulate(plant, controller, q0, qd0, batch, run: RunConfig, t0=0.0, z0=None) -> Trajectory:

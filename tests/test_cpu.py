@@ -1,0 +1,121 @@
+"""`configure_cpu`: one JAX device per core and wider vectors, and `simulate_batch` sharding its
+batch over those devices with the numbers of the unsharded run.
+
+The settings take effect only before JAX's first computation, so each case runs in a fresh
+subprocess; the refusals run here, where JAX has long been started."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import scarajax as sj
+
+ROOT = Path(__file__).resolve().parents[1]
+# a shard's compiled loops can differ from the whole batch's in their last bits (remainder
+# loops, contraction into FMAs): a few ulp of the states, after 300 steps
+_AGREE = 1e-12
+
+_SCRIPT = """
+import json, os, sys
+import jax
+import scarajax as sj
+
+n = sj.configure_cpu(2)
+jax.config.update("jax_enable_x64", True)
+import equinox as eqx
+import jax.numpy as jnp
+import numpy as np
+
+out = dict(n=n, devices=len(jax.devices()), flags=os.environ.get("XLA_FLAGS", ""))
+B = 100
+P = sj.random_arm(jax.random.key(0), (B,))
+q0 = jnp.asarray(np.random.default_rng(0).uniform(-1, 1, (B, 2)))
+ref = sj.Quintic(np.zeros(2), np.array([0.8, -0.6]), 0.2)
+Kp, Kd = sj.ComputedTorque.critically_damped(20.0)
+ct = sj.ComputedTorque(ref, jax.vmap(sj.base_parameters)(P) * 1.05, Kp=Kp, Kd=Kd)
+axes = eqx.tree_at(lambda c: c.a_hat, jax.tree.map(lambda _: None, ct), 0, is_leaf=lambda x: x is None)
+one = jax.devices()[:1]
+cases = (("passive", None, None), ("computed_torque", ct, axes))
+for name, c, ax in cases[: 2 if sys.argv[1] == "full" else 1]:
+    kw = dict(in_axes=(0, ax, 0, None), t1=0.3, dt=1e-3, save_every=10)
+    a = jax.jit(lambda P, q: sj.simulate_batch(P, c, q, jnp.zeros(2), **kw))(P, q0)
+    b = jax.jit(lambda P, q: sj.simulate_batch(P, c, q, jnp.zeros(2), devices=one, **kw))(P, q0)
+    out[name] = dict(
+        sharded=len(a.q.sharding.device_set), unsharded=len(b.q.sharding.device_set),
+        dq=float(jnp.abs(a.q - b.q).max()), dqd=float(jnp.abs(a.qd - b.qd).max()),
+        dtau=float(jnp.abs(a.tau - b.tau).max()), diverged=int(jnp.sum(a.diverged != b.diverged)),
+    )
+small = sj.simulate_batch(jax.tree.map(lambda v: v[:10], P), None, q0[:10], jnp.zeros(2),
+                          in_axes=(0, None, 0, None), t1=0.05, dt=1e-3)
+out["small_sharded"] = len(small.q.sharding.device_set)
+try:
+    sj.configure_cpu(2)
+    out["late"] = "accepted"
+except RuntimeError as err:
+    out["late"] = str(err)
+print(json.dumps(out))
+"""
+
+
+def _run(env_extra: dict[str, str], mode: str = "full") -> dict:
+    env = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", "SCARAJAX_CPU")}
+    env.update(env_extra, JAX_PLATFORMS="cpu")
+    r = subprocess.run(
+        [sys.executable, "-c", textwrap.dedent(_SCRIPT), mode], env=env, cwd=ROOT, capture_output=True, text=True
+    )
+    assert r.returncode == 0, r.stderr[-3000:]
+    return json.loads(r.stdout.strip().splitlines()[-1])
+
+
+def test_configured_devices_shard_the_batch_with_the_unsharded_numbers():
+    out = _run({})
+    assert out["n"] == 2 and out["devices"] == 2
+    assert "--xla_cpu_prefer_vector_width=512" in out["flags"]
+    for name in ("passive", "computed_torque"):
+        r = out[name]
+        assert r["sharded"] == 2 and r["unsharded"] == 1, (name, r)
+        assert r["dq"] <= _AGREE and r["dqd"] <= _AGREE * 100 and r["diverged"] == 0, (name, r)
+        assert r["dtau"] <= 1e-9, (name, r)  # computed torque: gains of 400 on the state's last bits
+    # 10 arms: fewer than MIN_SHARD per device, so not sharded
+    assert out["small_sharded"] == 1
+    assert "already run a computation" in out["late"]
+
+
+@pytest.mark.slow  # two more fresh processes (~17 s)
+def test_off_and_settings_of_the_callers_own_are_kept():
+    out = _run({"SCARAJAX_CPU": "off"}, "passive")
+    assert out["n"] == 1 and out["devices"] == 1 and out["flags"] == ""
+    assert out["passive"]["sharded"] == 1  # configure_cpu did nothing, so nothing is sharded
+    out = _run({"XLA_FLAGS": "--xla_force_host_platform_device_count=3 --xla_cpu_prefer_vector_width=256"}, "passive")
+    assert out["n"] == 3 and out["devices"] == 3
+    assert out["flags"] == "--xla_force_host_platform_device_count=3 --xla_cpu_prefer_vector_width=256"
+    assert out["passive"]["sharded"] == 3 and out["passive"]["dq"] <= _AGREE
+
+
+def test_refusals_name_the_argument():
+    jax.block_until_ready(jnp.ones(1) + 1)  # JAX has computed in this process (whatever ran before)
+    with pytest.raises(RuntimeError, match="already run a computation"):
+        sj.configure_cpu()  # this process computed long ago
+    for bad in (0, -1, 1.5, True):
+        with pytest.raises(ValueError, match="devices must be a positive integer"):
+            sj.configure_cpu(bad)
+    with pytest.raises(ValueError, match="vector_width must be 128, 256, 512 or None; got 300"):
+        sj.configure_cpu(vector_width=300)
+    P = sj.random_arm(jax.random.key(0), (4,))
+    for bad in ([], ["cpu"], [0]):
+        with pytest.raises(ValueError, match="simulate_batch: devices must be a non-empty sequence of jax devices"):
+            sj.simulate_batch(P, None, jnp.zeros(2), jnp.zeros(2), t1=0.01, dt=1e-3, devices=bad)
+    # one device: nothing to shard over, the run goes on
+    tr = sj.simulate_batch(P, None, jnp.zeros(2), jnp.zeros(2), t1=0.01, dt=1e-3, devices=jax.devices()[:1])
+    assert np.all(np.isfinite(np.asarray(tr.q)))
+    assert sj.cpu.batch_devices() is None  # configure_cpu was not called in this process
