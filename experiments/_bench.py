@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import os
 import resource
+import sys
 import time
 
 import _common  # noqa: F401 - first: float64 before scarajax is imported
@@ -17,6 +18,34 @@ import jax.numpy as jnp
 import numpy as np
 
 import scarajax as sj
+
+JAX_DEFAULTS = "--jax-defaults"
+"""The benchmarks' flag for JAX's own CPU settings (one device, XLA's vector width) instead of
+[`configure_cpu`][]'s (one device per core, 512-bit vectors), which the command line uses."""
+
+
+def _configure() -> dict:
+    """`sj.configure_cpu()` when this module is first imported, unless `--jax-defaults` is on
+    the command line; what was set, for each benchmark's JSON. Imported into a process that
+    already computed (the tests run the scripts in-process), it changes nothing and says so."""
+    if JAX_DEFAULTS in sys.argv:
+        return dict(configure_cpu=False, reason=JAX_DEFAULTS)
+    try:
+        n = sj.configure_cpu()
+    except RuntimeError:
+        return dict(configure_cpu=False, reason="JAX had computed before the benchmark was imported")
+    return dict(configure_cpu=True, cpu_devices=n, xla_flags=os.environ.get("XLA_FLAGS", ""))
+
+
+CPU = _configure()
+
+
+def jax_defaults_option():
+    """The `--jax-defaults` option of a benchmark's command line (read at import, above)."""
+    return (JAX_DEFAULTS,), dict(
+        action="store_true", dest="jax_defaults", help="JAX's own CPU settings instead of scarajax.configure_cpu()'s"
+    )
+
 
 # mjx.Model fields that differ between two arms (found by comparing compiled MjModels); the
 # static (NumPy) ones among them are display-only sizes and are left as in the base model.

@@ -46,7 +46,7 @@ import equinox as eqx  # noqa: E402
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
-from _bench import threads  # noqa: E402
+from _bench import CPU, jax_defaults_option, threads  # noqa: E402
 from _common import cli, option, out_dir, write_json  # noqa: E402
 
 import scarajax as sj  # noqa: E402
@@ -288,7 +288,7 @@ def _figure(sc: dict, path: Path) -> None:
     plt.close(fig)
 
 
-def main(quick: bool = False, out: str | None = None, device: str = "cpu") -> dict:
+def main(quick: bool = False, out: str | None = None, device: str = "cpu", jax_defaults: bool = False) -> dict:
     if device not in ("cpu", "gpu"):
         raise SystemExit(f"bench_limits: --device must be cpu or gpu; got {device!r}")
     backend = jax.default_backend()
@@ -313,6 +313,8 @@ def main(quick: bool = False, out: str | None = None, device: str = "cpu") -> di
             dt=DT,
             repeats=repeats,
             threads=threads(),
+            cpu=CPU,
+            devices=len(jax.devices()),
             jax=jax.__version__,
         )
     )
@@ -323,7 +325,7 @@ def main(quick: bool = False, out: str | None = None, device: str = "cpu") -> di
     _figure(sc, path / "scaling.png")
     write_json(path / "bench_limits.json", result)
 
-    print(f"{backend}, {threads()} threads, RK4 dt = 1 ms, best of {repeats}")
+    print(f"{backend}, {threads()} threads, {len(jax.devices())} JAX devices, RK4 dt = 1 ms, best of {repeats}")
     print(f"(a) passive, B = {B} x {n_steps} steps (M sample-steps/s):")
     for name, r in result["limit"].items():
         c = r.get("c_sample_steps_per_s")
@@ -357,4 +359,8 @@ def main(quick: bool = False, out: str | None = None, device: str = "cpu") -> di
 
 
 if __name__ == "__main__":
-    cli(main, option("--device", default="cpu", choices=("cpu", "gpu"), help="where JAX runs (default cpu)"))
+    cli(
+        main,
+        option("--device", default="cpu", choices=("cpu", "gpu"), help="where JAX runs (default cpu)"),
+        jax_defaults_option(),
+    )

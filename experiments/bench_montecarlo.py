@@ -38,7 +38,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
-from _bench import mjx_batch, mujoco_rollout, peak_rss_mib, run_jax  # noqa: E402
+from _bench import CPU, jax_defaults_option, mjx_batch, mujoco_rollout, peak_rss_mib, run_jax  # noqa: E402
 from _common import cli, option, out_dir, write_json  # noqa: E402
 
 import scarajax as sj  # noqa: E402
@@ -193,6 +193,7 @@ def main(
     mjx: bool | None = None,
     million: bool = False,
     memory_scaling: bool = False,
+    jax_defaults: bool = False,
 ) -> dict:
     """`mjx`: include MJX (default: not in quick mode, where its CPU compile would take most of
     the time the quick run is meant to fit in). `million`: run n = 10^6 instead of estimating it.
@@ -306,6 +307,7 @@ def main(
     result = dict(
         config=dict(
             quick=quick,
+            cpu=CPU,
             t1=t1,
             dt=DT,
             steps=n_steps,
@@ -378,4 +380,5 @@ if __name__ == "__main__":
         option("--mjx", action=argparse.BooleanOptionalAction, default=None, help="include MJX"),
         option("--million", action="store_true", help="run n = 10^6 (otherwise estimated)"),
         option("--memory-scaling", action="store_true", help="peak memory and time against n, 10^3 to 10^6"),
+        jax_defaults_option(),
     )

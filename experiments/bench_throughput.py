@@ -37,7 +37,7 @@ import equinox as eqx  # noqa: E402
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
-from _bench import mjx_batch, mujoco_rollout, peak_rss_mib, run_jax, threads  # noqa: E402
+from _bench import CPU, jax_defaults_option, mjx_batch, mujoco_rollout, peak_rss_mib, run_jax, threads  # noqa: E402
 from _common import cli, option, out_dir, write_json  # noqa: E402
 
 import scarajax as sj  # noqa: E402
@@ -144,7 +144,7 @@ def _mjx(models, q0, qd0, n_steps: int, repeats: int, results: dict):
 # --------------------------------------------------------------------------------------------
 
 
-def main(quick: bool = False, out: str | None = None, mjx: bool | None = None) -> dict:
+def main(quick: bool = False, out: str | None = None, mjx: bool | None = None, jax_defaults: bool = False) -> dict:
     """`mjx`: include MJX (default: not in quick mode, where its ~20 s CPU compile alone would
     take a third of the minute the quick run is meant to fit in)."""
     mjx = not quick if mjx is None else mjx
@@ -294,6 +294,8 @@ def main(quick: bool = False, out: str | None = None, mjx: bool | None = None) -
             dtype="float64",
             repeats=repeats,
             threads=threads(),
+            cpu=CPU,
+            devices=len(jax.devices()),
             os_cpu_count=os.cpu_count(),
             jax=jax.__version__,
             backend=jax.default_backend(),
@@ -336,4 +338,5 @@ if __name__ == "__main__":
         option(
             "--mjx", action=argparse.BooleanOptionalAction, default=None, help="include MJX (default: not with --quick)"
         ),
+        jax_defaults_option(),
     )

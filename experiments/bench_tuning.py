@@ -48,7 +48,7 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-import _bench  # noqa: E402, F401 - first: float64 before scarajax is imported
+import _bench  # noqa: E402 - first: float64 before scarajax is imported, and the CPU configured
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
@@ -147,7 +147,7 @@ def by_count(c, plants, run, harmonics, steps):
     return rows
 
 
-def main(quick: bool = False, out: str | None = None) -> dict:
+def main(quick: bool = False, out: str | None = None, jax_defaults: bool = False) -> dict:
     path = out_dir("bench_tuning", out)
     B, t1, dt, steps = (4, 1.0, 5e-3, 5) if quick else (16, 1.0, 1e-3, 30)
     run = sj.RunConfig(t1=t1, dt=dt, save_every=5, tau_max=jnp.asarray(TAU_MAX))
@@ -167,7 +167,9 @@ def main(quick: bool = False, out: str | None = None) -> dict:
     second["step_cpu_s"] = second["cpu_s"] / steps  # the second call compiles nothing
     counts = by_count(c1, plants1, run, (1,) if quick else (1, 2, 4, 8), 3 if quick else STEPS_BY_COUNT)
     results = dict(
-        config=dict(B=B, t1=t1, dt=dt, save_every=5, steps=steps, tau_max=TAU_MAX, optimizer="adam(0.25)"),
+        config=dict(
+            B=B, t1=t1, dt=dt, save_every=5, steps=steps, tau_max=TAU_MAX, optimizer="adam(0.25)", cpu=_bench.CPU
+        ),
         first_call=first,
         second_call=second,
         third_call_same_inputs=third,
@@ -214,4 +216,4 @@ def main(quick: bool = False, out: str | None = None) -> dict:
 
 
 if __name__ == "__main__":
-    cli(main)
+    cli(main, _bench.jax_defaults_option())

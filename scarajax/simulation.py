@@ -792,10 +792,9 @@ def simulate_batch(
     B = sizes.pop()
     mesh = _batch_mesh(devices, B)
     if mesh is not None:
-        plant, controller, q0, qd0 = (
-            _shard(x, ax, mesh) for x, ax in zip((plant, controller, q0, qd0), in_axes, strict=True)
-        )
-    return _simulate(plant, controller, q0, qd0, (in_axes, B), run)
+        placed = [_shard(x, ax, mesh, B) for x, ax in zip((plant, controller, q0, qd0), in_axes, strict=True)]
+        (plant, controller, q0, qd0), in_axes = zip(*placed, strict=True)
+    return _simulate(plant, controller, q0, qd0, (tuple(in_axes), B), run)
 
 
 MIN_SHARD = 32
@@ -819,17 +818,32 @@ def _batch_mesh(devices, B: int) -> Mesh | None:
     return Mesh(np.array(devices), ("batch",))
 
 
-def _shard(x: PyTree, axes: Any, mesh: Mesh) -> PyTree:
-    """`x` with the batch axis of each array leaf (its `axes`, as in `in_axes`) sharded over `mesh`."""
+_BROADCAST_MAX = 64  # the largest shared float leaf `_shard` gives a batch axis (gains, parameters)
 
-    def place(ax, sub):
-        if ax is None:
-            return sub
-        spec = PartitionSpec(*([None] * ax), "batch")
-        sharding = NamedSharding(mesh, spec)
-        return jax.tree.map(lambda v: jax.lax.with_sharding_constraint(v, sharding) if eqx.is_array(v) else v, sub)
 
-    return jax.tree.map(place, axes, x, is_leaf=lambda n: n is None)
+def _shard(x: PyTree, axes: Any, mesh: Mesh, B: int) -> tuple[PyTree, Any]:
+    """`x` with the batch axis of each array leaf (its `axes`, as in `in_axes`) sharded over
+    `mesh`, and the axes that then apply, leaf by leaf.
+
+    A small shared float leaf (a gain, a parameter: at most `_BROADCAST_MAX` entries) is
+    broadcast to the batch first. Why: the reverse pass accumulates a shared leaf's cotangent
+    at every step, and with the batch sharded that sum crosses the devices at every step; per
+    member, it is summed once, by the broadcast's transpose (measured, gradient w.r.t. four
+    shared computed-torque gains, B = 1024 x 1000 steps on 2 CPU devices: 0.84 s shared,
+    0.16 s broadcast, 0.41 s unsharded). Larger shared leaves (a sampled reference) stay shared."""
+    leaves, treedef = jax.tree.flatten(x)
+    # the axes down to every leaf of x (a prefix tree's None or int repeated over its subtree)
+    full = jax.tree.map(lambda a, sub: jax.tree.map(lambda _: a, sub), axes, x, is_leaf=lambda n: n is None)
+    leaf_axes = treedef.flatten_up_to(full)
+    out, out_axes = [], []
+    for v, a in zip(leaves, leaf_axes, strict=True):
+        if eqx.is_array(v) and a is None and jnp.issubdtype(v.dtype, jnp.inexact) and v.size <= _BROADCAST_MAX:
+            v, a = jnp.broadcast_to(v, (B, *jnp.shape(v))), 0
+        if eqx.is_array(v) and a is not None:
+            v = jax.lax.with_sharding_constraint(v, NamedSharding(mesh, PartitionSpec(*([None] * a), "batch")))
+        out.append(v)
+        out_axes.append(a)
+    return treedef.unflatten(out), treedef.unflatten(out_axes)
 
 
 def _simulate(plant, controller, q0, qd0, batch, run: RunConfig, t0=0.0, z0=None) -> Trajectory:

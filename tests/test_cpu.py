@@ -55,6 +55,16 @@ for name, c, ax in cases[: 2 if sys.argv[1] == "full" else 1]:
         dq=float(jnp.abs(a.q - b.q).max()), dqd=float(jnp.abs(a.qd - b.qd).max()),
         dtau=float(jnp.abs(a.tau - b.tau).max()), diverged=int(jnp.sum(a.diverged != b.diverged)),
     )
+if sys.argv[1] == "full":  # reverse mode w.r.t. shared gains (broadcast to the batch when sharded)
+    def loss(g, devices):
+        c = eqx.tree_at(lambda c: (c.Kp, c.Kd), ct, (g[:2], g[2:]))
+        tr = sj.simulate_batch(P, c, q0, jnp.zeros(2), in_axes=(0, axes, 0, None), t1=0.2, dt=1e-3, save_every=10,
+                               devices=devices)
+        return jnp.mean(jnp.sum(tr.e**2, axis=(-1, -2)))
+    g0 = jnp.concatenate([Kp, Kd])
+    ga = jax.jit(jax.grad(lambda g: loss(g, None)))(g0)
+    gb = jax.jit(jax.grad(lambda g: loss(g, one)))(g0)
+    out["grad_rel"] = float(jnp.max(jnp.abs(ga - gb)) / jnp.max(jnp.abs(gb)))
 small = sj.simulate_batch(jax.tree.map(lambda v: v[:10], P), None, q0[:10], jnp.zeros(2),
                           in_axes=(0, None, 0, None), t1=0.05, dt=1e-3)
 out["small_sharded"] = len(small.q.sharding.device_set)
@@ -86,6 +96,7 @@ def test_configured_devices_shard_the_batch_with_the_unsharded_numbers():
         assert r["sharded"] == 2 and r["unsharded"] == 1, (name, r)
         assert r["dq"] <= _AGREE and r["dqd"] <= _AGREE * 100 and r["diverged"] == 0, (name, r)
         assert r["dtau"] <= 1e-9, (name, r)  # computed torque: gains of 400 on the state's last bits
+    assert out["grad_rel"] <= 1e-10, out["grad_rel"]
     # 10 arms: fewer than MIN_SHARD per device, so not sharded
     assert out["small_sharded"] == 1
     assert "already run a computation" in out["late"]
