@@ -11,6 +11,7 @@ import os
 import resource
 import sys
 import time
+from pathlib import Path
 
 import _common  # noqa: F401 - first: float64 before scarajax is imported
 import jax
@@ -25,9 +26,13 @@ JAX_DEFAULTS = "--jax-defaults"
 
 
 def _configure() -> dict:
-    """`sj.configure_cpu()` when this module is first imported, unless `--jax-defaults` is on
-    the command line; what was set, for each benchmark's JSON. Imported into a process that
-    already computed (the tests run the scripts in-process), it changes nothing and says so."""
+    """`sj.configure_cpu()` when this module is first imported by a benchmark script run as a
+    program, unless `--jax-defaults` is on its command line; what was set, for each
+    benchmark's JSON. Imported by anything else (the tests run the scripts' `main` in-process)
+    it changes nothing and says so."""
+    main = Path(getattr(sys.modules.get("__main__"), "__file__", None) or "").name
+    if not main.startswith("bench_"):  # imported by the tests (or another program): theirs to set
+        return dict(configure_cpu=False, reason=f"not run as a benchmark script ({main or 'no script'})")
     if JAX_DEFAULTS in sys.argv:
         return dict(configure_cpu=False, reason=JAX_DEFAULTS)
     try:

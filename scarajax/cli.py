@@ -67,8 +67,8 @@ def _enable_cache(args: argparse.Namespace) -> None:
 
 def _configure_cpu() -> None:
     """One JAX device per CPU core and XLA's wider vectors (`scarajax.cpu`), unless
-    `SCARAJAX_CPU=off`. Skipped where JAX has already computed (`main` called in a process that
-    used JAX before): those settings only take effect before the first computation."""
+    `SCARAJAX_CPU=off`. Skipped where JAX has already computed: those settings only take effect
+    before the first computation."""
     from .cpu import configure_cpu
 
     try:
@@ -1334,7 +1334,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     import jax
 
-    _configure_cpu()
+    if argv is None:  # the program itself; main(argv) in a caller's process leaves its JAX settings alone
+        _configure_cpu()
 
     x64 = jax.config.jax_enable_x64  # restored on return: main() may be called in-process
     command = "scarajax"

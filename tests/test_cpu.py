@@ -130,3 +130,23 @@ def test_refusals_name_the_argument():
     tr = sj.simulate_batch(P, None, jnp.zeros(2), jnp.zeros(2), t1=0.01, dt=1e-3, devices=jax.devices()[:1])
     assert np.all(np.isfinite(np.asarray(tr.q)))
     assert sj.cpu.batch_devices() is None  # configure_cpu was not called in this process
+
+
+def test_the_command_line_configures_its_own_process_only():
+    """`scarajax ...` (main() of the program) configures the CPU; `main(argv)` called in a
+    process of the caller's (as the tests do) leaves that process's settings alone."""
+    code = (
+        "import sys, jax; from scarajax.cli import main; "
+        "sys.argv = ['scarajax', 'info', '--json']; rc = main(); "
+        "print('DEVICES', rc, jax.device_count())"
+    )
+    env = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", "SCARAJAX_CPU")}
+    r = subprocess.run(
+        [sys.executable, "-c", code], env=dict(env, JAX_PLATFORMS="cpu"), cwd=ROOT, capture_output=True, text=True
+    )
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert r.stdout.strip().splitlines()[-1] == f"DEVICES 0 {sj.cpu.cores()}"
+    from scarajax import cli
+
+    assert cli.main(["info", "--json"]) == 0  # in this process: JAX long started, nothing changes
+    assert jax.device_count() == 1 and sj.cpu.batch_devices() is None
