@@ -764,12 +764,15 @@ def simulate_batch(
     `diverged`) without changing the others, which equal `jax.vmap(simulate)`.
 
     `devices`: the batch axis is sharded over these, each running its part as an independent
-    program, when the batch gives each at least `MIN_SHARD` members (default:
+    program: the most of them that divide the batch evenly and give each at least `MIN_SHARD`
+    members (default:
     [`batch_devices`][], the CPU's devices after [`configure_cpu`][], else no sharding).
     Sharded and unsharded runs agree to rounding (a shard's compiled loops can differ in
-    their last bits; see [`configure_cpu`][]). Not done inside a mesh context of the
-    caller's (`jax.set_mesh`, `shard_map`): there the caller's sharding rules. One device
-    turns it off.
+    their last bits; see [`configure_cpu`][]). By default not done inside a mesh context of
+    the caller's (`jax.set_mesh`, `shard_map`): there the caller's sharding rules. Inputs the
+    caller committed to one device (`jax.device_put(x, device)`) conflict with the default
+    under `jax.jit` (JAX refuses a program over two device sets): pass `devices=[device]`.
+    One device turns it off.
     """
     if len(in_axes) != 4:
         raise ValueError(f"simulate_batch: in_axes must have 4 entries (plant, controller, q0, qd0); got {in_axes!r}")
@@ -792,6 +795,7 @@ def simulate_batch(
     B = sizes.pop()
     mesh = _batch_mesh(devices, B)
     if mesh is not None:
+        q0, qd0 = jnp.asarray(q0), jnp.asarray(qd0)  # a list's entries are not array leaves to broadcast
         placed = [_shard(x, ax, mesh, B) for x, ax in zip((plant, controller, q0, qd0), in_axes, strict=True)]
         (plant, controller, q0, qd0), in_axes = zip(*placed, strict=True)
     return _simulate(plant, controller, q0, qd0, (tuple(in_axes), B), run)
@@ -813,9 +817,12 @@ def _batch_mesh(devices, B: int) -> Mesh | None:
         devices = list(devices)
         if not devices or not all(isinstance(d, jax.Device) for d in devices):
             raise ValueError(f"simulate_batch: devices must be a non-empty sequence of jax devices; got {devices!r}")
-    if len(devices) < 2 or B < MIN_SHARD * len(devices):
-        return None
-    return Mesh(np.array(devices), ("batch",))
+    # the most devices that divide the batch evenly (JAX refuses an uneven sharding of a
+    # concrete array) and give each at least MIN_SHARD members
+    for k in range(len(devices), 1, -1):
+        if B % k == 0 and B // k >= MIN_SHARD:
+            return Mesh(np.array(devices[:k]), ("batch",))
+    return None
 
 
 _BROADCAST_MAX = 64  # the largest shared float leaf `_shard` gives a batch axis (gains, parameters)
@@ -835,15 +842,17 @@ def _shard(x: PyTree, axes: Any, mesh: Mesh, B: int) -> tuple[PyTree, Any]:
     # the axes down to every leaf of x (a prefix tree's None or int repeated over its subtree)
     full = jax.tree.map(lambda a, sub: jax.tree.map(lambda _: a, sub), axes, x, is_leaf=lambda n: n is None)
     leaf_axes = treedef.flatten_up_to(full)
-    out, out_axes = [], []
+    out, out_axes, broadcast = [], [], False
     for v, a in zip(leaves, leaf_axes, strict=True):
         if eqx.is_array(v) and a is None and jnp.issubdtype(v.dtype, jnp.inexact) and v.size <= _BROADCAST_MAX:
-            v, a = jnp.broadcast_to(v, (B, *jnp.shape(v))), 0
+            v, a, broadcast = jnp.broadcast_to(v, (B, *jnp.shape(v))), 0, True
         if eqx.is_array(v) and a is not None:
-            v = jax.lax.with_sharding_constraint(v, NamedSharding(mesh, PartitionSpec(*([None] * a), "batch")))
+            a_pos = a % jnp.ndim(v)  # a negative axis, counted from the end
+            v = jax.lax.with_sharding_constraint(v, NamedSharding(mesh, PartitionSpec(*([None] * a_pos), "batch")))
         out.append(v)
         out_axes.append(a)
-    return treedef.unflatten(out), treedef.unflatten(out_axes)
+    # the caller's own axes where nothing was broadcast (a leafless or non-array subtree keeps its None)
+    return treedef.unflatten(out), (treedef.unflatten(out_axes) if broadcast else axes)
 
 
 def _simulate(plant, controller, q0, qd0, batch, run: RunConfig, t0=0.0, z0=None) -> Trajectory:

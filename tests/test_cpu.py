@@ -46,7 +46,7 @@ ct = sj.ComputedTorque(ref, jax.vmap(sj.base_parameters)(P) * 1.05, Kp=Kp, Kd=Kd
 axes = eqx.tree_at(lambda c: c.a_hat, jax.tree.map(lambda _: None, ct), 0, is_leaf=lambda x: x is None)
 one = jax.devices()[:1]
 cases = (("passive", None, None), ("computed_torque", ct, axes))
-for name, c, ax in cases[: 2 if sys.argv[1] == "full" else 1]:
+for name, c, ax in cases[:1]:  # computed torque: through the gradient below
     kw = dict(in_axes=(0, ax, 0, None), t1=0.3, dt=1e-3, save_every=10)
     a = jax.jit(lambda P, q: sj.simulate_batch(P, c, q, jnp.zeros(2), **kw))(P, q0)
     b = jax.jit(lambda P, q: sj.simulate_batch(P, c, q, jnp.zeros(2), devices=one, **kw))(P, q0)
@@ -62,9 +62,13 @@ if sys.argv[1] == "full":  # reverse mode w.r.t. shared gains (broadcast to the 
                                devices=devices)
         return jnp.mean(jnp.sum(tr.e**2, axis=(-1, -2)))
     g0 = jnp.concatenate([Kp, Kd])
-    ga = jax.jit(jax.grad(lambda g: loss(g, None)))(g0)
-    gb = jax.jit(jax.grad(lambda g: loss(g, one)))(g0)
+    la, ga = jax.jit(jax.value_and_grad(lambda g: loss(g, None)))(g0)
+    lb, gb = jax.jit(jax.value_and_grad(lambda g: loss(g, one)))(g0)
     out["grad_rel"] = float(jnp.max(jnp.abs(ga - gb)) / jnp.max(jnp.abs(gb)))
+    out["loss_rel"] = float(abs(la - lb) / abs(lb))
+listed = sj.simulate_batch(P, None, [0.1, 0.2], (0.0, 0.0), t1=0.02, dt=1e-3)  # shared q0, qd0 as a list, a tuple
+alone = sj.simulate_batch(P, None, [0.1, 0.2], (0.0, 0.0), t1=0.02, dt=1e-3, devices=one)
+out["listed"] = dict(sharded=len(listed.q.sharding.device_set), dq=float(jnp.abs(listed.q - alone.q).max()))
 small = sj.simulate_batch(jax.tree.map(lambda v: v[:10], P), None, q0[:10], jnp.zeros(2),
                           in_axes=(0, None, 0, None), t1=0.05, dt=1e-3)
 out["small_sharded"] = len(small.q.sharding.device_set)
@@ -91,12 +95,12 @@ def test_configured_devices_shard_the_batch_with_the_unsharded_numbers():
     out = _run({})
     assert out["n"] == 2 and out["devices"] == 2
     assert "--xla_cpu_prefer_vector_width=512" in out["flags"]
-    for name in ("passive", "computed_torque"):
-        r = out[name]
-        assert r["sharded"] == 2 and r["unsharded"] == 1, (name, r)
-        assert r["dq"] <= _AGREE and r["dqd"] <= _AGREE * 100 and r["diverged"] == 0, (name, r)
-        assert r["dtau"] <= 1e-9, (name, r)  # computed torque: gains of 400 on the state's last bits
-    assert out["grad_rel"] <= 1e-10, out["grad_rel"]
+    r = out["passive"]
+    assert r["sharded"] == 2 and r["unsharded"] == 1, r
+    assert r["dq"] <= _AGREE and r["dqd"] <= _AGREE * 100 and r["diverged"] == 0, r
+    # computed torque with its gains shared (broadcast to the batch when sharded), reverse mode
+    assert out["loss_rel"] <= 1e-12 and out["grad_rel"] <= 1e-10, (out["loss_rel"], out["grad_rel"])
+    assert out["listed"]["sharded"] == 2 and out["listed"]["dq"] <= _AGREE, out["listed"]
     # 10 arms: fewer than MIN_SHARD per device, so not sharded
     assert out["small_sharded"] == 1
     assert "already run a computation" in out["late"]
@@ -110,7 +114,9 @@ def test_off_and_settings_of_the_callers_own_are_kept():
     out = _run({"XLA_FLAGS": "--xla_force_host_platform_device_count=3 --xla_cpu_prefer_vector_width=256"}, "passive")
     assert out["n"] == 3 and out["devices"] == 3
     assert out["flags"] == "--xla_force_host_platform_device_count=3 --xla_cpu_prefer_vector_width=256"
-    assert out["passive"]["sharded"] == 3 and out["passive"]["dq"] <= _AGREE
+    # 100 arms over 3 devices: the most devices that divide the batch evenly, 2
+    assert out["passive"]["sharded"] == 2 and out["passive"]["dq"] <= _AGREE
+    assert out["listed"]["sharded"] == 2  # eager (concrete arrays): an uneven sharding would be refused
 
 
 def test_refusals_name_the_argument():
