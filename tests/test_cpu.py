@@ -55,7 +55,7 @@ for name, c, ax in cases[:1]:  # computed torque: through the gradient below
         dq=float(jnp.abs(a.q - b.q).max()), dqd=float(jnp.abs(a.qd - b.qd).max()),
         dtau=float(jnp.abs(a.tau - b.tau).max()), diverged=int(jnp.sum(a.diverged != b.diverged)),
     )
-if sys.argv[1] == "full":  # reverse mode w.r.t. shared gains (broadcast to the batch when sharded)
+if sys.argv[1] == "gradient":  # reverse mode w.r.t. shared gains (broadcast to the batch when sharded)
     def loss(g, devices):
         c = eqx.tree_at(lambda c: (c.Kp, c.Kd), ct, (g[:2], g[2:]))
         tr = sj.simulate_batch(P, c, q0, jnp.zeros(2), in_axes=(0, axes, 0, None), t1=0.2, dt=1e-3, save_every=10,
@@ -98,12 +98,17 @@ def test_configured_devices_shard_the_batch_with_the_unsharded_numbers():
     r = out["passive"]
     assert r["sharded"] == 2 and r["unsharded"] == 1, r
     assert r["dq"] <= _AGREE and r["dqd"] <= _AGREE * 100 and r["diverged"] == 0, r
-    # computed torque with its gains shared (broadcast to the batch when sharded), reverse mode
-    assert out["loss_rel"] <= 1e-12 and out["grad_rel"] <= 1e-10, (out["loss_rel"], out["grad_rel"])
     assert out["listed"]["sharded"] == 2 and out["listed"]["dq"] <= _AGREE, out["listed"]
     # 10 arms: fewer than MIN_SHARD per device, so not sharded
     assert out["small_sharded"] == 1
     assert "already run a computation" in out["late"]
+
+
+@pytest.mark.slow  # a fresh process compiling a gradient (~25 s)
+def test_gradients_of_a_sharded_batch_are_those_of_the_unsharded_one():
+    out = _run({}, "gradient")
+    # computed torque with its gains shared (broadcast to the batch when sharded), reverse mode
+    assert out["loss_rel"] <= 1e-12 and out["grad_rel"] <= 1e-10, (out["loss_rel"], out["grad_rel"])
 
 
 @pytest.mark.slow  # two more fresh processes (~17 s)
