@@ -92,6 +92,7 @@ def test_identify_bad_inputs_exit_2(tmp_path, capsys):
 # --- the pipeline subcommands, each with --quick ----------------------------------------------------
 
 
+@pytest.mark.slow  # ~50 s; each command also runs in the default suite (test_cli_fuzz, tiny settings)
 def test_simulate_tune_montecarlo_chain(tmp_path, capsys):
     """simulate -> log -> identify -> tune on the identified model -> Monte Carlo with the tuned gains."""
     log, est, gains, mc, sim = (tmp_path / n for n in ("log.npz", "id.json", "tune.json", "mc.json", "sim.json"))
