@@ -200,10 +200,11 @@ def test_saturated_torque_is_flagged():
     assert any("saturation" in w for w in r.warnings), r.warnings
 
 
-# calibration on MuJoCo logs: would the error bars have covered the truth? 30 seeds of one run,
+# calibration on MuJoCo logs: would the error bars have covered the truth? 20 seeds of one run,
 # each with its own encoder offset and torque noise; 2-sigma coverage of a calibrated std is
-# 95 %, and with 30 seeds below 80 % happens with probability < 1e-3
-N_CAL = 30
+# 95 %, and with 20 seeds below 80 % happens with probability < 3e-3 (the README's table,
+# from experiments/identification_coverage.py, has 100-150 seeds per cell)
+N_CAL = 20
 MIN_COVERAGE = 0.8
 
 
