@@ -81,8 +81,18 @@ print(json.dumps(out))
 """
 
 
+# the fresh processes get their own settings, and do not write programs compiled for several
+# devices and other vector widths into the tests' shared compilation cache
+_NOT_INHERITED = (
+    "XLA_FLAGS",
+    "SCARAJAX_CPU",
+    "JAX_COMPILATION_CACHE_DIR",
+    "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS",
+)
+
+
 def _run(env_extra: dict[str, str], mode: str = "full") -> dict:
-    env = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", "SCARAJAX_CPU")}
+    env = {k: v for k, v in os.environ.items() if k not in _NOT_INHERITED}
     env.update(env_extra, JAX_PLATFORMS="cpu")
     r = subprocess.run(
         [sys.executable, "-c", textwrap.dedent(_SCRIPT), mode], env=env, cwd=ROOT, capture_output=True, text=True
@@ -151,7 +161,7 @@ def test_the_command_line_configures_its_own_process_only():
         "sys.argv = ['scarajax', 'info', '--json']; rc = main(); "
         "print('DEVICES', rc, jax.device_count())"
     )
-    env = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", "SCARAJAX_CPU")}
+    env = {k: v for k, v in os.environ.items() if k not in _NOT_INHERITED}
     r = subprocess.run(
         [sys.executable, "-c", code], env=dict(env, JAX_PLATFORMS="cpu"), cwd=ROOT, capture_output=True, text=True
     )
