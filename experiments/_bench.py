@@ -75,7 +75,7 @@ MJX_FIELDS = (
 
 def threads() -> int:
     """The cores this process may run on (`os.cpu_count()` counts the host's)."""
-    return len(os.sched_getaffinity(0))
+    return sj.cpu.cores()
 
 
 def peak_rss_mib() -> float:

@@ -45,16 +45,14 @@ Kp, Kd = sj.ComputedTorque.critically_damped(20.0)
 ct = sj.ComputedTorque(ref, jax.vmap(sj.base_parameters)(P) * 1.05, Kp=Kp, Kd=Kd)
 axes = eqx.tree_at(lambda c: c.a_hat, jax.tree.map(lambda _: None, ct), 0, is_leaf=lambda x: x is None)
 one = jax.devices()[:1]
-cases = (("passive", None, None), ("computed_torque", ct, axes))
-for name, c, ax in cases[:1]:  # computed torque: through the gradient below
-    kw = dict(in_axes=(0, ax, 0, None), t1=0.3, dt=1e-3, save_every=10)
-    a = jax.jit(lambda P, q: sj.simulate_batch(P, c, q, jnp.zeros(2), **kw))(P, q0)
-    b = jax.jit(lambda P, q: sj.simulate_batch(P, c, q, jnp.zeros(2), devices=one, **kw))(P, q0)
-    out[name] = dict(
-        sharded=len(a.q.sharding.device_set), unsharded=len(b.q.sharding.device_set),
-        dq=float(jnp.abs(a.q - b.q).max()), dqd=float(jnp.abs(a.qd - b.qd).max()),
-        dtau=float(jnp.abs(a.tau - b.tau).max()), diverged=int(jnp.sum(a.diverged != b.diverged)),
-    )
+kw = dict(in_axes=(0, None, 0, None), t1=0.3, dt=1e-3, save_every=10)  # passive; computed torque: the gradient
+a = jax.jit(lambda P, q: sj.simulate_batch(P, None, q, jnp.zeros(2), **kw))(P, q0)
+b = jax.jit(lambda P, q: sj.simulate_batch(P, None, q, jnp.zeros(2), devices=one, **kw))(P, q0)
+out["passive"] = dict(
+    sharded=len(a.q.sharding.device_set), unsharded=len(b.q.sharding.device_set),
+    dq=float(jnp.abs(a.q - b.q).max()), dqd=float(jnp.abs(a.qd - b.qd).max()),
+    diverged=int(jnp.sum(a.diverged != b.diverged)),
+)
 if sys.argv[1] == "gradient":  # reverse mode w.r.t. shared gains (broadcast to the batch when sharded)
     def loss(g, devices):
         c = eqx.tree_at(lambda c: (c.Kp, c.Kd), ct, (g[:2], g[2:]))
@@ -91,7 +89,7 @@ _NOT_INHERITED = (
 )
 
 
-def _run(env_extra: dict[str, str], mode: str = "full") -> dict:
+def _run(env_extra: dict[str, str], mode: str = "plain") -> dict:
     env = {k: v for k, v in os.environ.items() if k not in _NOT_INHERITED}
     env.update(env_extra, JAX_PLATFORMS="cpu")
     r = subprocess.run(
@@ -123,10 +121,10 @@ def test_gradients_of_a_sharded_batch_are_those_of_the_unsharded_one():
 
 @pytest.mark.slow  # two more fresh processes (~17 s)
 def test_off_and_settings_of_the_callers_own_are_kept():
-    out = _run({"SCARAJAX_CPU": "off"}, "passive")
+    out = _run({"SCARAJAX_CPU": "off"})
     assert out["n"] == 1 and out["devices"] == 1 and out["flags"] == ""
     assert out["passive"]["sharded"] == 1  # configure_cpu did nothing, so nothing is sharded
-    out = _run({"XLA_FLAGS": "--xla_force_host_platform_device_count=3 --xla_cpu_prefer_vector_width=256"}, "passive")
+    out = _run({"XLA_FLAGS": "--xla_force_host_platform_device_count=3 --xla_cpu_prefer_vector_width=256"})
     assert out["n"] == 3 and out["devices"] == 3
     assert out["flags"] == "--xla_force_host_platform_device_count=3 --xla_cpu_prefer_vector_width=256"
     # 100 arms over 3 devices: the most devices that divide the batch evenly, 2
