@@ -1,28 +1,35 @@
 """Shared fixtures. Tests run in float64 (the library itself never flips this switch).
 
-Compiled programs are kept in a persistent cache in the user's cache directory (never the
-repository), shared with the command-line runs the tests start in subprocesses, so a second
-run of the suite, and every subprocess after the first, loads instead of compiling. Set
+The command-line runs the tests start in subprocesses keep their compiled programs in a
+persistent cache in the user's cache directory (never the repository, never the command
+line's own cache), so every subprocess after the first loads instead of compiling. Set
 `SCARAJAX_TEST_CACHE=off` to compile everything afresh, or to a directory to use that one.
+
+The test processes themselves compile afresh. With programs loaded from such a cache, a test
+process that had run the MuJoCo-log identification tests crashed now and then in native code
+(segmentation fault, or abort) while running a loaded identification program, with a second
+test process busy beside it: in CI, in a slow-set run, and here in 2 of 22 processes running
+those tests two at a time (one crash with a cache shared by both, one with a cache each),
+against none of 12 with the cache off. Two pytest workers are always that. Loading also cost the suite time:
+5 min 13 s without it, 7 min 5 s with a warm cache and 6 min 17 s filling an empty one.
 """
 
 import os
 from pathlib import Path
 
+import jax  # before the cache's variables below: this process must not read them
+
 _cache = os.environ.get("SCARAJAX_TEST_CACHE", "")
-if _cache.lower() != "off":
+if _cache.lower() != "off":  # for the subprocesses only
     _dir = Path(_cache) if _cache else Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "scarajax-tests"
     os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", str(_dir / "jax"))
     os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.2")
-
-import jax  # noqa: E402
+# no test process, and no subprocess without the variables above, turns on the command line's
+# own cache (the user's; `main(argv)` called in a test process would otherwise enable it there)
+os.environ.setdefault("SCARAJAX_CACHE", "off")
 
 jax.config.update("jax_enable_x64", True)
-if "JAX_COMPILATION_CACHE_DIR" in os.environ:  # jax may have been imported before this file
-    jax.config.update("jax_compilation_cache_dir", os.environ["JAX_COMPILATION_CACHE_DIR"])
-    jax.config.update(
-        "jax_persistent_cache_min_compile_time_secs", float(os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"])
-    )
+jax.config.update("jax_compilation_cache_dir", None)  # even where jax was imported before this file
 
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
