@@ -66,13 +66,13 @@ def _enable_cache(args: argparse.Namespace) -> None:
 
 
 def _configure_cpu() -> None:
-    """One JAX device per CPU core and XLA's wider vectors (`scarajax.cpu`), unless
-    `SCARAJAX_CPU=off`. Skipped where JAX has already computed: those settings only take effect
-    before the first computation."""
+    """One JAX device per CPU core, XLA's wider vectors and its fast-compile preset
+    (`scarajax.cpu`), unless `SCARAJAX_CPU=off`. Skipped where JAX has already computed: those
+    settings only take effect before the first computation."""
     from .cpu import configure_cpu
 
     try:
-        configure_cpu()
+        configure_cpu(fast_compile=True)
     except RuntimeError:
         pass
 

@@ -31,6 +31,8 @@ ENV = "SCARAJAX_CPU"
 _OFF = ("off", "0", "no", "false")
 _WIDTH_FLAG = "--xla_cpu_prefer_vector_width"
 _COUNT_FLAG = "--xla_force_host_platform_device_count"
+_PRESET_FLAG = "--xla_cpu_opt_preset"
+_FAST_COMPILE = f"{_PRESET_FLAG}=CPU_OPT_PRESET_FAST_COMPILE"
 
 
 def cores() -> int:
@@ -41,22 +43,32 @@ def cores() -> int:
         return max(1, os.cpu_count() or 1)
 
 
-def configure_cpu(devices: int | None = None, *, vector_width: int | None = 512) -> int:
+def configure_cpu(devices: int | None = None, *, vector_width: int | None = 512, fast_compile: bool = False) -> int:
     """Give JAX's CPU backend `devices` devices (default: one per core, [`cores`][]) and ask
     XLA for `vector_width`-bit vectors (`None` leaves XLA's choice; a CPU without such vectors
     keeps its own width). Returns the number of CPU devices JAX will have.
 
-    Call it before any JAX computation (right after the imports): JAX reads both settings once,
+    `fast_compile`: XLA's fast-compile preset (`--xla_cpu_opt_preset=CPU_OPT_PRESET_FAST_COMPILE`),
+    which skips optimization passes that spend compile time to buy run time. The command line
+    turns it on: its runs are mostly compilation. Measured here (2 cores), back to back:
+    `scarajax --no-cache demo --quick` took 55.2 and 57.6 s with it against 61.9 and 60.7 s
+    without, while 8192 arms x 1000 RK4 steps ran as fast with it as without (passive
+    0.110-0.112 s against 0.115-0.116 s, computed torque 0.199-0.211 s against 0.226-0.236 s).
+    Results may differ in their last bits.
+
+    Call it before any JAX computation (right after the imports): JAX reads these settings once,
     when it first starts a backend; afterwards this raises `RuntimeError` and changes nothing.
     Settings already in `XLA_FLAGS` (`--xla_force_host_platform_device_count`,
-    `--xla_cpu_prefer_vector_width`) are kept, as is everything when `SCARAJAX_CPU=off`
-    (then the return value is JAX's current device count setting)."""
+    `--xla_cpu_prefer_vector_width`, `--xla_cpu_opt_preset`) are kept, as is everything when
+    `SCARAJAX_CPU=off` (then the return value is JAX's current device count setting)."""
     import jax
 
     if devices is not None and (isinstance(devices, bool) or not isinstance(devices, int) or devices < 1):
         raise ValueError(f"configure_cpu: devices must be a positive integer or None; got {devices!r}")
     if vector_width is not None and (isinstance(vector_width, bool) or vector_width not in (128, 256, 512)):
         raise ValueError(f"configure_cpu: vector_width must be 128, 256, 512 or None; got {vector_width!r}")
+    if not isinstance(fast_compile, bool):
+        raise ValueError(f"configure_cpu: fast_compile must be True or False; got {fast_compile!r}")
     flags = os.environ.get("XLA_FLAGS", "")
     forced = re.search(_COUNT_FLAG + r"=(\d+)", flags)
     if os.environ.get(ENV, "").strip().lower() in _OFF:
@@ -73,7 +85,11 @@ def configure_cpu(devices: int | None = None, *, vector_width: int | None = 512)
         n = cores() if devices is None else devices
         jax.config.update("jax_num_cpu_devices", n)
     if vector_width is not None and _WIDTH_FLAG not in flags:
-        os.environ["XLA_FLAGS"] = f"{flags} {_WIDTH_FLAG}={vector_width}".strip()
+        flags = f"{flags} {_WIDTH_FLAG}={vector_width}".strip()
+    if fast_compile and _PRESET_FLAG not in flags:
+        flags = f"{flags} {_FAST_COMPILE}".strip()
+    if flags != os.environ.get("XLA_FLAGS", ""):
+        os.environ["XLA_FLAGS"] = flags
     _configured = n
     return n
 

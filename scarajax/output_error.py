@@ -112,7 +112,7 @@ class _OptaxStep(eqx.Module):
         else:
             value, grad = jax.value_and_grad(self.loss)(x)
         updates, state = self.optimizer.update(grad, state, x, value=value, grad=grad, value_fn=self.loss)
-        return (optax.apply_updates(x, updates), state), (value, optax.tree_utils.tree_l2_norm(updates), None)
+        return (optax.apply_updates(x, updates), state), (value, optax.tree_utils.tree_norm(updates), None)
 
 
 def minimize(loss, x0, optimizer, steps: int, *, chunk: int | None = None, progress: Callable | None = None):

@@ -103,6 +103,7 @@ def test_configured_devices_shard_the_batch_with_the_unsharded_numbers():
     out = _run({})
     assert out["n"] == 2 and out["devices"] == 2
     assert "--xla_cpu_prefer_vector_width=512" in out["flags"]
+    assert "--xla_cpu_opt_preset" not in out["flags"]  # the fast-compile preset only when asked for
     r = out["passive"]
     assert r["sharded"] == 2 and r["unsharded"] == 1, r
     assert r["dq"] <= _AGREE and r["dqd"] <= _AGREE * 100 and r["diverged"] == 0, r
@@ -141,6 +142,9 @@ def test_refusals_name_the_argument():
             sj.configure_cpu(bad)
     with pytest.raises(ValueError, match="vector_width must be 128, 256, 512 or None; got 300"):
         sj.configure_cpu(vector_width=300)
+    for bad in ("yes", 1, None):
+        with pytest.raises(ValueError, match=f"fast_compile must be True or False; got {bad!r}"):
+            sj.configure_cpu(fast_compile=bad)
     P = sj.random_arm(jax.random.key(0), (4,))
     for bad in ([], ["cpu"], [0]):
         with pytest.raises(ValueError, match="simulate_batch: devices must be a non-empty sequence of jax devices"):
@@ -152,19 +156,32 @@ def test_refusals_name_the_argument():
 
 
 def test_the_command_line_configures_its_own_process_only():
-    """`scarajax ...` (main() of the program) configures the CPU; `main(argv)` called in a
-    process of the caller's (as the tests do) leaves that process's settings alone."""
+    """`scarajax ...` (main() of the program) configures the CPU, with XLA's fast-compile preset
+    (a caller's own preset is kept); `main(argv)` called in a process of the caller's (as the
+    tests do) leaves that process's settings alone."""
     code = (
-        "import sys, jax; from scarajax.cli import main; "
+        "import os, sys, jax; from scarajax.cli import main; "
         "sys.argv = ['scarajax', 'info', '--json']; rc = main(); "
-        "print('DEVICES', rc, jax.device_count())"
+        "print('DEVICES', rc, jax.device_count()); print('FLAGS', os.environ.get('XLA_FLAGS', ''))"
     )
     env = {k: v for k, v in os.environ.items() if k not in _NOT_INHERITED}
     r = subprocess.run(
         [sys.executable, "-c", code], env=dict(env, JAX_PLATFORMS="cpu"), cwd=ROOT, capture_output=True, text=True
     )
     assert r.returncode == 0, r.stderr[-2000:]
-    assert r.stdout.strip().splitlines()[-1] == f"DEVICES 0 {sj.cpu.cores()}"
+    lines = r.stdout.strip().splitlines()
+    assert lines[-2] == f"DEVICES 0 {sj.cpu.cores()}"
+    assert lines[-1] == "FLAGS --xla_cpu_prefer_vector_width=512 --xla_cpu_opt_preset=CPU_OPT_PRESET_FAST_COMPILE"
+    mine = "--xla_cpu_opt_preset=CPU_OPT_PRESET_DEFAULT"
+    r = subprocess.run(
+        [sys.executable, "-c", code],
+        env=dict(env, JAX_PLATFORMS="cpu", XLA_FLAGS=mine),
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+    )
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert r.stdout.strip().splitlines()[-1] == f"FLAGS {mine} --xla_cpu_prefer_vector_width=512"
     from scarajax import cli
 
     assert cli.main(["info", "--json"]) == 0  # in this process: JAX long started, nothing changes
