@@ -140,9 +140,25 @@ class _ConstantSteps(diffrax.ConstantStepSize):
     every 5 steps drifted from the same run saved every step by up to 1e-5 rad under adaptive
     control. Rounding gives the intended grid; the steps are then equal fractions of
     `t1 - t0`, as in diffrax.
+
+    It also holds the step itself (`dt`, passed to `diffeqsolve` with `dt0=None`): given a
+    `dt0`, `diffeqsolve` checks `(t1 - t0) * dt0 >= 0`, at run time through a host callback when
+    the times are traced (as every interval's start is), and JAX's persistent compilation cache
+    never stores a program with a host callback. Every closed-loop rollout, tuning step and
+    Monte Carlo chunk was then compiled anew in each run (measured: the tuning, evaluation and
+    Monte Carlo stages, about 15 s of a 32.7 s quick demo run with a warm cache). The intervals
+    here always run forwards, so the check could never fail. (Python-number times, checked at
+    trace time, were tried first: XLA then constant-folded the solves, and a controller traced
+    once per diffrax probe compiled in 58 s instead of 3 s.)
     """
 
+    dt: Array | None = None
+
+    def wrap(self, direction):
+        return self if self.dt is None else _ConstantSteps(self.dt * direction)
+
     def init(self, terms, t0, t1, y0, dt0, args, func, error_order):
+        dt0 = dt0 if self.dt is None else self.dt
         t_next, (done, _, t0_sim, t1_sim) = super().init(terms, t0, t1, y0, dt0, args, func, error_order)
         n = jnp.maximum(jnp.round((t1 - t0) / dt0), 1).astype(jnp.int32)
         return t0 + (t1 - t0) / n, (done, n, t0_sim, t1_sim)
@@ -632,6 +648,16 @@ def _default_adjoint(run: RunConfig, how: _Integration, y0, batched: bool) -> di
     return diffrax.RecursiveCheckpointAdjoint(checkpoints=n)
 
 
+def _step_arguments(stepsize_controller, dt, dtype) -> tuple[Any, Array | None]:
+    """`(stepsize_controller, dt0)` for `diffeqsolve`: the fixed-step grid ([`_ConstantSteps`][])
+    holds the step `dt` itself and `dt0` is `None` (see the class); any other controller keeps
+    `dt0 = dt`."""
+    step = jnp.asarray(dt, dtype)
+    if type(stepsize_controller) is _ConstantSteps:
+        return _ConstantSteps(step), None
+    return stepsize_controller, step
+
+
 def _solve_continuous(vf, y0, run: RunConfig, how: _Integration, t_start=0.0, batched: bool = False):
     """Integrate save interval by save interval: a `lax.scan` over the intervals, one diffrax
     solve per interval ending in `SaveAt(t1=True)`.
@@ -654,6 +680,7 @@ def _solve_continuous(vf, y0, run: RunConfig, how: _Integration, t_start=0.0, ba
     if max_steps is None:
         max_steps = save_every + 1 if constant else 64 * save_every
     term = diffrax.ODETerm(vf)
+    controller, dt0 = _step_arguments(stepsize_controller, dt, dtype)
 
     def interval(y, k):
         t0 = t_start + (k * span).astype(dtype)  # times in the state's dtype, so float32 runs stay float32
@@ -662,10 +689,10 @@ def _solve_continuous(vf, y0, run: RunConfig, how: _Integration, t_start=0.0, ba
             solver,
             t0,
             t0 + jnp.asarray(span, dtype),
-            jnp.asarray(dt, dtype),
+            dt0,
             y,
             saveat=diffrax.SaveAt(t1=True),
-            stepsize_controller=stepsize_controller,
+            stepsize_controller=controller,
             max_steps=max_steps,
             adjoint=adjoint,
             throw=False,
@@ -1011,6 +1038,7 @@ def _solve_sampled(plant, controller, y0, batch, run: RunConfig, how: _Integrati
         max_steps_sampled = 4 if isinstance(stepsize_controller, diffrax.ConstantStepSize) else 4096
 
     plant_field_once = _traced_once(_plant_field)  # traced once in this run
+    held, dt0 = _step_arguments(stepsize_controller, dt, dtype)
 
     def plant_field(t, x, args):
         return plant_field_once(x, args, max_state)
@@ -1033,10 +1061,10 @@ def _solve_sampled(plant, controller, y0, batch, run: RunConfig, how: _Integrati
             solver,
             t,
             t + dt,
-            dt,
+            dt0,
             (q[0], q[1], qd[0], qd[1]),
             args=(p, tau),
-            stepsize_controller=stepsize_controller,
+            stepsize_controller=held,
             adjoint=adjoint,
             throw=False,
             max_steps=max_steps_sampled,

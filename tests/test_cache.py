@@ -74,3 +74,30 @@ def test_the_command_line_keeps_its_programs_in_the_user_cache(tmp_path):
     (tmp_path / "blocked").write_text("x")
     r = _cli(args, tmp_path, SCARAJAX_CACHE=str(tmp_path / "blocked" / "c"))
     assert r.returncode == 0 and "note: no compilation cache" in r.stderr, r.stderr
+
+
+def test_fixed_step_rollouts_carry_no_host_callback():
+    """JAX's persistent cache never stores a program with a host callback: a fixed-step
+    rollout (continuous, sampled-data, batched; what tuning and Monte Carlo run) has none, so
+    a second run loads it. Given a `dt0`, diffrax checks its sign through one at run time."""
+    import diffrax
+    import jax.numpy as jnp
+
+    import scarajax as sj
+
+    a = sj.base_parameters(sj.random_arm(jax.random.key(4)))
+    Kp, Kd = sj.ComputedTorque.critically_damped(5.0)
+    c = sj.ComputedTorque(sj.Quintic(jnp.zeros(2), jnp.array([0.8, -0.6]), 0.2), a, Kp=Kp, Kd=Kd)
+    z = jnp.zeros(2)
+    runs = {
+        "continuous": lambda a: sj.simulate(a, c, z, z, t1=0.3, dt=1e-3, save_every=10).q,
+        "sampled": lambda a: sj.simulate(a, c, z, z, t1=0.3, dt=1e-3, sensor=sj.Sensor(noise_std=1e-4)).q,
+        "batch": lambda a: sj.simulate_batch(jnp.stack([a, 1.1 * a]), c, z, z, t1=0.3, dt=1e-3).q,
+        "gradient": jax.grad(lambda a: jnp.sum(sj.simulate(a, c, z, z, t1=0.3, dt=1e-3, save_every=10).q ** 2)),
+    }
+    for name, f in runs.items():
+        assert "callback" not in str(jax.make_jaxpr(f)(a)), name
+    # an adaptive controller keeps diffrax's own check (and the program is compiled each run)
+    pid = diffrax.PIDController(rtol=1e-6, atol=1e-8)
+    f = lambda a: sj.simulate(a, c, z, z, t1=0.3, dt=1e-3, stepsize_controller=pid).q  # noqa: E731
+    assert "callback" in str(jax.make_jaxpr(f)(a))
