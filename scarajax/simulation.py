@@ -146,16 +146,19 @@ class _ConstantSteps(diffrax.ConstantStepSize):
     the times are traced (as every interval's start is), and JAX's persistent compilation cache
     never stores a program with a host callback. Every closed-loop rollout, tuning step and
     Monte Carlo chunk was then compiled anew in each run (measured: the tuning, evaluation and
-    Monte Carlo stages, about 15 s of a 32.7 s quick demo run with a warm cache). The intervals
-    here always run forwards, so the check could never fail. (Python-number times, checked at
-    trace time, were tried first: XLA then constant-folded the solves, and a controller traced
-    once per diffrax probe compiled in 58 s instead of 3 s.)
+    Monte Carlo stages took 7.0, 8.1 and 7.1 s of a 46.4 s quick demo run with a warm cache,
+    4.4, 3.4 and 2.6 s with this). The intervals here run forwards, so the check could never
+    fail. The step is a size: diffrax solves in time normalized to run forwards (it multiplies
+    `dt0` by the direction, and `wrap` here keeps the step), so backward solves, such as those
+    of `BacksolveAdjoint`, take the same steps. (Python-number times, checked at trace time,
+    were tried first: XLA then constant-folded the solves, and a controller traced once per
+    diffrax probe compiled in 58 s instead of 3 s.)
     """
 
     dt: Array | None = None
 
     def wrap(self, direction):
-        return self if self.dt is None else _ConstantSteps(self.dt * direction)
+        return self  # the held step is a size in diffrax's forward-normalized time (see above)
 
     def init(self, terms, t0, t1, y0, dt0, args, func, error_order):
         dt0 = dt0 if self.dt is None else self.dt

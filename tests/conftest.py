@@ -25,8 +25,9 @@ if _cache.lower() != "off":  # for the subprocesses only
     os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", str(_dir / "jax"))
     os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.2")
 # no test process, and no subprocess without the variables above, turns on the command line's
-# own cache (the user's; `main(argv)` called in a test process would otherwise enable it there)
-os.environ.setdefault("SCARAJAX_CACHE", "off")
+# own cache (the user's; `main(argv)` called in a test process would otherwise enable it there,
+# also a cache the developer's own SCARAJAX_CACHE names); tests that check it set their own
+os.environ["SCARAJAX_CACHE"] = "off"
 
 jax.config.update("jax_enable_x64", True)
 jax.config.update("jax_compilation_cache_dir", None)  # even where jax was imported before this file

@@ -101,3 +101,31 @@ def test_fixed_step_rollouts_carry_no_host_callback():
     pid = diffrax.PIDController(rtol=1e-6, atol=1e-8)
     f = lambda a: sj.simulate(a, c, z, z, t1=0.3, dt=1e-3, stepsize_controller=pid).q  # noqa: E731
     assert "callback" in str(jax.make_jaxpr(f)(a))
+
+
+def test_the_held_step_is_a_size_in_both_directions():
+    """The fixed-step grid holds its step (`dt0=None`) as a size: a solve backwards in time (as
+    `BacksolveAdjoint`'s backward pass runs) takes the same steps as diffrax's own constant step
+    with `dt0 = -dt` (a held step flipped by the direction gave one step in all)."""
+    import diffrax
+    import jax.numpy as jnp
+
+    from scarajax import simulation
+
+    term = diffrax.ODETerm(lambda t, y, args: -y * (1.0 + t))
+    for t0, t1 in ((0.0, 1.0), (1.0, 0.0)):
+        held = diffrax.diffeqsolve(
+            term,
+            simulation.RK4(),
+            t0,
+            t1,
+            None,
+            jnp.asarray(1.0),
+            stepsize_controller=simulation._ConstantSteps(jnp.asarray(0.1)),
+            max_steps=20,
+        )
+        own = diffrax.diffeqsolve(
+            term, simulation.RK4(), t0, t1, 0.1 if t1 > t0 else -0.1, jnp.asarray(1.0), max_steps=20
+        )
+        assert int(held.stats["num_steps"]) == int(own.stats["num_steps"]) == 10, (t0, held.stats["num_steps"])
+        assert abs(float(held.ys[-1] - own.ys[-1])) <= 1e-14, (t0, held.ys, own.ys)
