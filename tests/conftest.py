@@ -10,8 +10,9 @@ process that had run the MuJoCo-log identification tests crashed now and then in
 (segmentation fault, or abort) while running a loaded identification program, with a second
 test process busy beside it: in CI, in a slow-set run, and here in 2 of 22 processes running
 those tests two at a time (one crash with a cache shared by both, one with a cache each),
-against none of 12 with the cache off. Two pytest workers are always that. Loading also cost the suite time:
-5 min 13 s without it, 7 min 5 s with a warm cache and 6 min 17 s filling an empty one.
+against none of 12 with the cache off. Two pytest workers are always that. Loading also cost
+the suite time: 5 min 13 s without it, 7 min 5 s with a warm cache and 6 min 17 s filling an
+empty one.
 """
 
 import os
