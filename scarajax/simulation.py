@@ -64,6 +64,7 @@ from .cpu import batch_devices
 from .dynamics import forward_dynamics, forward_dynamics_components
 from .params import ArmParams
 from .tracking import error_of
+from .trajectories import JointReference, TaskReference
 
 # --------------------------------------------------------------------------------------------
 # The classical 4th-order Runge-Kutta method as a diffrax explicit RK solver.
@@ -867,14 +868,29 @@ def _shard(x: PyTree, axes: Any, mesh: Mesh, B: int) -> tuple[PyTree, Any]:
     at every step, and with the batch sharded that sum crosses the devices at every step; per
     member, it is summed once, by the broadcast's transpose (measured, gradient w.r.t. four
     shared computed-torque gains, B = 1024 x 1000 steps on 2 CPU devices: 0.84 s shared,
-    0.16 s broadcast, 0.41 s unsharded). Larger shared leaves (a sampled reference) stay shared."""
+    0.16 s broadcast, 0.41 s unsharded). Larger shared leaves (a sampled reference) stay shared.
+
+    A shared reference's leaves (a `JointReference` or `TaskReference` inside `x`) stay shared
+    too: the reference is a function of time alone, evaluated once per stage for the whole batch
+    when shared, once per member when broadcast (measured, computed torque on a quintic, B = 8192
+    x 1000 steps on 2 CPU devices: 0.52x passive with the reference broadcast, 0.66x shared).
+    The price is the per-step sum above for a gradient with respect to the reference itself."""
     leaves, treedef = jax.tree.flatten(x)
     # the axes down to every leaf of x (a prefix tree's None or int repeated over its subtree)
     full = jax.tree.map(lambda a, sub: jax.tree.map(lambda _: a, sub), axes, x, is_leaf=lambda n: n is None)
     leaf_axes = treedef.flatten_up_to(full)
+    # which leaves lie in a reference (kept shared)
+    is_ref = lambda n: isinstance(n, (JointReference, TaskReference))  # noqa: E731
+    in_ref = jax.tree.leaves(jax.tree.map(lambda n: jax.tree.map(lambda _: is_ref(n), n), x, is_leaf=is_ref))
     out, out_axes, broadcast = [], [], False
-    for v, a in zip(leaves, leaf_axes, strict=True):
-        if eqx.is_array(v) and a is None and jnp.issubdtype(v.dtype, jnp.inexact) and v.size <= _BROADCAST_MAX:
+    for v, a, r in zip(leaves, leaf_axes, in_ref, strict=True):
+        if (
+            eqx.is_array(v)
+            and a is None
+            and not r
+            and jnp.issubdtype(v.dtype, jnp.inexact)
+            and v.size <= _BROADCAST_MAX
+        ):
             v, a, broadcast = jnp.broadcast_to(v, (B, *jnp.shape(v))), 0, True
         if eqx.is_array(v) and a is not None:
             a_pos = a % jnp.ndim(v)  # a negative axis, counted from the end

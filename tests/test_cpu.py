@@ -64,6 +64,16 @@ if sys.argv[1] == "gradient":  # reverse mode w.r.t. shared gains (broadcast to 
     lb, gb = jax.jit(jax.value_and_grad(lambda g: loss(g, one)))(g0)
     out["grad_rel"] = float(jnp.max(jnp.abs(ga - gb)) / jnp.max(jnp.abs(gb)))
     out["loss_rel"] = float(abs(la - lb) / abs(lb))
+    # w.r.t. the reference's end point: a reference stays shared when sharded (its cotangent
+    # summed across the devices), the same gradient either way
+    def loss_ref(q1, devices):
+        c = eqx.tree_at(lambda c: c.reference.q1, ct, q1)
+        tr = sj.simulate_batch(P, c, q0, jnp.zeros(2), in_axes=(0, axes, 0, None), t1=0.2, dt=1e-3, save_every=10,
+                               devices=devices)
+        return jnp.mean(jnp.sum(tr.e**2, axis=(-1, -2)))
+    ra = jax.jit(jax.grad(lambda r: loss_ref(r, None)))(ct.reference.q1)
+    rb = jax.jit(jax.grad(lambda r: loss_ref(r, one)))(ct.reference.q1)
+    out["ref_grad_rel"] = float(jnp.max(jnp.abs(ra - rb)) / jnp.max(jnp.abs(rb)))
 listed = sj.simulate_batch(P, None, [0.1, 0.2], (0.0, 0.0), t1=0.02, dt=1e-3)  # shared q0, qd0 as a list, a tuple
 alone = sj.simulate_batch(P, None, [0.1, 0.2], (0.0, 0.0), t1=0.02, dt=1e-3, devices=one)
 out["listed"] = dict(sharded=len(listed.q.sharding.device_set), dq=float(jnp.abs(listed.q - alone.q).max()))
@@ -118,6 +128,7 @@ def test_gradients_of_a_sharded_batch_are_those_of_the_unsharded_one():
     out = _run({}, "gradient")
     # computed torque with its gains shared (broadcast to the batch when sharded), reverse mode
     assert out["loss_rel"] <= 1e-12 and out["grad_rel"] <= 1e-10, (out["loss_rel"], out["grad_rel"])
+    assert out["ref_grad_rel"] <= 1e-10, out["ref_grad_rel"]  # the reference's leaves, kept shared
 
 
 @pytest.mark.slow  # two more fresh processes (~17 s)
