@@ -117,6 +117,7 @@ from .simulation import RunConfig as RunConfig
 from .simulation import Sensor as Sensor
 from .simulation import Trajectory as Trajectory
 from .simulation import check_plant as check_plant
+from .simulation import fixed_step_grid as fixed_step_grid
 from .simulation import horizon as horizon
 from .simulation import simulate as simulate
 from .simulation import simulate_batch as simulate_batch

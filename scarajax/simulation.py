@@ -652,14 +652,25 @@ def _default_adjoint(run: RunConfig, how: _Integration, y0, batched: bool) -> di
     return diffrax.RecursiveCheckpointAdjoint(checkpoints=n)
 
 
+def fixed_step_grid(dt: float | Float[ArrayLike, ""], dtype: Any = None) -> tuple[diffrax.ConstantStepSize, None]:
+    """`(stepsize_controller, dt0)` for a `diffrax.diffeqsolve` of one's own on the fixed-step
+    grid that [`simulate`][] uses: pass both on (`dt0` is `None`).
+
+    Unlike `diffrax.ConstantStepSize()` with `dt0=dt`, an interval `[t0, t1]` of `n` steps gets
+    exactly `n` equal steps even when the float difference `t1 - t0` is a few ulps above
+    `n dt` (diffrax would take `n + 1` unequal ones), and no run-time check through a host
+    callback is emitted for traced times, so JAX's persistent cache can store the program.
+    `dt` may be traced; `dtype`: the step's (default: `dt`'s, else the default float)."""
+    return _ConstantSteps(jnp.asarray(dt, dtype)), None
+
+
 def _step_arguments(stepsize_controller, dt, dtype) -> tuple[Any, Array | None]:
-    """`(stepsize_controller, dt0)` for `diffeqsolve`: the fixed-step grid ([`_ConstantSteps`][])
-    holds the step `dt` itself and `dt0` is `None` (see the class); any other controller keeps
-    `dt0 = dt`."""
-    step = jnp.asarray(dt, dtype)
+    """`(stepsize_controller, dt0)` for `diffeqsolve`: the fixed-step grid ([`fixed_step_grid`][])
+    holds the step `dt` itself and `dt0` is `None` (see `_ConstantSteps`); any other controller
+    keeps `dt0 = dt`."""
     if type(stepsize_controller) is _ConstantSteps:
-        return _ConstantSteps(step), None
-    return stepsize_controller, step
+        return fixed_step_grid(dt, dtype)
+    return stepsize_controller, jnp.asarray(dt, dtype)
 
 
 def _solve_continuous(vf, y0, run: RunConfig, how: _Integration, t_start=0.0, batched: bool = False):

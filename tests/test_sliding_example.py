@@ -180,3 +180,34 @@ def test_gradients_through_the_smooth_version():
     fd = (f(ALPHA + h) - f(ALPHA - h)) / (2 * h)
     assert np.isfinite(float(g)) and float(g) < 0  # a steeper line slides faster
     np.testing.assert_allclose(g, fd, rtol=1e-4)
+
+
+def _rk4_on_the_grid(ex, x0, gain, dt, n):
+    """Classical RK4 with n steps of exactly dt, in NumPy."""
+    f = lambda t, x: np.asarray(ex.vector_field(t, jnp.asarray(x), jnp.asarray(gain)))  # noqa: E731
+    x, xs = np.asarray(x0, float), [np.asarray(x0, float)]
+    for k in range(n):
+        t = k * dt
+        k1 = f(t, x)
+        k2 = f(t + dt / 2, x + dt / 2 * k1)
+        k3 = f(t + dt / 2, x + dt / 2 * k2)
+        k4 = f(t + dt, x + dt * k3)
+        x = x + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+        xs.append(x)
+    return np.array(xs)
+
+
+@pytest.mark.parametrize("dt, save_every, n", [(0.01, 3, 99), (1e-3, 7, 350), (0.02, 1, 50)])
+def test_phase_runs_take_equal_steps_of_dt(ex, dt, save_every, n):
+    # diffrax's ConstantStepSize gave some intervals n + 1 unequal steps (t1 - t0 a few ulps
+    # above n dt): 2.8e-9 off the grid's RK4 at dt = 0.01, save_every = 3
+    x0 = jnp.array([1.0, 0.5])
+    tr = ex.simulate_phase(x0, t1=n * dt, dt=dt, save_every=save_every, gain=K)
+    want = _rk4_on_the_grid(ex, x0, K, dt, n)[::save_every]
+    assert np.abs(np.asarray(tr.x) - want).max() <= 1e-13
+
+
+def test_phase_runs_carry_no_host_callback(ex):
+    # a host callback keeps JAX's persistent cache from storing the program
+    jaxpr = jax.make_jaxpr(lambda x0: ex.simulate_phase(x0, t1=0.1, dt=0.01, save_every=2).x)(jnp.ones(2))
+    assert "callback" not in str(jaxpr)

@@ -230,7 +230,7 @@ class SecondOrderSlidingExample(eqx.Module):
         adjoint: diffrax.AbstractAdjoint | None = None,
     ) -> PhaseTrajectory:
         r"""Integrate from `x0` over `[0, t1]` with fixed steps `dt` of the classical RK4
-        (`scarajax.simulation.RK4`, `diffrax.ConstantStepSize`), saving every `save_every`
+        (`scarajax.simulation.RK4`, `scarajax.fixed_step_grid`), saving every `save_every`
         steps (and at `t = 0`).
 
         `gain=None` simulates the switched law; a number the fixed gain $\varphi$ (e.g. `+k`:
@@ -243,7 +243,7 @@ class SecondOrderSlidingExample(eqx.Module):
         step rate, by $O(dt)$: the step is not refined at the switches, and RK4's inner stages
         straddle the line (the saved step ends then mostly stay on one side of it).
         """
-        from ..simulation import RK4
+        from ..simulation import RK4, fixed_step_grid
 
         for name, v in (("t1", t1), ("dt", dt)):
             if isinstance(v, jax.core.Tracer) or np.ndim(v) != 0:
@@ -266,6 +266,7 @@ class SecondOrderSlidingExample(eqx.Module):
         args = None if gain is None else jnp.asarray(gain, dtype)
         span = save_every * dt
         term = diffrax.ODETerm(self.vector_field)
+        steps, dt0 = fixed_step_grid(dt, dtype)  # n equal steps per interval, no host callback
 
         # one solve per save interval (as `scarajax.simulate` does): states exactly at the
         # step ends, no interpolation across a switch
@@ -276,11 +277,11 @@ class SecondOrderSlidingExample(eqx.Module):
                 RK4(),
                 t0,
                 t0 + jnp.asarray(span, dtype),
-                jnp.asarray(dt, dtype),
+                dt0,
                 x,
                 args=args,
                 saveat=diffrax.SaveAt(t1=True),
-                stepsize_controller=diffrax.ConstantStepSize(),
+                stepsize_controller=steps,
                 max_steps=save_every + 1,
                 adjoint=diffrax.RecursiveCheckpointAdjoint() if adjoint is None else adjoint,
                 throw=False,
