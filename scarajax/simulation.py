@@ -660,7 +660,19 @@ def fixed_step_grid(dt: float | Float[ArrayLike, ""], dtype: Any = None) -> tupl
     exactly `n` equal steps even when the float difference `t1 - t0` is a few ulps above
     `n dt` (diffrax would take `n + 1` unequal ones), and no run-time check through a host
     callback is emitted for traced times, so JAX's persistent cache can store the program.
-    `dt` may be traced; `dtype`: the step's (default: `dt`'s, else the default float)."""
+
+    The number of steps of an interval is `round((t1 - t0) / dt)` (at least 1), each
+    `(t1 - t0) / n`: so every interval must be a whole number of steps `dt` long (one that is
+    not gets steps up to 1.5 `dt` long), and `t1` finite. Passing a `dt0` of one's own with it
+    overrides nothing (the held step wins) but brings diffrax's run-time check back.
+
+    `dt` may be traced; a concrete `dt` must be finite and positive (else `ValueError`).
+    `dtype`: the step's (default: `dt`'s, else the default float)."""
+    value = np.asarray(dt) if isinstance(dt, str) else concrete_or_none(dt)
+    if value is not None and not (
+        np.ndim(value) == 0 and value.dtype.kind in "iuf" and np.isfinite(value) and value > 0
+    ):
+        raise ValueError(f"fixed_step_grid: dt must be a finite positive real scalar; got dt={dt!r}")
     return _ConstantSteps(jnp.asarray(dt, dtype)), None
 
 
@@ -884,7 +896,8 @@ def _shard(x: PyTree, axes: Any, mesh: Mesh, B: int) -> tuple[PyTree, Any]:
     A shared reference's leaves (a `JointReference` or `TaskReference` inside `x`) stay shared
     too: the reference is a function of time alone, evaluated once per stage for the whole batch
     when shared, once per member when broadcast (measured, computed torque on a quintic, B = 8192
-    x 1000 steps on 2 CPU devices: 0.52x passive with the reference broadcast, 0.66x shared).
+    x 1000 steps on 2 CPU devices, in two runs: 0.52x and 0.55x passive with the reference
+    broadcast, 0.66x and 0.69x shared).
     The price is the per-step sum above for a gradient with respect to the reference itself."""
     leaves, treedef = jax.tree.flatten(x)
     # the axes down to every leaf of x (a prefix tree's None or int repeated over its subtree)
@@ -892,7 +905,7 @@ def _shard(x: PyTree, axes: Any, mesh: Mesh, B: int) -> tuple[PyTree, Any]:
     leaf_axes = treedef.flatten_up_to(full)
     # which leaves lie in a reference (kept shared)
     is_ref = lambda n: isinstance(n, (JointReference, TaskReference))  # noqa: E731
-    in_ref = jax.tree.leaves(jax.tree.map(lambda n: jax.tree.map(lambda _: is_ref(n), n), x, is_leaf=is_ref))
+    in_ref = [is_ref(n) for n in jax.tree.leaves(x, is_leaf=is_ref) for _ in jax.tree.leaves(n)]
     out, out_axes, broadcast = [], [], False
     for v, a, r in zip(leaves, leaf_axes, in_ref, strict=True):
         if (

@@ -421,3 +421,39 @@ def test_default_adjoint_gives_the_recursive_schemes_gradient(monkeypatch):
     np.testing.assert_allclose(jax.grad(loss)(g0), want, rtol=1e-10)
     monkeypatch.setattr(simulation, "EVERY_STEP_CHECKPOINT_BYTES", 0)
     np.testing.assert_allclose(jax.grad(loss)(g0), want, rtol=1e-10)
+
+
+@pytest.mark.parametrize("dt", [0.0, -1e-3, float("nan"), float("inf"), True, "1e-3", [1e-3, 2e-3]])
+def test_fixed_step_grid_refuses_a_bad_step(dt):
+    with pytest.raises(ValueError, match=r"fixed_step_grid: dt must be a finite positive real scalar; got dt="):
+        sj.fixed_step_grid(dt)
+
+
+def test_fixed_step_grid_takes_n_equal_steps():
+    # [0.24, 0.27] is a few ulps more than 3 steps of 0.01: diffrax's own constant step takes 4
+    term = diffrax.ODETerm(lambda t, y, args: jnp.cos(t) * y)
+    steps, dt0 = sj.fixed_step_grid(0.01, jnp.float64)
+    assert dt0 is None
+    t0 = jnp.float64(8 * 0.03)
+    kw = dict(saveat=diffrax.SaveAt(t1=True), max_steps=8)
+    ours = diffrax.diffeqsolve(term, sj.RK4(), t0, t0 + 0.03, dt0, jnp.float64(1.0), stepsize_controller=steps, **kw)
+    theirs = diffrax.diffeqsolve(term, sj.RK4(), t0, t0 + 0.03, 0.01, jnp.float64(1.0), **kw)
+    assert int(ours.stats["num_steps"]) == 3 and int(theirs.stats["num_steps"]) == 4
+
+
+def test_a_sharded_batch_keeps_its_reference_shared():
+    # the gains get a batch axis (their cotangents summed once), the reference's leaves do not
+    # (it is a function of time alone, evaluated once for the batch)
+    from jax.sharding import Mesh
+
+    from scarajax import simulation
+
+    B = 8
+    ref = sj.JointFromTask(sj.TaskLine(jnp.array([0.5, 0.2]), jnp.array([0.6, 0.3]), 1.0), sj.default_arm())
+    ct = sj.ComputedTorque(ref, jnp.ones((B, 7)), Kp=jnp.ones(2), Kd=jnp.ones(2))
+    axes = eqx.tree_at(lambda c: c.a_hat, jax.tree.map(lambda _: None, ct), 0, is_leaf=lambda x: x is None)
+    mesh = Mesh(np.array(jax.devices()[:1]), ("batch",))
+    placed, out_axes = simulation._shard(ct, axes, mesh, B)
+    assert out_axes.Kp == 0 and out_axes.Kd == 0 and placed.Kp.shape == (B, 2)
+    assert all(a is None for a in jax.tree.leaves(out_axes.reference, is_leaf=lambda x: x is None))
+    assert jax.tree.map(jnp.shape, placed.reference) == jax.tree.map(jnp.shape, ref)
