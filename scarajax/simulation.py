@@ -685,9 +685,10 @@ def _step_arguments(stepsize_controller, dt, dtype) -> tuple[Any, Array | None]:
     return stepsize_controller, jnp.asarray(dt, dtype)
 
 
-def _solve_continuous(vf, y0, run: RunConfig, how: _Integration, t_start=0.0, batched: bool = False):
+def _solve_continuous(vf, y0, run: RunConfig, how: _Integration, t_start=0.0, batched: bool = False, args=None):
     """Integrate save interval by save interval: a `lax.scan` over the intervals, one diffrax
-    solve per interval ending in `SaveAt(t1=True)`.
+    solve per interval ending in `SaveAt(t1=True)`. `args` go to `vf` through diffrax (what
+    may be differentiated must: `BacksolveAdjoint` refuses a closed-over one).
 
     Why not one solve with `SaveAt(ts=...)`: with the diffrax/equinox versions this was built
     on, reverse-mode gradients through a solve saving at many `ts` came out wrong (by ~10 %)
@@ -718,6 +719,7 @@ def _solve_continuous(vf, y0, run: RunConfig, how: _Integration, t_start=0.0, ba
             t0 + jnp.asarray(span, dtype),
             dt0,
             y,
+            args=args,
             saveat=diffrax.SaveAt(t1=True),
             stepsize_controller=controller,
             max_steps=max_steps,
@@ -995,13 +997,18 @@ def _run_continuous(plant, controller, y0, batch, run: RunConfig, how: _Integrat
     def vf_single(t, cols, p, c):
         return _continuous_field(p, c, tau_max, max_state, layout, field)(t, cols)
 
+    # the arrays of the plant and the controller reach the field as diffrax's `args`, not closed
+    # over (their other leaves are closed over: diffrax would hash them as static arguments)
+    arrays, rest = eqx.partition((plant, controller), eqx.is_array)
     if batch is None:
-        vf = lambda t, y, args: vf_single(t, y, plant, controller)  # noqa: E731
+        vf = lambda t, y, args: vf_single(t, y, *eqx.combine(args, rest))  # noqa: E731
     else:
         (ax_p, ax_c, _, _), B = batch
         vmapped = jax.vmap(vf_single, in_axes=(None, 0, ax_p, ax_c))
-        vf = lambda t, y, args: vmapped(t, y, plant, controller)  # noqa: E731
-    ts, ys, solver_ok = _solve_continuous(vf, layout.split(y0, lead), run, how, t0, batched=batch is not None)
+        vf = lambda t, y, args: vmapped(t, y, *eqx.combine(args, rest))  # noqa: E731
+    ts, ys, solver_ok = _solve_continuous(
+        vf, layout.split(y0, lead), run, how, t0, batched=batch is not None, args=arrays
+    )
     ys = layout.merge(ys, (run.horizon.n_saves + 1, *lead))
 
     def post(p, c, yy):

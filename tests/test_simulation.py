@@ -387,8 +387,13 @@ def test_default_adjoint_chooses_by_the_memory_of_its_checkpoints(monkeypatch):
     assert simulation._default_adjoint(run, simulation._integration(run), big, True).checkpoints is None
     mine = sj.RunConfig(t1=0.3, dt=1e-3, save_every=10, adjoint=diffrax.RecursiveCheckpointAdjoint(checkpoints=3))
     assert simulation._default_adjoint(mine, simulation._integration(mine), cols, True).checkpoints == 3
-    adaptive = sj.RunConfig(t1=0.3, dt=1e-3, save_every=10, solver=diffrax.Tsit5(),
-                            stepsize_controller=diffrax.PIDController(rtol=1e-6, atol=1e-8))
+    adaptive = sj.RunConfig(
+        t1=0.3,
+        dt=1e-3,
+        save_every=10,
+        solver=diffrax.Tsit5(),
+        stepsize_controller=diffrax.PIDController(rtol=1e-6, atol=1e-8),
+    )
     assert simulation._default_adjoint(adaptive, simulation._integration(adaptive), cols, True).checkpoints is None
     # one arm of a user's jax.vmap(simulate): no budget can be judged, the recursive scheme stays
     assert simulation._default_adjoint(run, simulation._integration(run), cols, False).checkpoints is None
@@ -412,8 +417,9 @@ def test_default_adjoint_gives_the_recursive_schemes_gradient(monkeypatch):
 
     def loss(gains, adjoint=None):
         c = eqx.tree_at(lambda c: (c.Kp, c.Kd), ct, (gains[:2], gains[2:]))
-        tr = sj.simulate_batch(P, c, q0, jnp.zeros_like(q0), t1=0.3, dt=1e-3, save_every=10, in_axes=(0, axes, 0, 0),
-                               adjoint=adjoint)
+        tr = sj.simulate_batch(
+            P, c, q0, jnp.zeros_like(q0), t1=0.3, dt=1e-3, save_every=10, in_axes=(0, axes, 0, 0), adjoint=adjoint
+        )
         return jnp.mean(tr.e**2)
 
     g0 = jnp.array([90.0, 70.0, 18.0, 15.0])
@@ -457,3 +463,43 @@ def test_a_sharded_batch_keeps_its_reference_shared():
     assert out_axes.Kp == 0 and out_axes.Kd == 0 and placed.Kp.shape == (B, 2)
     assert all(a is None for a in jax.tree.leaves(out_axes.reference, is_leaf=lambda x: x is None))
     assert jax.tree.map(jnp.shape, placed.reference) == jax.tree.map(jnp.shape, ref)
+
+
+@pytest.mark.parametrize("batched", [False, pytest.param(True, marks=pytest.mark.slow)])  # ~17 s each
+def test_backsolve_adjoint_takes_the_gradient_of_the_default_one(batched):
+    # diffrax's BacksolveAdjoint needs everything it differentiates passed as `args`: the plant
+    # and the controller reach the vector field so (closed over, it raised CustomVJPException)
+    P = sj.random_arm(jax.random.key(7), (3,))
+    ref = sj.Quintic(np.zeros(2), np.array([0.5, -0.4]), 0.3)
+    Kp, Kd = sj.ComputedTorque.critically_damped(12.0)
+    a_hat = jax.vmap(sj.base_parameters)(P) * 1.1
+
+    def loss(theta, adjoint):
+        kp, scale = theta
+        plant = P.replace(m2=P.m2 * scale)
+        if batched:
+            c = sj.ComputedTorque(ref, a_hat, Kp=kp, Kd=Kd)
+            axes = eqx.tree_at(lambda x: x.a_hat, jax.tree.map(lambda _: None, c), 0, is_leaf=lambda x: x is None)
+            tr = sj.simulate_batch(
+                plant,
+                c,
+                jnp.zeros(2),
+                jnp.zeros(2),
+                t1=0.3,
+                dt=1e-3,
+                save_every=10,
+                in_axes=(0, axes, None, None),
+                adjoint=adjoint,
+            )
+        else:
+            c = sj.ComputedTorque(ref, a_hat[0], Kp=kp, Kd=Kd)
+            one = jax.tree.map(lambda v: v[0], plant)
+            tr = sj.simulate(one, c, jnp.zeros(2), jnp.zeros(2), t1=0.3, dt=1e-3, save_every=10, adjoint=adjoint)
+        return jnp.sum(tr.e**2)
+
+    theta = (Kp, jnp.asarray(1.0))
+    want = jax.grad(loss)(theta, None)
+    got = jax.grad(loss)(theta, diffrax.BacksolveAdjoint(solver=sj.RK4()))
+    for g, w in zip(jax.tree.leaves(got), jax.tree.leaves(want), strict=True):
+        assert np.all(np.isfinite(w)) and np.abs(w).max() > 0
+        assert np.abs(g - w).max() <= 1e-6 * np.abs(w).max(), (g, w)
