@@ -24,8 +24,8 @@ diffrax solve whose state is the whole batch, the per-arm vector field `vmap`ped
 ODE term. With fixed steps both give the same numbers; which is faster depends on the batch
 size and the controller, and `experiments/bench_throughput.py` measures both side by side
 (at B = 256 passive rollouts on the 2-core CPU here, `jax.vmap(simulate)` was the faster).
-With an adaptive step-size controller (anything but `diffrax.ConstantStepSize` or
-`diffrax.StepTo`) one solve over the whole batch would take the error norm over the whole
+With an adaptive step-size controller (anything but `diffrax.ConstantStepSize`; a
+`diffrax.StepTo` grid is refused, the run's steps being set by `dt`) one solve over the whole batch would take the error norm over the whole
 batch, so one stiff member would set the steps of all and its step-count failure would fail
 them all; [`simulate_batch`][] then runs `jax.vmap` of the single-arm solve instead, in which
 every member keeps its own step size, step count and solver status (a member that is done
@@ -336,7 +336,7 @@ class RunConfig(eqx.Module):
       steps, `floor(t1/dt)`); `save_every`: keep every `save_every`-th step.
     - `solver`: a diffrax solver, default [`RK4`][]; `stepsize_controller` default
       `diffrax.ConstantStepSize()` (`dt` is then the step; with an adaptive controller such as
-      `diffrax.PIDController(rtol, atol)` it is the initial step).
+      `diffrax.PIDController(rtol, atol)` it is the initial step; `diffrax.StepTo` is refused).
     - `tau_max`: symmetric torque saturation per joint (N m), scalar or `(2,)`, or `None`.
     - `sensor`: a [`Sensor`][] switches to sampled-data control at rate `1/dt`.
     - `max_state`: bound on `|q|` and `|qd|` beyond which a run is flagged as diverged.
@@ -388,9 +388,18 @@ RUN_OPTIONS: tuple[str, ...] = (
 """The fields of [`RunConfig`][], accepted as keywords by every function that simulates."""
 
 
-def _check_run(func: str, t1, dt, save_every=1, tau_max=None, sensor=None, max_state=1e4, **_) -> None:
+def _check_run(
+    func: str, t1, dt, save_every=1, tau_max=None, sensor=None, max_state=1e4, stepsize_controller=None, **_
+) -> None:
     horizon(t1, dt, save_every, func)
     _check_tau_max(tau_max, func)
+    if isinstance(stepsize_controller, diffrax.StepTo):
+        # the run's grid is t1, dt and save_every, solved save interval by save interval: a
+        # grid of the caller's own cannot apply (diffrax refused it with "dt0 should be None")
+        raise ValueError(
+            f"{func}: stepsize_controller diffrax.StepTo is not supported; the steps are set by dt "
+            "(diffrax.ConstantStepSize(), the default) or by an adaptive controller such as diffrax.PIDController"
+        )
     if sensor is not None and not isinstance(sensor, Sensor):
         raise ValueError(f"{func}: sensor must be a Sensor or None; got {type(sensor).__name__}")
     if isinstance(max_state, bool) or not (isinstance(max_state, (int, float)) and max_state > 0):
@@ -814,7 +823,7 @@ def simulate_batch(
     A sensor's noise is drawn independently for each batch member (its key is folded with the
     member's index).
 
-    With an adaptive `stepsize_controller` (not `ConstantStepSize` or `StepTo`) in continuous
+    With an adaptive `stepsize_controller` (not `ConstantStepSize`) in continuous
     mode, the batch runs as `jax.vmap` of the single-arm solve: every member keeps its own
     step size and solver status, so a stiff member is flagged (`solver_ok` false or
     `diverged`) without changing the others, which equal `jax.vmap(simulate)`.
@@ -942,7 +951,7 @@ def _simulate(plant, controller, q0, qd0, batch, run: RunConfig, t0=0.0, z0=None
         (ax_p, ax_c, ax_q, ax_qd), B = batch
         q0 = _state(q0, "q0", "simulate_batch", (B, 2) if ax_q is not None else (2,))
         qd0 = _state(qd0, "qd0", "simulate_batch", (B, 2) if ax_qd is not None else (2,)).astype(q0.dtype)
-        if run.sensor is None and not isinstance(how.stepsize_controller, (diffrax.ConstantStepSize, diffrax.StepTo)):
+        if run.sensor is None and not isinstance(how.stepsize_controller, diffrax.ConstantStepSize):
             # adaptive steps: every member its own solve (module docstring, "Batches")
             def one(p, c, a, b):
                 return _simulate(p, c, a, b, None, run, t0, z0)

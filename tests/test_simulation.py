@@ -204,6 +204,10 @@ def test_sensor_model_is_reproducible_and_realistic():
         (dict(t1=1e-4, dt=1e-3), "t1 must be at least dt"),
         (dict(t1=1.0, dt=1e-3, save_every=0), "save_every"),
         (dict(t1=1.0, dt=1e-3, tau_max=np.array([-1.0, 1.0])), "tau_max"),
+        (
+            dict(t1=0.1, dt=1e-3, stepsize_controller=diffrax.StepTo(ts=np.linspace(0, 0.1, 11))),
+            r"simulate: stepsize_controller diffrax.StepTo is not supported",
+        ),
     ],
 )
 def test_bad_simulation_arguments(kwargs, match):
