@@ -25,11 +25,12 @@ ODE term. With fixed steps both give the same numbers; which is faster depends o
 size and the controller, and `experiments/bench_throughput.py` measures both side by side
 (at B = 256 passive rollouts on the 2-core CPU here, `jax.vmap(simulate)` was the faster).
 With an adaptive step-size controller (anything but `diffrax.ConstantStepSize`; a
-`diffrax.StepTo` grid is refused, the run's steps being set by `dt`) one solve over the whole batch would take the error norm over the whole
-batch, so one stiff member would set the steps of all and its step-count failure would fail
-them all; [`simulate_batch`][] then runs `jax.vmap` of the single-arm solve instead, in which
-every member keeps its own step size, step count and solver status (a member that is done
-idles while the others go on), and gives the numbers of its own run.
+`diffrax.StepTo` grid is refused, the run's steps being set by `dt`) one solve over the
+whole batch would take the error norm over the whole batch, so one stiff member would set
+the steps of all and its step-count failure would fail them all; [`simulate_batch`][] then
+runs `jax.vmap` of the single-arm solve instead, in which every member keeps its own step
+size, step count and solver status (a member that is done idles while the others go on),
+and gives the numbers of its own run.
 
 **Divergence.** A run whose state becomes non-finite or leaves `|q|, |qd| <= max_state` is
 frozen where it left (its derivative is set to zero through a double `where`, so no NaN

@@ -4,9 +4,9 @@ A closed-loop controller's torque is rough at the sample rate (it reacts to ever
 and that torque is real: the plain median second difference of the torque counted it as noise,
 10 times the drawn noise on joint 1 of a computed-torque log, and so a model error up to ten
 times the noise went unflagged (a 2 % torque-gain error moved g1 by 65 standard errors,
-silently: `experiments/identification_cases.py`, case `h_ct_gain_2pct`). `torque_noise_std` takes out of the torque's second differences
-what the logged angles explain; the checks compare the residual with what the modelled noise
-leaves after the same fit."""
+silently: `experiments/identification_cases.py`, case `h_ct_gain_2pct`). `torque_noise_std`
+takes out of the torque's second differences what the logged angles explain; the checks
+compare the residual with what the modelled noise leaves after the same fit."""
 
 import warnings
 
