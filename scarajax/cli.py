@@ -820,6 +820,8 @@ def _bounds_of(items: list[str] | None) -> dict[str, tuple[float, float]] | None
             pair = None
         if not (eq and colon and name.strip()) or pair is None:
             raise ValueError(f"--bound must be GAIN=LOW:HIGH with numbers (e.g. Kd=1:500); got {text!r}")
+        if not all(math.isfinite(v) for v in pair):
+            raise ValueError(f"--bound needs finite LOW and HIGH (e.g. Kd=1:500); got {text!r}")
         if name.strip() in out:
             raise ValueError(f"--bound names {name.strip()} twice")
         out[name.strip()] = pair

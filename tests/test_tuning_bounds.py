@@ -194,6 +194,8 @@ def test_a_matrix_gain_takes_scalar_bounds_on_its_eigenvalues(setup):
         ("Kd=a:b", ["--bound", "'Kd=a:b'"]),
         ("Ki=1:5", ["'Ki'", "not among the tuned gains"]),
         ("Kd=5:2", ["bounds['Kd']", "low < high"]),
+        ("Kd=1:inf", ["--bound needs finite LOW and HIGH", "'Kd=1:inf'"]),
+        ("Kp=nan:5", ["--bound needs finite LOW and HIGH", "'Kp=nan:5'"]),
     ],
 )
 def test_scarajax_tune_refuses_a_bad_bound_by_name(tmp_path, monkeypatch, capsys, bound, words):
@@ -201,9 +203,11 @@ def test_scarajax_tune_refuses_a_bad_bound_by_name(tmp_path, monkeypatch, capsys
 
     monkeypatch.chdir(tmp_path)
     assert cli.main(["tune", "--quick", "--bound", bound]) == 2
-    err = capsys.readouterr().err
+    captured = capsys.readouterr()
     for w in words:
-        assert w in err, (w, err)
+        assert w in captured.err, (w, captured.err)
+    if "finite" in words[0]:  # refused before anything starts: no tuning or compiling notice
+        assert "compiling" not in captured.err + captured.out, captured
 
 
 @pytest.mark.slow  # compiles a tuning step
