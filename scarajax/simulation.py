@@ -1004,17 +1004,18 @@ def _run_continuous(plant, controller, y0, batch, run: RunConfig, how: _Integrat
 
     field, post_of = _traced_once(_field), _traced_once(_post_of)  # traced once in this run
 
-    def vf_single(t, cols, p, c):
-        return _continuous_field(p, c, tau_max, max_state, layout, field)(t, cols)
+    def vf_single(t, cols, p, c, tm):
+        return _continuous_field(p, c, tm, max_state, layout, field)(t, cols)
 
-    # the arrays of the plant and the controller reach the field as diffrax's `args`, not closed
-    # over (their other leaves are closed over: diffrax would hash them as static arguments)
-    arrays, rest = eqx.partition((plant, controller), eqx.is_array)
+    # the arrays of the plant, the controller and the torque limits reach the field as
+    # diffrax's `args`, not closed over (their other leaves are closed over: diffrax would hash
+    # them as static arguments)
+    arrays, rest = eqx.partition((plant, controller, tau_max), eqx.is_array)
     if batch is None:
         vf = lambda t, y, args: vf_single(t, y, *eqx.combine(args, rest))  # noqa: E731
     else:
         (ax_p, ax_c, _, _), B = batch
-        vmapped = jax.vmap(vf_single, in_axes=(None, 0, ax_p, ax_c))
+        vmapped = jax.vmap(vf_single, in_axes=(None, 0, ax_p, ax_c, None))
         vf = lambda t, y, args: vmapped(t, y, *eqx.combine(args, rest))  # noqa: E731
     ts, ys, solver_ok = _solve_continuous(
         vf, layout.split(y0, lead), run, how, t0, batched=batch is not None, args=arrays

@@ -471,15 +471,20 @@ def test_a_sharded_batch_keeps_its_reference_shared():
 
 @pytest.mark.parametrize("batched", [False, pytest.param(True, marks=pytest.mark.slow)])  # ~17 s each
 def test_backsolve_adjoint_takes_the_gradient_of_the_default_one(batched):
-    # diffrax's BacksolveAdjoint needs everything it differentiates passed as `args`: the plant
-    # and the controller reach the vector field so (closed over, it raised CustomVJPException)
+    # diffrax's BacksolveAdjoint needs everything it differentiates passed as `args`: the plant,
+    # the controller and the torque limits reach the vector field so (closed over, it raised
+    # CustomVJPException); the limits at 70 % of the unsaturated peak, so that they act
     P = sj.random_arm(jax.random.key(7), (3,))
     ref = sj.Quintic(np.zeros(2), np.array([0.5, -0.4]), 0.3)
     Kp, Kd = sj.ComputedTorque.critically_damped(12.0)
     a_hat = jax.vmap(sj.base_parameters)(P) * 1.1
+    kw = dict(t1=0.3, dt=1e-3, save_every=10)
+    one = jax.tree.map(lambda v: v[0], P)
+    free = sj.simulate(one, sj.ComputedTorque(ref, a_hat[0], Kp=Kp, Kd=Kd), jnp.zeros(2), jnp.zeros(2), **kw)
+    tm0 = 0.7 * jnp.max(jnp.abs(free.tau), axis=0)
 
     def loss(theta, adjoint):
-        kp, scale = theta
+        kp, scale, tm = theta
         plant = P.replace(m2=P.m2 * scale)
         if batched:
             c = sj.ComputedTorque(ref, a_hat, Kp=kp, Kd=Kd)
@@ -489,19 +494,18 @@ def test_backsolve_adjoint_takes_the_gradient_of_the_default_one(batched):
                 c,
                 jnp.zeros(2),
                 jnp.zeros(2),
-                t1=0.3,
-                dt=1e-3,
-                save_every=10,
                 in_axes=(0, axes, None, None),
                 adjoint=adjoint,
+                tau_max=tm,
+                **kw,
             )
         else:
             c = sj.ComputedTorque(ref, a_hat[0], Kp=kp, Kd=Kd)
-            one = jax.tree.map(lambda v: v[0], plant)
-            tr = sj.simulate(one, c, jnp.zeros(2), jnp.zeros(2), t1=0.3, dt=1e-3, save_every=10, adjoint=adjoint)
+            first = jax.tree.map(lambda v: v[0], plant)
+            tr = sj.simulate(first, c, jnp.zeros(2), jnp.zeros(2), adjoint=adjoint, tau_max=tm, **kw)
         return jnp.sum(tr.e**2)
 
-    theta = (Kp, jnp.asarray(1.0))
+    theta = (Kp, jnp.asarray(1.0), tm0)
     want = jax.grad(loss)(theta, None)
     got = jax.grad(loss)(theta, diffrax.BacksolveAdjoint(solver=sj.RK4()))
     for g, w in zip(jax.tree.leaves(got), jax.tree.leaves(want), strict=True):
