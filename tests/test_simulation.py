@@ -469,7 +469,8 @@ def test_a_sharded_batch_keeps_its_reference_shared():
     assert jax.tree.map(jnp.shape, placed.reference) == jax.tree.map(jnp.shape, ref)
 
 
-@pytest.mark.parametrize("batched", [False, pytest.param(True, marks=pytest.mark.slow)])  # ~17 s each
+@pytest.mark.slow  # ~20 s each (compiling the backward solve): the default suite is near its 8 minutes
+@pytest.mark.parametrize("batched", [False, True])
 def test_backsolve_adjoint_takes_the_gradient_of_the_default_one(batched):
     # diffrax's BacksolveAdjoint needs everything it differentiates passed as `args`: the plant,
     # the controller and the torque limits reach the vector field so (closed over, it raised
