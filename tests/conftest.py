@@ -12,7 +12,9 @@ test process busy beside it: in CI, in a slow-set run, and here in 2 of 22 proce
 those tests two at a time (one crash with a cache shared by both, one with a cache each),
 against none of 12 with the cache off. Two pytest workers are always that. Loading also cost
 the suite time: 5 min 13 s without it, 7 min 5 s with a warm cache and 6 min 17 s filling an
-empty one.
+empty one. The cache is not the only cause: one crash of the same kind came later without it
+(a segmentation fault inside XLA while compiling an identification program, in a slow-set run
+beside other jobs); its native cause is not known.
 """
 
 import os
