@@ -30,6 +30,7 @@ excited as any other.
 
 from __future__ import annotations
 
+import functools
 from typing import NamedTuple
 
 import equinox as eqx
@@ -188,6 +189,9 @@ def _noise_response(base, band, torque_hold, sq, se, draws):
     return jax.vmap(one)(jax.random.split(jax.random.key(0), draws))
 
 
+# jitted as a whole: run op by op, its dozen operations each compiled for every new log length
+# (about 1 s per log shape, measured, against about 0.2 s for the one program)
+@functools.partial(jax.jit, static_argnames="lag")
 def hac_covariance(X: Array, r: Array, B: Array, lag: int) -> Array:
     r"""Newey-West covariance $B\,\big(\sum_{|l| \le L} (1 - \tfrac{|l|}{L+1})\,\Gamma_l\big)\,B^T$
     of an estimate $\hat a = B X^T r$-like: `X (m, 2, 7)` weighted rows, `r (m, 2)` weighted
@@ -216,7 +220,12 @@ def _ljung_box(x: np.ndarray, lags: int) -> float:
 
 
 def _chi2_sf(x: float, k: float | int) -> float:
-    return float(jax.scipy.special.gammaincc(k / 2.0, x / 2.0))
+    # float64 scalars whatever the caller passes: one compiled program (an int, a Python float
+    # and a NumPy float each compiled their own, about 0.2 s each)
+    return float(_gammaincc(np.float64(k / 2.0), np.float64(x / 2.0)))
+
+
+_gammaincc = jax.jit(jax.scipy.special.gammaincc)
 
 
 class ResidualChecks(NamedTuple):

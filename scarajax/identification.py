@@ -92,6 +92,7 @@ and $D \ge 0$ hold for every value of the unconstrained $\theta$.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import warnings
 from typing import Literal, NamedTuple
 
@@ -106,6 +107,7 @@ from ._checks import concrete_or_none, given_settings
 from .dataset import Dataset
 from .diagnostics import (
     EXCITED_SNR,
+    NOISE_DRAWS,
     excitation,
     floor_variance,
     hac_covariance,
@@ -278,8 +280,10 @@ class _Solve(NamedTuple):
     s_inv: Array  # (7,) 1/s on the kept ones, 0 elsewhere
 
 
+# the helpers below are jitted whole (each op of them run on its own compiled once per log length)
+@functools.partial(jax.jit, static_argnums=3)
 def _svd_solve(A, y, w, tol) -> _Solve:
-    """Column-scaled SVD least squares (jittable)."""
+    """Column-scaled SVD least squares."""
     sw = jnp.sqrt(w)
     Aw, yw = A * sw[:, None], y * sw
     scale = jnp.linalg.norm(Aw, axis=0)
@@ -305,6 +309,7 @@ def _pinv_information(sol: _Solve) -> Array:
     return (B @ B.T) / jnp.outer(sol.scale, sol.scale)
 
 
+@functools.partial(jax.jit, static_argnums=(4, 5))
 def _covariance(sol: _Solve, A, r_w: Array, w, variance: str, hac_lag: int) -> Array:
     """Covariance of the estimate from the weighted residual `r_w` (module docstring)."""
     m = r_w.shape[0]
@@ -523,10 +528,14 @@ def _equation_error(dataset, hold, assumed, band, weights, variance, on_unidenti
         )
     w = _weights_for(weights, A, y, m, 1e-7)
     floor = noise_floor(dataset)
-    dY, dy = noise_response(dataset, band, hold, floor)
     # each joint's noise on its own, for the covariance's split of the residual between the
     # joints' noises (more draws than the checks need: the split's error is the draws' error)
     parts = [noise_response(dataset, band, hold, _joint_floor(floor, j), draws=_SPLIT_DRAWS) for j in range(2)]
+    # both joints' noises together, for the checks: the response is linear in the noises and the
+    # draws' keys are the same (the first NOISE_DRAWS of _SPLIT_DRAWS), so the sum of the joints'
+    # first draws is `noise_response(dataset, band, hold, floor)` to rounding, without compiling
+    # a second program for its other number of draws (3-4 s per log shape, measured)
+    dY, dy = (parts[0][i][:NOISE_DRAWS] + parts[1][i][:NOISE_DRAWS] for i in range(2))
     sw = jnp.sqrt(w).reshape(-1, 2)
     dA = (dY * sw[None, :, :, None]).reshape(dY.shape[0], -1, 7)
     N = jnp.einsum("dki,dkj->ij", dA, dA) / dY.shape[0]
@@ -663,8 +672,13 @@ def _noise_model_covariance(dataset, band, hold, ls, A, y, w, floor, parts):
 def _after_fit(d, A: Array, P: Array, w: Array) -> np.ndarray:
     """Noise-only residuals `d (draws, m, 2)` after the same (weighted) fit as the estimate:
     minus their projection `A P A^T W d` on the regressor, `(draws, m, 2)`."""
-    flat = jnp.asarray(d).reshape(d.shape[0], -1).T  # (2m, draws), rows as in A
-    return np.asarray((flat - A @ (P @ (A.T @ (w[:, None] * flat)))).T).reshape(d.shape)
+    return np.asarray(_project_out(jnp.asarray(d), A, P, w))
+
+
+@jax.jit
+def _project_out(d, A, P, w):
+    flat = d.reshape(d.shape[0], -1).T  # (2m, draws), rows as in A
+    return (flat - A @ (P @ (A.T @ (w[:, None] * flat)))).T.reshape(d.shape)
 
 
 def _split_noise(G: np.ndarray, ms: np.ndarray) -> np.ndarray:
@@ -685,6 +699,7 @@ _MIN_DOF = 30
 # 8 % off, the same on every seed (the draws' keys are fixed): on the coverage experiment's steady
 # log 8 draws took joint 2's noise 17 % high, 64 draws 1 % low (median of 20 seeds)
 _SPLIT_DRAWS = 64
+assert _SPLIT_DRAWS >= NOISE_DRAWS  # the checks' draws are the first of these (see _equation_error)
 # the smallest relative standard error reported for a log whose derivatives were estimated: the
 # differentiation filter keeps its gain within 1e-3 up to the band's edge, and on noise-free
 # logs the estimates land within a few 1e-4 (the README chain: 3e-4 on m22)

@@ -95,3 +95,35 @@ def test_errors_in_units_of_the_std_spread_as_a_unit_normal():
     assert np.all((spread >= Z_SPREAD[0]) & (spread <= Z_SPREAD[1])), dict(
         zip(sj.BASE_PARAMETER_NAMES, spread, strict=True)
     )
+
+
+def test_both_joints_noise_response_is_the_sum_of_each_joints():
+    """identify takes the checks' noise response (both joints' noises, the first NOISE_DRAWS
+    draws) as the sum of the per-joint responses it draws for the covariance's split: that
+    holds only because the response is linear in the noises and the draws share their keys."""
+    from scarajax.diagnostics import NOISE_DRAWS, noise_floor, noise_response
+    from scarajax.equation_error import choose_band
+
+    _, truth = mujoco_log(
+        sj.random_arm(jax.random.key(3)), duration=2.0, seed=3, counts_per_rev=2**16, torque_noise=0.0
+    )
+    ds, _ = _measure(truth, np.random.default_rng(3), 0.02)
+    band = choose_band(ds)
+    floor = noise_floor(ds)
+    assert np.all(floor.sigma_q > 0) and np.all(floor.sigma_e > 0)
+    both = noise_response(ds, band, "zoh", floor)
+    parts = [
+        noise_response(
+            ds,
+            band,
+            "zoh",
+            floor._replace(sigma_q=floor.sigma_q * (np.arange(2) == j), sigma_e=floor.sigma_e * (np.arange(2) == j)),
+            draws=64,
+        )
+        for j in range(2)
+    ]
+    for k in range(2):  # the regressor's rows, then the torque's
+        summed = np.asarray(parts[0][k][:NOISE_DRAWS] + parts[1][k][:NOISE_DRAWS])
+        direct = np.asarray(both[k])
+        assert summed.shape == direct.shape and np.max(np.abs(direct)) > 0
+        np.testing.assert_allclose(summed, direct, rtol=0, atol=1e-12 * np.max(np.abs(direct)))
