@@ -28,6 +28,11 @@ overshoot^2, float64.
   mode's steps become faster is the threshold of `mode="auto"`
   (`scarajax.tuning.FORWARD_MAX_PARAMETERS`).
 
+Eager runs: `sj.simulate` called outside `jit` (computed torque, adaptive, gravity PD; 100
+RK4 steps), its first call, a second of the same structure (other gains and start: the
+program reused) and that second call with no program kept (compiled anew), each with XLA's
+compile seconds (`jax.monitoring`).
+
 Also reported: the controller's traces (calls of its `__call__` under `jit`) in the first call
 and in tracing one rollout and then a batched one of the same structure under another `jit`
 (the vector field is traced once per run, see `scarajax.simulation`), and how each
@@ -147,6 +152,57 @@ def by_count(c, plants, run, harmonics, steps):
     return rows
 
 
+def eager_runs(t1: float, dt: float) -> dict:
+    """Eager `sj.simulate` on the default arm (computed torque, the Slotine-Li adaptive law,
+    gravity compensation + PD): the first call's wall seconds, a second call of the same
+    structure with other gains and another start state (the program compiled by the first is
+    reused: `scarajax._programs`), and the same second call with no program kept (compiled
+    anew, as each eager call was before), with XLA's compile seconds of each."""
+    from jax._src import monitoring
+
+    from scarajax import _programs
+
+    xla = [0.0]
+
+    def listen(event, duration, **_):
+        if event == "/jax/core/compile/backend_compile_duration":
+            xla[0] += duration
+
+    p = sj.default_arm()
+    a = sj.base_parameters(p)
+    ref = sj.Quintic(jnp.zeros(2), jnp.array([0.6, -0.4]), 0.5 * t1)
+
+    def controllers(k: float):
+        return dict(
+            computed_torque=sj.ComputedTorque(ref, 1.1 * a, Kp=k * jnp.array([90.0, 70.0]), Kd=jnp.array([18.0, 15.0])),
+            adaptive=sj.Adaptive(ref, 0.8 * a, Lambda=5.0 * k, K_D=20.0, Gamma=1.0),
+            gravity_pd=sj.GravityPD(sj.SetPoint(jnp.array([0.3, 0.2])), a, Kp=10.0 * k, Kd=2.0),
+        )
+
+    def timed(c, q0):
+        x0, t = xla[0], time.perf_counter()
+        jax.block_until_ready(sj.simulate(p, c, q0, jnp.zeros(2), t1=t1, dt=dt).q)
+        return dict(wall_s=time.perf_counter() - t, xla_compile_s=xla[0] - x0)
+
+    first, second = controllers(1.0), controllers(1.5)
+    q0, q1 = jnp.zeros(2), jnp.array([0.1, -0.2])
+    jax.block_until_ready((first, second, q0, q1))
+    out = {}
+    monitoring.register_event_duration_secs_listener(listen)
+    kept = _programs.PROGRAMS_KEPT
+    try:
+        for name in first:
+            row = dict(first_call=timed(first[name], q0), same_structure=timed(second[name], q1))
+            _programs.PROGRAMS_KEPT = 0
+            row["same_structure_compiled_anew"] = timed(second[name], q1)
+            _programs.PROGRAMS_KEPT = kept
+            out[name] = row
+    finally:
+        _programs.PROGRAMS_KEPT = kept
+        monitoring.unregister_event_duration_listener(listen)
+    return out
+
+
 def main(quick: bool = False, out: str | None = None, jax_defaults: bool = False) -> dict:
     path = out_dir("bench_tuning", out)
     B, t1, dt, steps = (4, 1.0, 5e-3, 5) if quick else (16, 1.0, 1e-3, 30)
@@ -166,6 +222,7 @@ def main(quick: bool = False, out: str | None = None, jax_defaults: bool = False
     reverse["step_cpu_s"] = reverse_again["cpu_s"] / steps
     second["step_cpu_s"] = second["cpu_s"] / steps  # the second call compiles nothing
     counts = by_count(c1, plants1, run, (1,) if quick else (1, 2, 4, 8), 3 if quick else STEPS_BY_COUNT)
+    eager = eager_runs(0.1, 1e-3)
     results = dict(
         config=dict(
             B=B, t1=t1, dt=dt, save_every=5, steps=steps, tau_max=TAU_MAX, optimizer="adam(0.25)", cpu=_bench.CPU
@@ -178,6 +235,7 @@ def main(quick: bool = False, out: str | None = None, jax_defaults: bool = False
         forward_vs_reverse_loss_max_rel=reverse_rel,  # the first call ran in forward mode
         by_parameter_count=counts,
         rollout_traces=rollout_traces,
+        eager_simulate=eager,
         forward_max_parameters=tuning.FORWARD_MAX_PARAMETERS,
         machine=dict(platform=platform.platform(), threads=_bench.threads(), jax=jax.__version__),
     )
@@ -196,6 +254,14 @@ def main(quick: bool = False, out: str | None = None, jax_defaults: bool = False
             f"  {r['traces']}"
         )
     print(f"third call's loss history equals the first's: {same}")
+    print("eager sj.simulate, 100 RK4 steps of 1 ms (wall s / XLA compile s):")
+    for name, r in eager.items():
+        print(
+            f"  {name:16s} first {r['first_call']['wall_s']:5.2f} / {r['first_call']['xla_compile_s']:5.2f}"
+            f"  same structure {r['same_structure']['wall_s']:5.2f} / {r['same_structure']['xla_compile_s']:5.2f}"
+            f"  compiled anew {r['same_structure_compiled_anew']['wall_s']:5.2f}"
+            f" / {r['same_structure_compiled_anew']['xla_compile_s']:5.2f}"
+        )
     print(f"first call's mode: {first['mode']} ({first['parameters']} parameters)")
     print(
         f"CPU s per step: {first['mode']} {second['step_cpu_s']:.3f} (the second call's), reverse"

@@ -73,6 +73,7 @@ from jaxtyping import Array, ArrayLike, Bool, Float, Int, PyTree
 
 from ._checks import as_float, concrete_or_none, given_settings
 from ._fusion import cotangents_together, together, zero_like
+from ._programs import compiled_call
 from ._scalar import scalarized
 from .control.base import Controller, Target
 from .cpu import batch_devices, vectorizes_wide_loops
@@ -869,7 +870,11 @@ def simulate(
     """
     plant = check_plant(plant)
     run = as_run(run, options, "simulate")
-    return _simulate(plant, controller, q0, qd0, None, run, t0, z0)
+    if run.sensor is not None:
+        t0 = _sampled_start(t0)
+    q0, qd0 = _initial_angles(q0, qd0, None)  # values checked here: the program below sees tracers
+    # called eagerly: one program, compiled once per program text (scarajax._programs)
+    return compiled_call(_simulate, plant, controller, q0, qd0, None, run, t0, z0)
 
 
 def simulate_batch(
@@ -934,7 +939,9 @@ def simulate_batch(
         q0, qd0 = jnp.asarray(q0), jnp.asarray(qd0)  # a list's entries are not array leaves to broadcast
         placed = [_shard(x, ax, mesh, B) for x, ax in zip((plant, controller, q0, qd0), in_axes, strict=True)]
         (plant, controller, q0, qd0), in_axes = zip(*placed, strict=True)
-    return _simulate(plant, controller, q0, qd0, (tuple(in_axes), B), run)
+    batch = (tuple(in_axes), B)
+    q0, qd0 = _initial_angles(q0, qd0, batch)  # values checked here: the program below sees tracers
+    return compiled_call(_simulate, plant, controller, q0, qd0, batch, run)
 
 
 MIN_SHARD = 32
@@ -1016,12 +1023,9 @@ def _simulate(plant, controller, q0, qd0, batch, run: RunConfig, t0=0.0, z0=None
     how = _integration(run)
     if run.sensor is not None and not isinstance(run.sensor, Sensor):
         raise ValueError(f"simulate: sensor must be a Sensor or None; got {type(run.sensor).__name__}")
-    if batch is None:
-        q0, qd0 = _state(q0, "q0"), _state(qd0, "qd0")
-    else:
+    q0, qd0 = _initial_angles(q0, qd0, batch)
+    if batch is not None:
         (ax_p, ax_c, ax_q, ax_qd), B = batch
-        q0 = _state(q0, "q0", "simulate_batch", (B, 2) if ax_q is not None else (2,))
-        qd0 = _state(qd0, "qd0", "simulate_batch", (B, 2) if ax_qd is not None else (2,)).astype(q0.dtype)
         if run.sensor is None and not isinstance(how.stepsize_controller, diffrax.ConstantStepSize):
             # adaptive steps: every member its own solve (module docstring, "Batches")
             def one(p, c, a, b):
@@ -1033,14 +1037,29 @@ def _simulate(plant, controller, q0, qd0, batch, run: RunConfig, t0=0.0, z0=None
     if run.sensor is None:
         ts, ys, tau, info, solver_ok = _run_continuous(plant, controller, y0, batch, run, how, t0)
     else:
-        t0_value = concrete_or_none(t0)
-        if t0_value is None or np.ndim(t0_value) != 0 or float(t0_value) != 0:
-            raise ValueError(
-                "simulate: a sampled-data run (with a sensor) starts at t0 = 0; resuming at another or a traced "
-                f"t0 is supported in continuous mode only; got t0={t0!r}"
-            )
+        _sampled_start(t0)
         ts, ys, tau, info, solver_ok = _solve_sampled(plant, controller, y0, batch, run, how)
     return _trajectory(plant, controller, batch, run, ts, ys, tau, info, solver_ok)
+
+
+def _initial_angles(q0, qd0, batch) -> tuple[Array, Array]:
+    """`(q0, qd0)` checked (shape, and finite where concrete) as float arrays."""
+    if batch is None:
+        return _state(q0, "q0"), _state(qd0, "qd0")
+    (_, _, ax_q, ax_qd), B = batch
+    q0 = _state(q0, "q0", "simulate_batch", (B, 2) if ax_q is not None else (2,))
+    return q0, _state(qd0, "qd0", "simulate_batch", (B, 2) if ax_qd is not None else (2,)).astype(q0.dtype)
+
+
+def _sampled_start(t0) -> float:
+    """`0.0`, or the `ValueError` of a sampled-data run asked to start at another or a traced `t0`."""
+    t0_value = concrete_or_none(t0)
+    if t0_value is None or np.ndim(t0_value) != 0 or float(t0_value) != 0:
+        raise ValueError(
+            "simulate: a sampled-data run (with a sensor) starts at t0 = 0; resuming at another or a traced "
+            f"t0 is supported in continuous mode only; got t0={t0!r}"
+        )
+    return 0.0
 
 
 def _initial_state(controller, q0, qd0, batch, z0):

@@ -291,6 +291,9 @@ def test_bench_tuning(tmp_path):
     assert result["second_call"]["compile_s"] == 0.0 and result["second_call"]["traces"] == {}
     assert result["repeat_identical"]
     assert result["forward_vs_reverse_loss_max_rel"] < 1e-9  # forward mode: the same gradient
+    for name, r in result["eager_simulate"].items():  # an eager run of the same program compiles nothing
+        assert r["same_structure"]["xla_compile_s"] == 0.0, name
+        assert r["first_call"]["xla_compile_s"] > 0 and r["same_structure_compiled_anew"]["xla_compile_s"] > 0, name
 
 
 @pytest.mark.slow

@@ -163,9 +163,11 @@ def test_adaptive_batch_isolates_a_stiff_member():
     assert tr.ok.tolist() == [True, False, True]
     assert tr.solver_ok.tolist()[::2] == [True, True] and tr.diverged.tolist()[::2] == [False, False]
     mapped = jax.vmap(lambda c: sj.simulate(P, c, q0, jnp.zeros(2), **kw))(batch)
+    # two compilations of the same adaptive runs (one program, or vmap's): within the solver's
+    # tolerance (rtol 1e-8; measured up to 6e-9 rad/s apart in the velocities)
     for i in (0, 2):
-        np.testing.assert_allclose(tr.q[i], mapped.q[i], rtol=0, atol=_MATCH_TOL)
-        np.testing.assert_allclose(tr.qd[i], mapped.qd[i], rtol=0, atol=_MATCH_TOL)
+        np.testing.assert_allclose(tr.q[i], mapped.q[i], rtol=0, atol=_ADAPTIVE_TOL)
+        np.testing.assert_allclose(tr.qd[i], mapped.qd[i], rtol=1e-7, atol=_ADAPTIVE_TOL)
     alone = sj.simulate(P, _ct(gains[0]), q0, jnp.zeros(2), **kw)
     assert bool(alone.ok)
     np.testing.assert_allclose(tr.q[0], alone.q, rtol=0, atol=_ADAPTIVE_TOL)

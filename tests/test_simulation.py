@@ -119,8 +119,9 @@ def test_one_diverging_member_is_flagged_and_others_intact():
     np.testing.assert_array_equal(tr.diverged, [False, False, True, True])
     assert bool(jnp.all(jnp.isfinite(tr.q))) and bool(jnp.all(jnp.isfinite(tr.tau)))
     ref = sj.simulate(sj.default_arm(), PD(Kp_bad[0]), np.zeros(2), np.zeros(2), t1=2.0, dt=1e-3, save_every=100)
-    np.testing.assert_array_equal(tr.q[0], ref.q)
-    np.testing.assert_array_equal(tr.q[1], ref.q)
+    # the batch and the single run are two programs: equal to the last bits they round differently
+    np.testing.assert_allclose(tr.q[0], ref.q, rtol=0, atol=1e-15)
+    np.testing.assert_allclose(tr.q[1], ref.q, rtol=0, atol=1e-15)
     assert not bool(ref.diverged)
 
 

@@ -162,3 +162,69 @@ def test_the_cached_trace_gives_the_inline_gradient(monkeypatch):
     cached = gradient()
     _uncached(monkeypatch)
     np.testing.assert_array_equal(cached, gradient())
+
+
+def test_an_eager_run_of_the_same_program_is_not_compiled_again():
+    """An eager `simulate` is traced every time (never stale) but compiled once per program:
+    another arm, other gains or another start (the same structure) compile nothing; the
+    numbers are those of a program compiled afresh; a static change is a new program."""
+    from jax._src import monitoring
+
+    from scarajax import _programs
+
+    compiles = []
+
+    def listen(event, duration, **_):
+        if event == "/jax/core/compile/backend_compile_duration":
+            compiles.append(duration)
+
+    monitoring.register_event_duration_secs_listener(listen)
+    try:
+        ref = sj.Quintic(jnp.zeros(2), jnp.array([0.6, -0.4]), 0.08)
+        a = sj.base_parameters(sj.default_arm())
+
+        def controller(Kp):
+            return sj.ComputedTorque(ref, 0.9 * a, Kp=Kp, Kd=jnp.array([8.0, 6.0]))
+
+        def run(p, c, q0):
+            return sj.simulate(p, c, q0, jnp.zeros(2), t1=T1, dt=DT)
+
+        run(sj.default_arm(), controller(jnp.array([30.0, 20.0])), jnp.zeros(2))
+        args = (sj.random_arm(jax.random.key(4)), controller(jnp.array([50.0, 10.0])), jnp.array([0.1, -0.2]))
+        jax.block_until_ready(args)
+        before, n = _programs.program_counts(), len(compiles)
+        tr = run(*args)
+        after = _programs.program_counts()
+        assert len(compiles) == n, compiles[n:]  # XLA compiled nothing
+        assert after["reused"] == before["reused"] + 1 and after["compiled"] == before["compiled"]
+        # the same numbers as a program of its own (the run under an outer jit: compiled anew)
+        fresh = eqx.filter_jit(run)(*args)
+        np.testing.assert_allclose(tr.q, fresh.q, rtol=0, atol=1e-13)
+        np.testing.assert_allclose(tr.tau, fresh.tau, rtol=1e-13, atol=1e-12)
+        assert len(compiles) > n  # (that one was compiled)
+        # another horizon is another program
+        n = len(compiles)
+        c = sj.ComputedTorque(ref, 0.9 * a, Kp=jnp.array([30.0, 20.0]), Kd=jnp.array([8.0, 6.0]))
+        sj.simulate(sj.default_arm(), c, jnp.zeros(2), jnp.zeros(2), t1=2 * T1, dt=DT)
+        assert len(compiles) > n and _programs.program_counts()["compiled"] == after["compiled"] + 1
+    finally:
+        monitoring.unregister_event_duration_listener(listen)
+
+
+def test_the_kept_programs_are_bounded(monkeypatch):
+    from scarajax import _programs
+
+    monkeypatch.setattr(_programs, "PROGRAMS_KEPT", 2)
+    before = _programs.program_counts()
+    for k in (1.0, 2.0, 3.0, 1.0):  # three programs (the constant is in each), the first dropped
+        np.testing.assert_array_equal(
+            _programs.compiled_call(lambda x, k=k: x * k, jnp.arange(3.0)), jnp.arange(3.0) * k
+        )
+    after = _programs.program_counts()
+    assert len(_programs._programs) == 2
+    assert after["compiled"] - before["compiled"] == 4 and after["reused"] == before["reused"]
+    _programs.compiled_call(lambda x: x * 3.0, jnp.arange(3.0))  # still kept
+    assert _programs.program_counts()["reused"] == after["reused"] + 1
+    # under a trace: the function itself, no program
+    assert jax.jit(lambda x: _programs.compiled_call(lambda y: y * 5.0, x))(jnp.ones(2)).tolist() == [5.0, 5.0]
+    assert _programs.program_counts()["compiled"] == after["compiled"]

@@ -1,0 +1,81 @@
+"""Eager calls of a traced function, compiled once per program.
+
+[`compiled_call`][] runs `fn(*args)` as one XLA program: traced and lowered anew on every
+call, so the program is always what `fn` does now (a controller whose behaviour changed while
+its static part compares equal, a function reading a setting that changed: each gives its own
+program), and compiled only when no earlier call lowered the same program text for the same
+argument types, shapes and placements. A cache keyed by the function and its static arguments,
+as `jax.jit`'s, would skip the trace and hand back an earlier program for such a change; a
+fresh `jax.jit` per call (what an eager `simulate` did before) compiles every time, about 2 s
+for a 100-step computed-torque run on the 2-core CPU this was measured on, while its trace and
+lowering took about 0.4 s.
+
+Why by hand: JAX's own persistent compilation cache keys compiled programs by their text too,
+but only on disk (turned on by `scarajax.cache` where a user wants it); no library keeps
+them in memory by program text.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from collections import OrderedDict
+from collections.abc import Callable
+from typing import Any
+
+import equinox as eqx
+import jax
+
+PROGRAMS_KEPT = 32
+"""How many compiled programs [`compiled_call`][] keeps (least recently used dropped first)."""
+
+_programs: OrderedDict[tuple, Any] = OrderedDict()
+_stats = {"compiled": 0, "reused": 0}
+
+
+def _signature(x) -> tuple:
+    aval = jax.typeof(x)
+    return aval.shape, str(aval.dtype), bool(getattr(aval, "weak_type", False)), getattr(x, "sharding", None)
+
+
+def compiled_call(fn: Callable, *args: Any) -> Any:
+    """`fn(*args)`, its array arguments and outputs passed through one compiled program (the
+    module docstring); under a trace (`jit`, `vmap`, `grad`) or with `jax.disable_jit`, simply
+    `fn(*args)`. The non-array part of the output is the one this call's trace returned."""
+    leaves = jax.tree.leaves(args)
+    if jax.config.jax_disable_jit or any(isinstance(x, jax.core.Tracer) for x in leaves):
+        return fn(*args)
+    dynamic, static = eqx.partition(args, eqx.is_array)
+    out_static = []
+
+    def staged(dynamic):
+        out = fn(*eqx.combine(dynamic, static))
+        out_dynamic, rest = eqx.partition(out, eqx.is_array)
+        out_static.append(rest)
+        return out_dynamic
+
+    lowered = jax.jit(staged).trace(dynamic).lower()
+    key = (
+        hashlib.sha256(lowered.as_text().encode()).hexdigest(),
+        jax.tree.structure(dynamic),
+        tuple(_signature(x) for x in jax.tree.leaves(dynamic)),
+    )
+    program = _programs.get(key)
+    if program is None:
+        program = lowered.compile()
+        _programs[key] = program
+        _stats["compiled"] += 1
+        while len(_programs) > PROGRAMS_KEPT:
+            _programs.popitem(last=False)
+    else:
+        _programs.move_to_end(key)
+        _stats["reused"] += 1
+    return eqx.combine(program(dynamic), out_static[-1])
+
+
+def program_counts() -> dict[str, int]:
+    """How many programs [`compiled_call`][] compiled and how many calls reused one, so far in
+    this process."""
+    return dict(_stats)
+
+
+__all__ = ["PROGRAMS_KEPT", "compiled_call", "program_counts"]
