@@ -193,6 +193,7 @@ def eager_runs(t1: float, dt: float) -> dict:
     try:
         for name in first:
             row = dict(first_call=timed(first[name], q0), same_structure=timed(second[name], q1))
+            _programs.clear_programs()
             _programs.PROGRAMS_KEPT = 0
             row["same_structure_compiled_anew"] = timed(second[name], q1)
             _programs.PROGRAMS_KEPT = kept

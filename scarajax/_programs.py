@@ -72,10 +72,15 @@ def compiled_call(fn: Callable, *args: Any) -> Any:
     return eqx.combine(program(dynamic), out_static[-1])
 
 
+def clear_programs() -> None:
+    """Drop every compiled program [`compiled_call`][] keeps (the next call of each compiles)."""
+    _programs.clear()
+
+
 def program_counts() -> dict[str, int]:
     """How many programs [`compiled_call`][] compiled and how many calls reused one, so far in
     this process."""
     return dict(_stats)
 
 
-__all__ = ["PROGRAMS_KEPT", "compiled_call", "program_counts"]
+__all__ = ["PROGRAMS_KEPT", "clear_programs", "compiled_call", "program_counts"]
