@@ -499,6 +499,8 @@ def test_monte_carlo_bad_input():
         sample_plants(nom, {"m1": 0.1}, key, 4)
 
 
+@pytest.mark.slow  # a sampled-data reverse-mode compilation (about 20 s); the default set checks a
+# diverged member flagged without touching the others (test_simulation.py, above), its gradient only here
 def test_sampled_data_gradient_ignores_a_member_started_with_nan():
     """Sampled-data control (a sensor): a member whose initial velocity is a traced NaN is
     flagged diverged and, masked out of the loss, leaves the shared gains' gradient finite and

@@ -359,8 +359,14 @@ def test_parameter_count_and_the_automatic_mode(setup, monkeypatch):
     assert tuning._auto_mode(1, True, run) == "reverse"  # a line search runs in reverse mode
     reverse_adjoint = sj.RunConfig(t1=T1, dt=DT, adjoint=diffrax.RecursiveCheckpointAdjoint())
     assert tuning._auto_mode(1, False, reverse_adjoint) == "reverse"
+
+
+@pytest.mark.slow  # compiles a forward and a reverse tuning step (the reverse one about 15 s)
+def test_the_automatic_mode_through_tune(setup, monkeypatch):
     # through tune: the 4 gains in forward mode by default, in reverse above a lower threshold,
     # the same run either way
+    p, a, ref = setup
+    ct = controllers(a, ref)["ComputedTorque"]
     kw = dict(steps=2, t1=T1, dt=DT, q0=jnp.zeros(2), save_every=SAVE)
     r = tuning.tune(ct, p, LOSS, optax.adam(0.2), **kw)
     monkeypatch.setattr(tuning, "FORWARD_MAX_PARAMETERS", 3)

@@ -64,18 +64,16 @@ def test_the_bounded_map_has_the_finite_difference_derivative():
         jnp.asarray(rng.normal(size=(3, 3))),
     ]
     weights = jnp.asarray(rng.normal(size=(3, 3)))
+    # one jitted function for all points (points of one shape share its compiled programs)
+    matrix = jax.jit(
+        lambda x: jnp.sum(weights[: x.shape[0], : x.shape[0]] * jnp.sin(tuning.from_theta(x, bounds=b) / 10))
+    )
     for th in points:
-        n = th.shape[0]
-        check_grads(
-            jax.jit(lambda x, n=n: jnp.sum(weights[:n, :n] * jnp.sin(tuning.from_theta(x, bounds=b) / 10))),
-            (th,),
-            order=1,
-            modes=["fwd", "rev"],
-        )
+        check_grads(matrix, (th,), order=1, modes=["fwd", "rev"])
+    vector = jax.jit(lambda x: jnp.sum(jnp.sin(tuning.from_theta(x, bounds=b))))
+    signed = jax.jit(lambda x: jnp.sum(tuning.from_theta(x, bounds=(-1.0, 2.0), signed=True) ** 3))
     for th in (jnp.asarray(rng.normal(size=2)), jnp.asarray(5 * rng.normal(size=2))):
-        vector = jax.jit(lambda x: jnp.sum(jnp.sin(tuning.from_theta(x, bounds=b))))
         check_grads(vector, (th,), order=2, modes=["fwd", "rev"])
-        signed = jax.jit(lambda x: jnp.sum(tuning.from_theta(x, bounds=(-1.0, 2.0), signed=True) ** 3))
         check_grads(signed, (th,), order=2, modes=["fwd", "rev"])
 
 
