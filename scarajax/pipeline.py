@@ -397,22 +397,25 @@ def _tuning_stage(p, a_hat, cfg: dict, k_models, stages: StageClock, quiet: bool
     ct1 = tr.controller
 
     # the loss and its terms on the true arm (which tuning never saw), on the heavier arm of the
-    # tuning figure, and on each model tuning saw: one compiled batch of runs per controller
+    # tuning figure, and on each model tuning saw: both controllers in one compiled batch of runs
+    # (one program: the tuned controller's gains come out of tuning strongly typed, the untuned
+    # one's weakly, and two calls compiled two programs, 3-4 s each, measured)
     @eqx.filter_jit
-    def evaluate(c):
-        def one(a):
+    def evaluate(cs):
+        def one(c, a):
             traj = simulate(a, c, q_start, jnp.zeros(2), run)
             return traj, _loss_terms(traj)
 
-        return jax.vmap(one)(plants)
+        return jax.vmap(lambda c: jax.vmap(lambda a: one(c, a))(plants))(cs)
 
     _log("      compiling the evaluation on the true arm and the models ...", quiet)
     with stages.stage("evaluation of the tuned gains"):
         heavy = with_payload(p.replace(m1=p.m1 * 1.2, m2=p.m2 * 1.2, I1=p.I1 * 1.2, I2=p.I2 * 1.2), PAYLOAD_MAX)
         plants = jnp.concatenate([a_true[None], base_parameters(heavy)[None], models])
+        both = jax.block_until_ready(evaluate(jax.tree.map(lambda x, y: jnp.stack([x, y]), ct0, ct1)))
         runs, terms = {}, {}
-        for name, c in (("untuned", ct0), ("tuned", ct1)):
-            runs[name], terms[name] = jax.block_until_ready(evaluate(c))
+        for i, name in enumerate(("untuned", "tuned")):
+            runs[name], terms[name] = jax.tree.map(lambda x, i=i: x[i], both)
     evaluation = {}
     for name in ("untuned", "tuned"):
         t = {k: np.asarray(v, np.float64) for k, v in terms[name].items()}
