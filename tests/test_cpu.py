@@ -110,6 +110,8 @@ def _run(env_extra: dict[str, str], mode: str = "plain") -> dict:
     return json.loads(r.stdout.strip().splitlines()[-1])
 
 
+@pytest.mark.slow  # a fresh process compiling sharded and unsharded batches (about 20 s); sharded Monte
+# Carlo against unsharded stays in the default set (tests/test_robustness.py)
 def test_configured_devices_shard_the_batch_with_the_unsharded_numbers():
     out = _run({})
     assert out["n"] == 2 and out["devices"] == 2

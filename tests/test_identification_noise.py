@@ -118,12 +118,18 @@ def test_both_joints_noise_response_is_the_sum_of_each_joints():
             band,
             "zoh",
             floor._replace(sigma_q=floor.sigma_q * (np.arange(2) == j), sigma_e=floor.sigma_e * (np.arange(2) == j)),
-            draws=64,
         )
         for j in range(2)
-    ]
+    ]  # (as many draws as `both`: one compiled program for the three)
     for k in range(2):  # the regressor's rows, then the torque's
-        summed = np.asarray(parts[0][k][:NOISE_DRAWS] + parts[1][k][:NOISE_DRAWS])
+        summed = np.asarray(parts[0][k] + parts[1][k])
         direct = np.asarray(both[k])
         assert summed.shape == direct.shape and np.max(np.abs(direct)) > 0
         np.testing.assert_allclose(summed, direct, rtol=0, atol=1e-12 * np.max(np.abs(direct)))
+    # and identify's per-joint responses have more draws, the first of them these: the draws'
+    # keys are a split of one key, whose first keys do not depend on how many are split
+    key = jax.random.key(0)
+    np.testing.assert_array_equal(
+        jax.random.key_data(jax.random.split(key, 64)[:NOISE_DRAWS]),
+        jax.random.key_data(jax.random.split(key, NOISE_DRAWS)),
+    )

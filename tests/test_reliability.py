@@ -428,6 +428,7 @@ def test_same_key_same_plants_with_x64_on_and_off(tmp_path):
         assert np.std(np.asarray(plants.m1)) > 0.05  # the draws do vary
 
 
+@pytest.mark.slow  # two resolved-acceleration rollouts compiled (about 16 s)
 def test_tip_error_on_a_base_parameter_plant_uses_the_controllers_kinematics():
     """A task-space controller run on an identified model (7,): the tip error is measured with
     the controller's own kinematic model, equal to the run on the full arm (same motion)."""

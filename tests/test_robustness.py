@@ -519,8 +519,9 @@ def test_sampled_data_gradient_ignores_a_member_started_with_nan():
     def grad(g, qd):
         def loss(g):
             c = eqx.tree_at(lambda c: (c.Kp, c.Kd), ct, (g[:2], g[2:]))
-            tr = sj.simulate_batch(P, c, q0, qd, in_axes=(0, None, 0, 0), sensor=sj.Sensor(), t1=0.1, dt=1e-3,
-                                   save_every=10)
+            tr = sj.simulate_batch(
+                P, c, q0, qd, in_axes=(0, None, 0, 0), sensor=sj.Sensor(), t1=0.1, dt=1e-3, save_every=10
+            )
             return jnp.mean(jnp.where(tr.diverged[:, None, None], 0.0, tr.e) ** 2), tr.diverged
 
         return jax.grad(loss, has_aux=True)(g)

@@ -329,8 +329,12 @@ def test_a_run_resumed_with_t0_and_z0_equals_the_whole_run():
     ref = sj.FourierSeries(q0=jnp.array([0.3, 0.5]), a=jnp.array([[0.3], [0.2]]), b=jnp.zeros((2, 1)), omega=2.0)
     c = sj.Adaptive(ref, sj.base_parameters(p) * 0.8, Lambda=5.0, K_D=20.0, Gamma=1.0)
     whole = sj.simulate(p, c, ref(0.0).q, ref(0.0).qd, t1=0.4, dt=1e-3)
-    first = sj.simulate(p, c, ref(0.0).q, ref(0.0).qd, t1=0.2, dt=1e-3)
+    # the first half given its start time (strongly typed, as a saved time is) and state as arrays
+    # too: the halves are one program
+    z_start = c.init_state(ref(0.0).q, ref(0.0).qd)
+    first = sj.simulate(p, c, ref(0.0).q, ref(0.0).qd, t1=0.2, dt=1e-3, t0=jnp.asarray(0.0, whole.t.dtype), z0=z_start)
     second = sj.simulate(p, c, first.q[-1], first.qd[-1], t1=0.2, dt=1e-3, t0=first.t[-1], z0=first.z[-1])
+    np.testing.assert_allclose(first.q, whole.q[:201], rtol=0, atol=1e-13)
     np.testing.assert_allclose(second.t, whole.t[200:], rtol=0, atol=1e-15)
     np.testing.assert_allclose(second.q, whole.q[200:], rtol=0, atol=1e-13)
     np.testing.assert_allclose(second.z, whole.z[200:], rtol=0, atol=1e-12)
