@@ -208,6 +208,9 @@ N_CAL = 20
 MIN_COVERAGE = 0.8
 
 
+@pytest.mark.slow  # 20 identifications of 10 s logs (about 45 s, the default set's longest case); the
+# default set keeps the README chain within 3 standard errors or flagged (above) and the noise
+# levels the covariance stands on, on a closed-loop MuJoCo log (tests/test_identification_noise.py)
 def test_least_squares_error_bars_cover_the_truth_on_mujoco_logs():
     p = sj.random_arm(jax.random.key(0))
     a_true = np.asarray(sj.base_parameters(p))

@@ -202,11 +202,8 @@ def test_an_eager_run_of_the_same_program_is_not_compiled_again():
         np.testing.assert_allclose(tr.q, fresh.q, rtol=0, atol=1e-13)
         np.testing.assert_allclose(tr.tau, fresh.tau, rtol=1e-13, atol=1e-12)
         assert len(compiles) > n  # (that one was compiled)
-        # another horizon is another program
-        n = len(compiles)
-        c = sj.ComputedTorque(ref, 0.9 * a, Kp=jnp.array([30.0, 20.0]), Kd=jnp.array([8.0, 6.0]))
-        sj.simulate(sj.default_arm(), c, jnp.zeros(2), jnp.zeros(2), t1=2 * T1, dt=DT)
-        assert len(compiles) > n and _programs.program_counts()["compiled"] == after["compiled"] + 1
+        # (a new program for another one: test_the_kept_programs_are_bounded, and the stale-trace
+        # tests above, whose changed behaviour is a changed program)
     finally:
         monitoring.unregister_event_duration_listener(listen)
 
