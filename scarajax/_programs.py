@@ -37,12 +37,39 @@ def _signature(x) -> tuple:
     return aval.shape, str(aval.dtype), bool(getattr(aval, "weak_type", False)), getattr(x, "sharding", None)
 
 
+def _top_level(leaves) -> bool:
+    """No trace is open (not inside `jit`, `vmap`, `grad`, ...) and no argument is a tracer."""
+    try:  # JAX's own test; a closed-over tracer is not among the arguments
+        from jax._src import core
+
+        clean = core.trace_state_clean()
+    except (ImportError, AttributeError):  # pragma: no cover - another JAX: the arguments only
+        clean = True
+    return clean and not any(isinstance(x, jax.core.Tracer) for x in leaves)
+
+
+def _reusable(lowered, text: str) -> bool:
+    """Whether the program is all in its text. A host callback (`jax.pure_callback`,
+    `io_callback`, `jax.debug.print`) appears there only as an index, the Python function
+    being held by the compiled program, and hoisted constants (JAX's
+    `jax_use_simplified_jaxpr_constants`) are bound to it: such a program is compiled for its
+    own call only."""
+    if "python_cpu_callback" in text or "python_gpu_callback" in text:
+        return False
+    if jax.config.jax_use_simplified_jaxpr_constants:
+        return False
+    args = getattr(getattr(lowered, "_lowering", None), "compile_args", None)
+    if not isinstance(args, dict):  # pragma: no cover - another JAX: what the text says
+        return True
+    return not args.get("host_callbacks") and not getattr(lowered._lowering, "const_args", None)
+
+
 def compiled_call(fn: Callable, *args: Any) -> Any:
     """`fn(*args)`, its array arguments and outputs passed through one compiled program (the
-    module docstring); under a trace (`jit`, `vmap`, `grad`) or with `jax.disable_jit`, simply
+    module docstring); inside a trace (`jit`, `vmap`, `grad`) or with `jax.disable_jit`, simply
     `fn(*args)`. The non-array part of the output is the one this call's trace returned."""
     leaves = jax.tree.leaves(args)
-    if jax.config.jax_disable_jit or any(isinstance(x, jax.core.Tracer) for x in leaves):
+    if jax.config.jax_disable_jit or not _top_level(leaves):
         return fn(*args)
     dynamic, static = eqx.partition(args, eqx.is_array)
     out_static = []
@@ -54,10 +81,14 @@ def compiled_call(fn: Callable, *args: Any) -> Any:
         return out_dynamic
 
     lowered = jax.jit(staged).trace(dynamic).lower()
+    text = lowered.as_text()
+    if not _reusable(lowered, text):
+        return eqx.combine(lowered.compile()(dynamic), out_static[-1])
     key = (
-        hashlib.sha256(lowered.as_text().encode()).hexdigest(),
+        hashlib.sha256(text.encode()).hexdigest(),
         jax.tree.structure(dynamic),
         tuple(_signature(x) for x in jax.tree.leaves(dynamic)),
+        str(jax.config.jax_default_device),  # where inputs that are not yet on a device go
     )
     program = _programs.get(key)
     if program is None:

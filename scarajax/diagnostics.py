@@ -186,17 +186,29 @@ def _noise_response(base, band, torque_hold, sq, se, draws):
             eta = jnp.zeros_like(eta)
         return jax.jvp(rows, (q, tau), (eta, e))[1]
 
-    return jax.vmap(one)(jax.random.split(jax.random.key(0), draws))
+    # the first `draws` of one split of at least NOISE_KEY_POOL keys: a smaller number of draws is the
+    # first of a larger one's whatever JAX's split does with the count (identify relies on it)
+    keys = jax.random.split(jax.random.key(0), max(draws, NOISE_KEY_POOL))[:draws]
+    return jax.vmap(one)(keys)
+
+
+NOISE_KEY_POOL = 64
+"""[`noise_response`][]'s keys are the first `draws` of a split of `max(draws, NOISE_KEY_POOL)`."""
+
+
+def hac_covariance(X: Array, r: Array, B: Array, lag: int) -> Array:
+    r"""Newey-West covariance $B\,\big(\sum_{|l| \le L} (1 - \tfrac{|l|}{L+1})\,\Gamma_l\big)\,B^T$
+    of an estimate $\hat a = B X^T r$-like: `X (m, 2, 7)` weighted rows, `r (m, 2)` weighted
+    residuals, `B (7, 7)` the inverse information ($(X^TX)^{-1}$), $\Gamma_l = \sum_k g_k
+    g_{k+l}^T$ of the per-sample scores $g_k = \sum_j X_{kj}^T r_{kj}$; `lag` $= L$ (a concrete
+    integer: a Python or NumPy one, or a 0-d array)."""
+    return _hac_covariance(X, r, B, int(lag))
 
 
 # jitted as a whole: run op by op, its dozen operations each compiled for every new log length
 # (about 1 s per log shape, measured, against about 0.2 s for the one program)
 @functools.partial(jax.jit, static_argnames="lag")
-def hac_covariance(X: Array, r: Array, B: Array, lag: int) -> Array:
-    r"""Newey-West covariance $B\,\big(\sum_{|l| \le L} (1 - \tfrac{|l|}{L+1})\,\Gamma_l\big)\,B^T$
-    of an estimate $\hat a = B X^T r$-like: `X (m, 2, 7)` weighted rows, `r (m, 2)` weighted
-    residuals, `B (7, 7)` the inverse information ($(X^TX)^{-1}$), $\Gamma_l = \sum_k g_k
-    g_{k+l}^T$ of the per-sample scores $g_k = \sum_j X_{kj}^T r_{kj}$; `lag` $= L$."""
+def _hac_covariance(X: Array, r: Array, B: Array, lag: int) -> Array:
     g = jnp.einsum("kji,kj->ki", X, r)  # (m, 7)
     m = g.shape[0]
     G = jnp.fft.rfft(g, n=2 * m, axis=0)

@@ -108,6 +108,7 @@ from .dataset import Dataset
 from .diagnostics import (
     EXCITED_SNR,
     NOISE_DRAWS,
+    NOISE_KEY_POOL,
     excitation,
     floor_variance,
     hac_covariance,
@@ -280,10 +281,14 @@ class _Solve(NamedTuple):
     s_inv: Array  # (7,) 1/s on the kept ones, 0 elsewhere
 
 
+def _svd_solve(A, y, w, tol) -> _Solve:
+    """Column-scaled SVD least squares (`tol` a concrete number)."""
+    return _svd_solve_jit(A, y, w, float(tol))
+
+
 # the helpers below are jitted whole (each op of them run on its own compiled once per log length)
 @functools.partial(jax.jit, static_argnums=3)
-def _svd_solve(A, y, w, tol) -> _Solve:
-    """Column-scaled SVD least squares."""
+def _svd_solve_jit(A, y, w, tol) -> _Solve:
     sw = jnp.sqrt(w)
     Aw, yw = A * sw[:, None], y * sw
     scale = jnp.linalg.norm(Aw, axis=0)
@@ -699,7 +704,8 @@ _MIN_DOF = 30
 # 8 % off, the same on every seed (the draws' keys are fixed): on the coverage experiment's steady
 # log 8 draws took joint 2's noise 17 % high, 64 draws 1 % low (median of 20 seeds)
 _SPLIT_DRAWS = 64
-assert _SPLIT_DRAWS >= NOISE_DRAWS  # the checks' draws are the first of these (see _equation_error)
+# the checks' draws are the first of these (see _equation_error): both within one split of keys
+assert NOISE_DRAWS <= _SPLIT_DRAWS <= NOISE_KEY_POOL
 # the smallest relative standard error reported for a log whose derivatives were estimated: the
 # differentiation filter keeps its gain within 1e-3 up to the band's edge, and on noise-free
 # logs the estimates land within a few 1e-4 (the README chain: 3e-4 on m22)

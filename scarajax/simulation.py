@@ -902,7 +902,8 @@ def simulate_batch(
     With an adaptive `stepsize_controller` (not `ConstantStepSize`) in continuous
     mode, the batch runs as `jax.vmap` of the single-arm solve: every member keeps its own
     step size and solver status, so a stiff member is flagged (`solver_ok` false or
-    `diverged`) without changing the others, which equal `jax.vmap(simulate)`.
+    `diverged`) without changing the others, which equal `jax.vmap(simulate)` to the solver's tolerance
+    (two compilations: the accept/reject decisions carry their last bits along).
 
     `devices`: the batch axis is sharded over these, each running its part as an independent
     program: the most of them that divide the batch evenly and give each at least `MIN_SHARD`

@@ -126,10 +126,8 @@ def test_both_joints_noise_response_is_the_sum_of_each_joints():
         direct = np.asarray(both[k])
         assert summed.shape == direct.shape and np.max(np.abs(direct)) > 0
         np.testing.assert_allclose(summed, direct, rtol=0, atol=1e-12 * np.max(np.abs(direct)))
-    # and identify's per-joint responses have more draws, the first of them these: the draws'
-    # keys are a split of one key, whose first keys do not depend on how many are split
-    key = jax.random.key(0)
-    np.testing.assert_array_equal(
-        jax.random.key_data(jax.random.split(key, 64)[:NOISE_DRAWS]),
-        jax.random.key_data(jax.random.split(key, NOISE_DRAWS)),
-    )
+    # identify's per-joint responses have more draws, the first NOISE_DRAWS of them these
+    more = noise_response(ds, band, "zoh", floor, draws=64)
+    for k in range(2):
+        direct = np.asarray(both[k])  # the same draws (another program: rounding apart)
+        np.testing.assert_allclose(np.asarray(more[k][:NOISE_DRAWS]), direct, rtol=0, atol=1e-12 * np.abs(direct).max())

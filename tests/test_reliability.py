@@ -20,7 +20,6 @@ from scarajax.montecarlo import monte_carlo
 from scarajax.sweep import sweep
 
 T1, DT = 0.1, 1e-3
-_MATCH_TOL = 1e-12  # a batch member against its own run: the same operations, batched or not
 
 
 def _ct(Kp=100.0, T=0.15):

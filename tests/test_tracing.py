@@ -225,3 +225,30 @@ def test_the_kept_programs_are_bounded(monkeypatch):
     # under a trace: the function itself, no program
     assert jax.jit(lambda x: _programs.compiled_call(lambda y: y * 5.0, x))(jnp.ones(2)).tolist() == [5.0, 5.0]
     assert _programs.program_counts()["compiled"] == after["compiled"]
+
+
+class CallbackPD(Controller):
+    """A PD law whose damping gain comes from Python through a host callback."""
+
+    gain: object = eqx.field(static=True)
+
+    def __call__(self, t, q, qd, z):
+        d = jax.pure_callback(lambda: np.asarray(self.gain(), np.float64), jax.ShapeDtypeStruct((), jnp.float64))
+        return 40.0 * (jnp.array([0.5, -0.3]) - q) - d * qd, z
+
+
+def test_a_program_with_a_host_callback_runs_its_own_function():
+    """A callback's Python function is not in the program's text (only its index): two runs
+    that differ only in it must not share a compiled program."""
+    from scarajax import _programs
+
+    p = sj.default_arm()
+
+    def run(c):
+        return np.asarray(sj.simulate(p, c, jnp.zeros(2), jnp.zeros(2), t1=T1, dt=DT).q[-1])
+
+    before = _programs.program_counts()
+    low, high = run(CallbackPD(lambda: 3.0)), run(CallbackPD(lambda: 12.0))
+    assert _programs.program_counts()["reused"] == before["reused"]
+    assert not np.allclose(low, high)
+    np.testing.assert_allclose(high, run(LawPD(lambda qd: 12.0 * qd)), rtol=1e-12, atol=1e-14)
