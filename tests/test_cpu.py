@@ -142,7 +142,9 @@ def test_off_and_settings_of_the_callers_own_are_kept():
     assert out["passive"]["sharded"] == 1  # configure_cpu did nothing, so nothing is sharded
     out = _run({"XLA_FLAGS": "--xla_force_host_platform_device_count=3 --xla_cpu_prefer_vector_width=256"})
     assert out["n"] == 3 and out["devices"] == 3
-    assert out["flags"] == "--xla_force_host_platform_device_count=3 --xla_cpu_prefer_vector_width=256"
+    # the caller's own device count and vector width kept, the LLVM bound of wide_loops added
+    assert out["flags"] == f"--xla_force_host_platform_device_count=3 --xla_cpu_prefer_vector_width=256 {W}"
+    assert out["wide"] is True
     # 100 arms over 3 devices: the most devices that divide the batch evenly, 2
     assert out["passive"]["sharded"] == 2 and out["passive"]["dq"] <= _AGREE
     assert out["listed"]["sharded"] == 2  # eager (concrete arrays): an uneven sharding would be refused
