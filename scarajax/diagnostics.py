@@ -206,7 +206,8 @@ def hac_covariance(X: Array, r: Array, B: Array, lag: int) -> Array:
 
 
 # jitted as a whole: run op by op, its dozen operations each compiled for every new log length
-# (about 1 s per log shape, measured, against about 0.2 s for the one program)
+# (about 1 s per log shape, measured; jitted, it compiles inside the covariance's program,
+# about 0.2 s for that whole program)
 @functools.partial(jax.jit, static_argnames="lag")
 def _hac_covariance(X: Array, r: Array, B: Array, lag: int) -> Array:
     g = jnp.einsum("kji,kj->ki", X, r)  # (m, 7)

@@ -539,7 +539,7 @@ def _equation_error(dataset, hold, assumed, band, weights, variance, on_unidenti
     # both joints' noises together, for the checks: the response is linear in the noises and the
     # draws' keys are the same (the first NOISE_DRAWS of _SPLIT_DRAWS), so the sum of the joints'
     # first draws is `noise_response(dataset, band, hold, floor)` to rounding, without compiling
-    # a second program for its other number of draws (3-4 s per log shape, measured)
+    # a second program for its other number of draws (2-4 s per log shape, measured)
     dY, dy = (parts[0][i][:NOISE_DRAWS] + parts[1][i][:NOISE_DRAWS] for i in range(2))
     sw = jnp.sqrt(w).reshape(-1, 2)
     dA = (dY * sw[None, :, :, None]).reshape(dY.shape[0], -1, 7)

@@ -627,8 +627,9 @@ def _field(t, cols, plant, controller, tau_max, max_state, layout: _Layout):
 
     def inputs(entries):
         # the cotangents of the arguments' scalar entries, in reverse mode, in loops of `_CT_GROUP`
-        n = _CT_GROUP
-        return sum((cotangents_together(entries[i : i + n], zero) for i in range(0, len(entries), n)), ())
+        return sum(
+            (cotangents_together(entries[i : i + _CT_GROUP], zero) for i in range(0, len(entries), _CT_GROUP)), ()
+        )
 
     f = scalarized(body, inputs if grouped else None) if on_scalars else body
     # a closed loop's field keeps no intermediate values for reverse mode (it is recomputed
