@@ -17,7 +17,9 @@ them in memory by program text.
 
 from __future__ import annotations
 
+import concurrent.futures
 import hashlib
+import threading
 from collections import OrderedDict
 from collections.abc import Callable
 from typing import Any
@@ -114,4 +116,119 @@ def program_counts() -> dict[str, int]:
     return dict(_stats)
 
 
-__all__ = ["PROGRAMS_KEPT", "clear_programs", "compiled_call", "program_counts"]
+# --- compiling ahead ------------------------------------------------------------------------------
+#
+# XLA compiles one program on about 1.4 of this machine's 2 cores (measured: 32.6 s of CPU time
+# in 22.7 s for output error's four programs one after the other, 18.4 s for the same four in two
+# threads). A fit whose later stages' argument shapes are known at its start (output error:
+# the noise model, the second phase's iteration, the finish) compiles them in background threads
+# while its first stage compiles and runs on the caller's. By hand: JAX compiles a program where
+# it is first called, and offers no queue of programs to compile ahead.
+
+_pool: concurrent.futures.ThreadPoolExecutor | None = None
+_pool_lock = threading.Lock()
+
+
+def _executor() -> concurrent.futures.ThreadPoolExecutor:
+    global _pool
+    with _pool_lock:
+        if _pool is None:
+            from .cpu import cores
+
+            _pool = concurrent.futures.ThreadPoolExecutor(max_workers=cores(), thread_name_prefix="scarajax-compile")
+        return _pool
+
+
+def _trace_context():
+    try:  # the settings a trace depends on that can differ between threads (`jax.enable_x64` as a context...)
+        from jax._src import config
+
+        return config.trace_context()
+    except (ImportError, AttributeError):  # pragma: no cover - another JAX: compile nothing ahead
+        return None
+
+
+class Ahead:
+    """Programs being compiled in a background thread ([`compile_ahead`][]). `wait()` returns
+    when they are compiled (or their compilation failed, or was skipped: the caller's own call
+    then compiles, as it would have without them); `cancel()` drops what has not started."""
+
+    def __init__(self, futures: list[concurrent.futures.Future]):
+        self._futures = futures
+
+    def wait(self) -> None:
+        for f in self._futures:
+            if not f.cancelled():
+                concurrent.futures.wait([f])
+
+    def cancel(self) -> None:
+        for f in self._futures:
+            f.cancel()
+
+
+NO_AHEAD = Ahead([])
+
+
+def compile_ahead(*work: Callable[[], Any]) -> Ahead:
+    """Run each `work()` (lowering and compiling programs, [`lower_and_compile`][]) in a
+    background thread, unless a trace is open or `jax.disable_jit` is on (then nothing is
+    compiled ahead). Their programs enter the same caches as a call's: a later call of the
+    same jitted function with arguments of the same structure, shapes, dtypes and weak types
+    uses them. A caller waits for them ([`Ahead.wait`][]) before its own call: a call while its
+    program is still compiling would compile it a second time. A `work` runs only under the
+    JAX settings of the thread that asked for it, and its errors are dropped (the call then
+    compiles, and raises, as it would have)."""
+    if jax.config.jax_disable_jit or not _top_level([]):
+        return NO_AHEAD
+    context = _trace_context()
+    if context is None:
+        return NO_AHEAD
+
+    def run(w):
+        if _trace_context() != context:
+            return
+        try:
+            w()
+        except Exception:  # noqa: BLE001 - the caller's own call compiles and reports
+            pass
+
+    pool = _executor()
+    return Ahead([pool.submit(run, w) for w in work])
+
+
+def lower_and_compile(fn: Callable, *args: Any) -> None:
+    """Compile the jitted `fn` (`jax.jit` or `eqx.filter_jit`) for `args` (concrete arrays, or
+    placeholders of their shape from [`placeholders`][]) without running it."""
+    fn.lower(*args).compile()
+
+
+def placeholders(tree: Any) -> Any:
+    """Zeros in place of each `jax.ShapeDtypeStruct` of `tree` (from `eqx.filter_eval_shape`),
+    of its shape, dtype and weak type (the compiled program a call finds depends on all three)."""
+
+    def zeros(s):
+        if not isinstance(s, jax.ShapeDtypeStruct):
+            return s
+        x = jax.numpy.zeros(s.shape, s.dtype)
+        return jax.lax.convert_element_type(x, s.dtype) if not s.weak_type else _weak(x)
+
+    return jax.tree.map(zeros, tree)
+
+
+def _weak(x):
+    from jax._src import lax as _lax
+
+    return _lax.lax._convert_element_type(x, x.dtype, weak_type=True)
+
+
+__all__ = [
+    "NO_AHEAD",
+    "PROGRAMS_KEPT",
+    "Ahead",
+    "clear_programs",
+    "compile_ahead",
+    "compiled_call",
+    "lower_and_compile",
+    "placeholders",
+    "program_counts",
+]

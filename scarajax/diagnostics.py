@@ -39,6 +39,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array
 
+from ._programs import Ahead, compile_ahead, lower_and_compile
 from .equation_error import Band, regression_rows
 from .filtering import savgol_coefficients, savgol_filter
 
@@ -168,6 +169,15 @@ def noise_response(dataset, band: Band, torque_hold: str, floor: NoiseFloor, dra
     sq = jnp.asarray(floor.sigma_q, dtype)
     se = jnp.asarray(floor.sigma_e, dtype)
     return _noise_response(base, band, torque_hold, sq, se, draws)
+
+
+def noise_response_ahead(dataset, band: Band, torque_hold: str, draws: int = NOISE_DRAWS) -> Ahead:
+    """[`noise_response`][]'s program for this log shape, band and number of draws compiled in
+    a background thread while the caller goes on: wait for it (`.wait()`) before calling
+    `noise_response` (a call while it compiles would compile it again)."""
+    base = dataset.replace(qd=None, qdd=None) if dataset.qdd is None else dataset
+    zero = jnp.zeros(2, jnp.asarray(dataset.q).dtype)  # the noise levels: their values are arguments
+    return compile_ahead(lambda: lower_and_compile(_noise_response, base, band, torque_hold, zero, zero, draws))
 
 
 @eqx.filter_jit
@@ -374,6 +384,7 @@ __all__ = [
     "hac_covariance",
     "noise_floor",
     "noise_response",
+    "noise_response_ahead",
     "residual_checks",
     "torque_noise_std",
 ]

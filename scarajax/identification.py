@@ -104,6 +104,7 @@ import optax
 from jaxtyping import Array, ArrayLike, Float
 
 from ._checks import concrete_or_none, given_settings
+from ._programs import compile_ahead, lower_and_compile
 from .dataset import Dataset
 from .diagnostics import (
     EXCITED_SNR,
@@ -114,6 +115,7 @@ from .diagnostics import (
     hac_covariance,
     noise_floor,
     noise_response,
+    noise_response_ahead,
     residual_checks,
 )
 from .equation_error import Band, choose_band, regression_rows
@@ -525,7 +527,21 @@ class _EquationError(NamedTuple):
 
 def _equation_error(dataset, hold, assumed, band, weights, variance, on_unidentifiable) -> _EquationError:
     """Least squares with the log's noise floor, residual checks and the verdict."""
+    # the noise responses' program compiles in the background while the regression's does
+    ahead = [noise_response_ahead(dataset, band, hold, draws=_SPLIT_DRAWS)]
+    try:
+        return _equation_error_fit(dataset, hold, assumed, band, weights, variance, on_unidentifiable, ahead)
+    finally:
+        for a in ahead:
+            a.cancel()
+
+
+def _equation_error_fit(dataset, hold, assumed, band, weights, variance, on_unidentifiable, ahead) -> _EquationError:
     A, y, m = _regression(dataset, band, hold)
+    base = dataset.replace(qd=None, qdd=None) if dataset.qdd is None else dataset
+    zeros = jnp.zeros(7, A.dtype), jnp.zeros((7, m, 2), A.dtype)  # the estimate and the cotangents
+    ahead.append(compile_ahead(lambda: lower_and_compile(_score_adjoints, base, band, hold, *zeros)))
+    split_ahead, adjoints_ahead = ahead  # the adjoints are needed after the fit and its checks
     if m < _MIN_SAMPLES:
         raise ValueError(
             f"identify: the regression keeps {m} of the log's {dataset.n} samples (differentiation and the "
@@ -533,6 +549,7 @@ def _equation_error(dataset, hold, assumed, band, weights, variance, on_unidenti
         )
     w = _weights_for(weights, A, y, m, 1e-7)
     floor = noise_floor(dataset)
+    split_ahead.wait()
     # each joint's noise on its own, for the covariance's split of the residual between the
     # joints' noises (more draws than the checks need: the split's error is the draws' error)
     parts = [noise_response(dataset, band, hold, _joint_floor(floor, j), draws=_SPLIT_DRAWS) for j in range(2)]
@@ -558,6 +575,7 @@ def _equation_error(dataset, hold, assumed, band, weights, variance, on_unidenti
     first = band.first_row(dataset.qdd is not None)
     t_rows = np.asarray(dataset.t)[first : first + m]
     checks = residual_checks(r, dr, t_rows, band, np.asarray(dataset.tau), np.asarray(dataset.t))
+    adjoints_ahead.wait()
     cov, scale = _noise_model_covariance(dataset, band, hold, ls, A, y, w, floor, parts)
     if dataset.qdd is None:  # differentiated: the pipeline's own resolution bounds what it can claim
         res = jnp.abs(ls.a) * RESOLUTION

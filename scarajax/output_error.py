@@ -24,6 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from ._programs import NO_AHEAD, Ahead, compile_ahead, lower_and_compile, placeholders
 from .diagnostics import floor_variance
 from .dynamics import forward_dynamics
 from .params import consistent_from_theta, theta_from_consistent
@@ -408,6 +409,42 @@ class _Drive:
     def hook(self, done: int) -> Callable | None:
         return _phase_progress(self.progress, done, self.total)
 
+    def ahead(self, pb: _Shooting, x0a, z0, noise, o: OutputErrorOptions) -> dict[str, Ahead]:
+        """The later stages' programs compiled in background threads while the first phase
+        runs (driven from Python only; a pure fit is one program): their arguments' shapes
+        are known from the start `(x0a, z0)` (every iterate has its shape, and the carry of
+        every chunk is strongly typed, as `iterate` makes it)."""
+        if self.chunk is None:
+            return {}
+        steps, dtype = o.steps, x0a.dtype
+        xa, z = jax.tree.map(_strong, (x0a, z0))
+        history = jnp.zeros((steps, 2), dtype), jnp.zeros(steps, bool)
+        if o.residual_model == "white":
+            return dict(finish=compile_ahead(lambda: lower_and_compile(_compiled(_finish_white), pb, xa, z, *history)))
+
+        def white1():  # the shape of the noise model's whitening (its filter alone traced: cheap)
+            kalman = _kalman_whitener(
+                _segment_linearization_fn(pb.to_a, pb.dt, pb.torque_hold, pb.v_scale), *noise, pb.qs.dtype
+            )
+            return placeholders(eqx.filter_eval_shape(kalman, xa, z, pb.taus, pb.tau_next))
+
+        b = jnp.zeros(7, dtype)
+
+        def phase2():
+            carry = jax.tree.map(_strong, (xa, z, jnp.asarray(1e-3, dtype)))
+            for k in sorted(set(_chunk_plan(steps // 2, self.chunk))):  # its chunks' lengths
+                lower_and_compile(_run_chunk, _LMIteration(pb, white1(), b), carry, k)
+
+        work = dict(
+            noise_model=compile_ahead(lambda: lower_and_compile(_compiled(_noise_model), pb, xa, z, noise)),
+            finish=compile_ahead(
+                lambda: lower_and_compile(_compiled(_finish_input_noise), pb, xa, z, b, white1(), xa, z, *history)
+            ),
+        )
+        if o.optimizer is None and steps // 2 >= 1:  # an optax optimizer's steps are compiled where they are first run
+            work["phase2"] = compile_ahead(phase2)
+        return work
+
 
 @functools.cache
 def _compiled(f):
@@ -576,15 +613,29 @@ def _fit(ds, a_start, qd_log, dt: float, o: OutputErrorOptions, drive: _Drive) -
     input-noise whitening along that simulation with the errors-in-variables correction."""
     o = dataclasses.replace(o, progress=None)  # the hook is the drive's: the compiled stages never see it
     pb, x0a, z0, noise = drive.stage(_prepare)(ds, a_start, qd_log, dt=dt, options=o)
+    ahead = drive.ahead(pb, x0a, z0, noise, o)
+    try:
+        return _phases(pb, x0a, z0, noise, o, drive, lambda name: ahead.get(name, NO_AHEAD).wait())
+    finally:
+        for a in ahead.values():
+            a.cancel()
+
+
+def _phases(pb: _Shooting, x0a, z0, noise, o: OutputErrorOptions, drive: _Drive, ready: Callable) -> dict:
+    """The phases of `_fit`; `ready(name)` waits for the stage's programs compiled ahead."""
     zero = jnp.zeros(7, x0a.dtype)
     if o.residual_model == "white":
         xa, z, rms_history, accepted = _solve(pb, o.optimizer, x0a, z0, None, zero, o.steps, drive, 0)
+        ready("finish")
         return drive.stage(_finish_white)(pb, xa, z, rms_history, accepted)
     n1 = o.steps - o.steps // 2
     xa1, z1, rms1, ok1 = _solve(pb, o.optimizer, x0a, z0, None, zero, n1, drive, 0)
+    ready("noise_model")
     white1, b = drive.stage(_noise_model)(pb, xa1, z1, noise)
+    ready("phase2")
     xa, z, rms2, ok2 = _solve(pb, o.optimizer, xa1, z1, white1, b, o.steps - n1, drive, n1)
     history = jnp.concatenate([rms1, rms2]), jnp.concatenate([ok1, ok2])
+    ready("finish")
     return drive.stage(_finish_input_noise)(pb, xa, z, b, white1, xa1, z1, *history)
 
 
