@@ -106,8 +106,11 @@ def compiled_call(fn: Callable, *args: Any) -> Any:
 
 
 def clear_programs() -> None:
-    """Drop every compiled program [`compiled_call`][] keeps (the next call of each compiles)."""
+    """Drop every compiled program [`compiled_call`][] keeps (the next call of each compiles),
+    and forget which programs were compiled ahead (after `jax.clear_caches()` they are
+    compiled ahead again)."""
     _programs.clear()
+    _compiled_ahead.clear()
 
 
 def program_counts() -> dict[str, int]:
@@ -196,10 +199,34 @@ def compile_ahead(*work: Callable[[], Any]) -> Ahead:
     return Ahead([pool.submit(run, w) for w in work])
 
 
+_compiled_ahead: set = set()
+_AHEAD_KEPT = 1024  # keys remembered (then forgotten at once: at worst a program is traced again)
+
+
+def _ahead_key(fn: Callable, args: tuple):
+    dynamic, static = eqx.partition(args, eqx.is_array)
+    leaves, treedef = jax.tree.flatten(dynamic)
+    key = (fn, treedef, tuple(_signature(x) for x in leaves), tuple(jax.tree.leaves(static)), _trace_context())
+    try:
+        hash(key)
+    except TypeError:  # an unhashable static leaf: not remembered
+        return None
+    return key
+
+
 def lower_and_compile(fn: Callable, *args: Any) -> None:
     """Compile the jitted `fn` (`jax.jit` or `eqx.filter_jit`) for `args` (concrete arrays, or
-    placeholders of their shape from [`placeholders`][]) without running it."""
+    placeholders of their shape from [`placeholders`][]) without running it; not again for
+    arguments of a structure it compiled before in this process (a fit called again on a log
+    of the same shape traces nothing ahead)."""
+    key = _ahead_key(fn, args)
+    if key is not None and key in _compiled_ahead:
+        return
     fn.lower(*args).compile()
+    if key is not None:
+        if len(_compiled_ahead) >= _AHEAD_KEPT:
+            _compiled_ahead.clear()
+        _compiled_ahead.add(key)
 
 
 def placeholders(tree: Any) -> Any:

@@ -438,7 +438,18 @@ class _Drive:
         work = dict(
             noise_model=compile_ahead(lambda: lower_and_compile(_compiled(_noise_model), pb, xa, z, noise)),
             finish=compile_ahead(
-                lambda: lower_and_compile(_compiled(_finish_input_noise), pb, xa, z, b, white1(), xa, z, *history)
+                lambda: lower_and_compile(
+                    _compiled(_finish_input_noise),
+                    pb,
+                    xa,
+                    z,
+                    b,
+                    white1(),
+                    _uncertainty_placeholder(dtype),
+                    xa,
+                    z,
+                    *history,
+                )
             ),
         )
         if o.optimizer is None and steps // 2 >= 1:  # an optax optimizer's steps are compiled where they are first run
@@ -483,11 +494,12 @@ def _phase_progress(progress: Callable | None, done: int, steps: int) -> Callabl
     return report
 
 
-def _uncertainty(pb: _Shooting, xa, z, white, b):
+def _uncertainty(pb: _Shooting, xa, z, white, b, lin=None):
     """Schur complement of the undamped normal equations at the estimate; segments as
-    independent clusters (sandwich); too few segments for a 7x7 estimate: Gauss-Newton."""
+    independent clusters (sandwich); too few segments for a 7x7 estimate: Gauss-Newton.
+    `lin`: `pb.linearize(xa, z)` when the caller has it."""
     S = pb.qs.shape[0]
-    r, Ja, Jz = pb.linearize(xa, z)
+    r, Ja, Jz = pb.linearize(xa, z) if lin is None else lin
     (Haa, Haz, Hzz, ga, gz), wss = _normal_equations(r, Ja, Jz, white)
     Sc, g_seg, _ = _eliminate(Haa, Haz, Hzz, ga, gz)
     Sc_inv = jnp.linalg.inv(Sc)
@@ -559,17 +571,31 @@ def _prepare(ds, a_start, qd_log, *, dt: float, options: OutputErrorOptions):
     return pb, x0a, z0, (s_e2, s_q2)
 
 
+def _uncertainty_placeholder(dtype) -> dict:
+    """Zeros of the shapes and dtypes `_uncertainty` returns (for compiling ahead)."""
+    return dict(
+        cov=jnp.zeros((7, 7), dtype),
+        cov_gn=jnp.zeros((7, 7), dtype),
+        rms=jnp.zeros(2, dtype),
+        wrms=jnp.zeros((), dtype),
+    )
+
+
 def _noise_model(pb: _Shooting, xa1, z1, noise):
-    """The input-noise whitening along the simulation from `(xa1, z1)` and the noise score `b`."""
+    """The input-noise whitening along the simulation from `(xa1, z1)`, the noise score `b`,
+    and the white model's uncertainty there `u1` (from the same linearization: the finish's
+    guard falls back on it)."""
     s_e2, s_q2 = noise
     kalman = _kalman_whitener(
         _segment_linearization_fn(pb.to_a, pb.dt, pb.torque_hold, pb.v_scale), s_e2, s_q2, pb.qs.dtype
     )
-    _, _, Jz1 = pb.linearize(xa1, z1)
+    lin = pb.linearize(xa1, z1)
+    Jz1 = lin[2]
+    u1 = _uncertainty(pb, xa1, z1, _white_of(lin[0]), jnp.zeros(7, xa1.dtype), lin)
     xa1_c, z1_c = jax.lax.stop_gradient(xa1), jax.lax.stop_gradient(z1)
     white1 = kalman(xa1_c, z1_c, pb.taus, pb.tau_next)
     b = _noise_score(pb.segment_residual, white1, xa1_c, z1_c, Jz1, pb.taus, pb.tau_next, pb.qs, s_e2)
-    return white1, b
+    return white1, b, u1
 
 
 def _result(pb: _Shooting, xa, z, b, u, kept, rms_history, accepted) -> dict:
@@ -594,13 +620,12 @@ def _finish_white(pb: _Shooting, xa, z, rms_history, accepted) -> dict:
     return _result(pb, xa, z, zero, u, jnp.asarray(True), rms_history, accepted)
 
 
-def _finish_input_noise(pb: _Shooting, xa, z, b, white1, xa1, z1, rms_history, accepted) -> dict:
+def _finish_input_noise(pb: _Shooting, xa, z, b, white1, u1, xa1, z1, rms_history, accepted) -> dict:
     # a guard: the input-noise phase corrects a bias of some tenths of a per cent; when it
     # moves the simulation away from the log instead (a torque-noise estimate inflated by
     # real, unlogged torque chatter), the white-model estimate of phase 1 is kept
     zero = jnp.zeros(7, xa.dtype)
     u2 = _uncertainty(pb, xa, z, white1, b)
-    u1 = _uncertainty(pb, xa1, z1, _white_of(pb.residuals(xa1, z1)), zero)
     kept = jnp.all(u2["rms"] <= _INPUT_NOISE_GUARD * u1["rms"]) & jnp.all(jnp.isfinite(u2["cov"]))
     u = jax.tree.map(lambda x2, x1: jnp.where(kept, x2, x1), u2, u1)
     xa, z, b = jnp.where(kept, xa, xa1), jnp.where(kept, z, z1), jnp.where(kept, b, zero)
@@ -631,12 +656,12 @@ def _phases(pb: _Shooting, x0a, z0, noise, o: OutputErrorOptions, drive: _Drive,
     n1 = o.steps - o.steps // 2
     xa1, z1, rms1, ok1 = _solve(pb, o.optimizer, x0a, z0, None, zero, n1, drive, 0)
     ready("noise_model")
-    white1, b = drive.stage(_noise_model)(pb, xa1, z1, noise)
+    white1, b, u1 = drive.stage(_noise_model)(pb, xa1, z1, noise)
     ready("phase2")
     xa, z, rms2, ok2 = _solve(pb, o.optimizer, xa1, z1, white1, b, o.steps - n1, drive, n1)
     history = jnp.concatenate([rms1, rms2]), jnp.concatenate([ok1, ok2])
     ready("finish")
-    return drive.stage(_finish_input_noise)(pb, xa, z, b, white1, xa1, z1, *history)
+    return drive.stage(_finish_input_noise)(pb, xa, z, b, white1, u1, xa1, z1, *history)
 
 
 def _check_options(o, func: str) -> None:
