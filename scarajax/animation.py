@@ -104,6 +104,26 @@ def arm_animation(
     """
     _check(traj, plant, "arm_animation")
     from matplotlib.animation import FuncAnimation
+
+    d = _drawing(traj, plant, fps, max_frames, title, size)
+    anim = FuncAnimation(d.figure, d.update, frames=len(d.frames), interval=1000.0 / fps, blit=False, repeat=True)
+    return ArmAnimation(d.figure, anim, d.frames, d.update, d.links, d.tip_path, d.desired, d.target, d.clock)
+
+
+class _Drawing(NamedTuple):
+    figure: Any
+    frames: np.ndarray
+    update: Callable[[int], tuple]
+    links: Any
+    tip_path: Any
+    desired: Any
+    target: Any
+    clock: Any
+    legend: Any
+
+
+def _drawing(traj: Trajectory, plant: ArmParams, fps, max_frames, title, size) -> _Drawing:
+    """The figure of [`arm_animation`][] and its frame update, without an animation object."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
@@ -136,7 +156,7 @@ def arm_animation(
     (desired_dot,) = ax.plot([], [], "o", color="C3", ms=5, mfc="none", zorder=4, label="desired tip")
     (links,) = ax.plot([], [], "-o", color="C0", lw=3, ms=6, mfc="white", label="links")
     clock = ax.text(0.02, 0.97, "", transform=ax.transAxes, va="top", fontsize=9)
-    ax.legend(loc="lower left", fontsize=7)
+    legend = ax.legend(loc="lower left", fontsize=7)
 
     def update(i: int) -> tuple:
         k = int(frames[i])
@@ -147,8 +167,33 @@ def arm_animation(
         clock.set_text(f"t = {t[k]:.2f} s")  # also makes every frame differ (a GIF merges equal frames)
         return links, tip_path, desired_dot, clock
 
-    anim = FuncAnimation(fig, update, frames=len(frames), interval=1000.0 / fps, blit=False, repeat=True)
-    return ArmAnimation(fig, anim, frames, update, links, tip_path, desired_dot, target, clock)
+    return _Drawing(fig, frames, update, links, tip_path, desired_dot, target, clock, legend)
+
+
+def _blitted_frames(d: _Drawing, dpi: float):
+    """The frames of `d` as `(h, w, 4)` RGBA arrays at `dpi`, the pixels of a full draw of each.
+
+    Drawn by blitting, by hand: matplotlib's `Animation.save` draws the whole figure twice a
+    frame (its ticks, labels and legend laid out anew each time), 0.28-0.42 s a frame of the
+    demo's GIF on a 2-core CPU, measured (`scarajax demo --quick`'s 21 frames: 5.9-8.6 s, against
+    0.8 s here); here the still parts are drawn once and each frame redraws only the four artists
+    that move and the legend above them, onto a copy of them.
+    """
+    # in the order a full draw takes them (zorder 2, 2, 3, 4), and the legend over them (5)
+    moving = (d.tip_path, d.links, d.clock, d.desired, d.legend)
+    for artist in moving:
+        artist.set_animated(True)  # left out of the full draw of the still parts
+    fig, canvas = d.figure, d.figure.canvas
+    fig.set_dpi(dpi)
+    canvas.draw()
+    fig.set_layout_engine("none")  # laid out once, on the still parts
+    still = canvas.copy_from_bbox(fig.bbox)
+    for i in range(len(d.frames)):
+        canvas.restore_region(still)
+        d.update(i)
+        for artist in moving:
+            fig.draw_artist(artist)
+        yield np.array(canvas.buffer_rgba())
 
 
 def animate(
@@ -170,9 +215,12 @@ def animate(
     path = Path(path)
     if path.suffix.lower() != ".gif":
         raise ValueError(f"animate: path must end in .gif; got {os.fspath(path)!r}")
-    from matplotlib.animation import PillowWriter
+    _check(traj, plant, "animate")
+    from PIL import Image
 
-    a = arm_animation(traj, plant, fps=fps, max_frames=max_frames, title=title, size=size)
+    d = _drawing(traj, plant, fps, max_frames, title, size)
+    # as matplotlib's PillowWriter stores a frame: RGB, quantized to a palette
+    images = [Image.fromarray(rgba).convert("RGB").quantize() for rgba in _blitted_frames(d, dpi)]
     with atomic_path(path) as tmp:
-        a.animation.save(tmp, writer=PillowWriter(fps=fps), dpi=dpi)
+        images[0].save(tmp, format="GIF", save_all=True, append_images=images[1:], duration=int(1000 / fps), loop=0)
     return path

@@ -5,7 +5,9 @@ compilation: `scarajax demo --quick` compiles for most of its minute).
 This is JAX's own persistent cache (`jax_compilation_cache_dir`), pointed at a directory of
 the user's cache (`$XDG_CACHE_HOME/scarajax/jax`, by default `~/.cache/scarajax/jax`); JAX keys
 every entry by the program, the jax/jaxlib versions, the backend and the flags, so a stale
-entry is never used. The command line turns it on by default; library users call
+entry is never used. Its keys also hold the directory's absolute path (the directory is
+resolved first, so a relative name and an absolute one share entries): a cache copied or
+moved elsewhere is not reused. The command line turns it on by default; library users call
 [`enable_compilation_cache`][] once, before their first jitted call.
 
 Turn it off with the environment variable `SCARAJAX_CACHE=off` (or the command line's
@@ -43,7 +45,7 @@ def enable_compilation_cache(path: str | os.PathLike | None = None, *, min_compi
     (`scarajax simulate` measured here: 104 entries, a few MB), which together cost more than the
     few large ones, so JAX's own default threshold (1 s) would keep almost nothing.
 
-    Returns the directory used, or `None` when `SCARAJAX_CACHE=off` and no `path` is given
+    Returns the directory used (absolute), or `None` when `SCARAJAX_CACHE=off` and no `path` is given
     (nothing is changed then). A directory that cannot be created is a clear `OSError`. Call it
     before the first jitted computation: JAX reads the setting when it first compiles."""
     import jax
@@ -60,6 +62,9 @@ def enable_compilation_cache(path: str | os.PathLike | None = None, *, min_compi
     except OSError as err:
         msg = f"enable_compilation_cache: cannot create the cache directory {where}: {err.strerror or err}"
         raise OSError(msg) from None
+    # absolute: JAX's keys include the directory as named (through XLA's autotuning-cache option,
+    # found in the entries), so "cache" and "/home/me/cache" would not share their programs
+    where = where.resolve()
     jax.config.update("jax_compilation_cache_dir", str(where))
     jax.config.update("jax_persistent_cache_min_compile_time_secs", float(min_compile_time_s))
     return where

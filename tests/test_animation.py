@@ -9,7 +9,7 @@ import pytest
 from PIL import Image
 
 import scarajax as sj
-from scarajax.animation import animate, arm_animation, frame_samples
+from scarajax.animation import _blitted_frames, _drawing, animate, arm_animation, frame_samples
 
 # Animations built to inspect their artists are never saved; matplotlib warns when they are freed.
 pytestmark = pytest.mark.filterwarnings("ignore:Animation was deleted")
@@ -98,6 +98,29 @@ def test_gif_written_with_the_frames(tmp_path):
     with Image.open(path) as im:
         assert im.format == "GIF" and im.n_frames == expected
     assert not list(tmp_path.glob(".arm.gif.*"))  # no temporary file left
+
+
+@pytest.mark.parametrize("seed", range(2))
+def test_gif_frames_are_the_pixels_of_a_full_draw(seed):
+    """The GIF's frames are drawn by blitting (the still parts once): each must be, pixel for
+    pixel, what a full draw of the animation's figure at that frame shows, laid out once, on
+    random arms and paths, with a joint target (seed 0) and with none (seed 1)."""
+    key = jax.random.key(100 + seed)
+    p = sj.random_arm(jax.random.fold_in(key, 1))
+    tr = _run(key, target=seed == 0)
+    frames = list(_blitted_frames(_drawing(tr, p, 12.0, None, "a title", 3.0), 60.0))
+    a = arm_animation(tr, p, fps=12.0, title="a title", size=3.0)
+    a.figure.set_dpi(60.0)
+    a.figure.canvas.draw()  # the animation's first draw (it draws its first frame after it)
+    a.figure.set_layout_engine("none")  # the GIF is laid out once (no frame-to-frame jitter)
+    assert len(frames) == len(a.frames) > 5
+    for i in (0, 1, len(frames) // 2, len(frames) - 1):
+        a.update(i)
+        a.figure.canvas.draw()
+        full = np.asarray(a.figure.canvas.buffer_rgba())
+        assert frames[i].shape == full.shape == (180, 180, 4)
+        np.testing.assert_array_equal(frames[i], full)
+    assert not np.array_equal(frames[0], frames[-1])  # the frames move
 
 
 def test_bad_arguments_are_named(tmp_path):

@@ -32,6 +32,9 @@ def test_enable_sets_jax_and_restores(monkeypatch, tmp_path):
         assert where == tmp_path / "c" and where.is_dir()
         assert jax.config.jax_compilation_cache_dir == str(where)
         assert jax.config.jax_persistent_cache_min_compile_time_secs == 0.25
+        monkeypatch.chdir(tmp_path)
+        where = enable_compilation_cache("rel")  # a relative name: kept absolute
+        assert where == tmp_path.resolve() / "rel" and jax.config.jax_compilation_cache_dir == str(where)
     finally:
         jax.config.update("jax_compilation_cache_dir", before[0])
         jax.config.update("jax_persistent_cache_min_compile_time_secs", before[1])
@@ -48,11 +51,11 @@ def test_bad_arguments_are_named(tmp_path):
         enable_compilation_cache(blocker / "sub")
 
 
-def _cli(args, home: Path, **env):
+def _cli(args, home: Path, cwd=None, **env):
     exe = Path(sys.executable).with_name("scarajax")
     clean = {k: v for k, v in os.environ.items() if not k.startswith(("JAX_", "SCARAJAX_"))}
     return subprocess.run(
-        [str(exe), *args], capture_output=True, text=True, env={**clean, "HOME": str(home), **env}, timeout=600
+        [str(exe), *args], capture_output=True, text=True, env={**clean, "HOME": str(home), **env}, timeout=600, cwd=cwd
     )
 
 
@@ -71,6 +74,13 @@ def test_the_command_line_keeps_its_programs_in_the_user_cache(tmp_path):
     assert r.returncode == 0, r.stderr
     entries = list((tmp_path / ".cache" / "scarajax" / "jax").iterdir())
     assert len(entries) > 5, entries
+    # the same directory named relatively: every program loaded, none compiled and added (JAX's
+    # keys hold the directory's path, which is resolved first)
+    r = _cli(args, tmp_path, cwd=tmp_path, SCARAJAX_CACHE=".cache/scarajax/jax")
+    assert r.returncode == 0, r.stderr
+    assert sorted(p.name for p in (tmp_path / ".cache" / "scarajax" / "jax").iterdir()) == sorted(
+        p.name for p in entries
+    )
     (tmp_path / "blocked").write_text("x")
     r = _cli(args, tmp_path, SCARAJAX_CACHE=str(tmp_path / "blocked" / "c"))
     assert r.returncode == 0 and "note: no compilation cache" in r.stderr, r.stderr
