@@ -283,6 +283,16 @@ def test_tuning_study(tmp_path):
     _figures_written(result, tmp_path, 1)
 
 
+def test_bench_demo(tmp_path):
+    """The quick run: one pair of command-line runs on a fresh HOME; the first fills the
+    compilation cache, the second loads every program from it (adds no entry)."""
+    result = _run("bench_demo", tmp_path)
+    (pair,) = result["pairs"]
+    assert pair["first"]["cache_entries"] > 5 and pair["second_added_entries"] == 0, pair
+    assert pair["first"]["wall_s"] > 0 and pair["second"]["cpu_s"] > 0
+    assert (tmp_path / "bench_demo.json").is_file()
+
+
 @pytest.mark.slow  # compiles the tuning step once (about a minute on the 2-core CPU)
 def test_bench_tuning(tmp_path):
     result = _run("bench_tuning", tmp_path)
