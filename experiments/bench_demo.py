@@ -37,7 +37,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import _common  # noqa: E402, F401 - float64 and the file-only backend, as every script
 from _common import cli, option, out_dir, write_json  # noqa: E402
 
-_MAIN = "import sys; from scarajax.cli import main; sys.exit(main(sys.argv[1:]))"
+_MAIN = (
+    "import sys, scarajax; print('package:', scarajax.__file__, file=sys.stderr); "
+    "from scarajax.cli import main; sys.exit(main(sys.argv[1:]))"
+)
 
 
 def _cpu_children() -> float:
@@ -57,11 +60,18 @@ def _one(args: list[str], home: Path, out: Path, checkout: str | None) -> dict:
             os.pathsep
         )
     cpu0, t0 = _cpu_children(), time.perf_counter()
-    r = subprocess.run([sys.executable, "-c", _MAIN, *args, "--out", str(out)], env=env, capture_output=True, text=True)
+    # run in the new HOME: `python -c` puts its working directory first on the path, where a
+    # checkout's own `scarajax` would shadow the one asked for
+    r = subprocess.run(
+        [sys.executable, "-c", _MAIN, *args, "--out", str(out)], env=env, capture_output=True, text=True, cwd=home
+    )
     wall, cpu = time.perf_counter() - t0, _cpu_children() - cpu0
     if r.returncode != 0:
         raise RuntimeError(f"bench_demo: {' '.join(args)} failed (exit {r.returncode}):\n{r.stderr[-2000:]}")
     row = dict(wall_s=wall, cpu_s=cpu, cache_entries=_entries(home / ".cache" / "scarajax" / "jax"))
+    row["package"] = next(line[len("package: ") :] for line in r.stderr.splitlines() if line.startswith("package: "))
+    if checkout is not None and not Path(row["package"]).resolve().is_relative_to(Path(checkout).resolve()):
+        raise RuntimeError(f"bench_demo: the run of {checkout} imported scarajax from {row['package']}")
     results = out / "results.json"
     if results.is_file():  # the demo's stage table
         timing = json.loads(results.read_text())["timing"]
