@@ -283,6 +283,7 @@ def test_tuning_study(tmp_path):
     _figures_written(result, tmp_path, 1)
 
 
+@pytest.mark.slow  # two command-line runs in subprocesses (~20 s)
 def test_bench_demo(tmp_path):
     """The quick run: one pair of command-line runs on a fresh HOME; the first fills the
     compilation cache, the second loads every program from it (adds no entry)."""
