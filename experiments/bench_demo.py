@@ -34,8 +34,7 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-import _common  # noqa: E402, F401 - float64 and the file-only backend, as every script
-from _common import cli, option, out_dir, write_json  # noqa: E402
+from _common import cli, option, out_dir, write_json  # noqa: E402 - float64 and the file-only backend first
 
 _MAIN = (
     "import sys, scarajax; print('package:', scarajax.__file__, file=sys.stderr); "

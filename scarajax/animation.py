@@ -107,23 +107,12 @@ def arm_animation(
 
     d = _drawing(traj, plant, fps, max_frames, title, size)
     anim = FuncAnimation(d.figure, d.update, frames=len(d.frames), interval=1000.0 / fps, blit=False, repeat=True)
-    return ArmAnimation(d.figure, anim, d.frames, d.update, d.links, d.tip_path, d.desired, d.target, d.clock)
+    return d._replace(animation=anim)
 
 
-class _Drawing(NamedTuple):
-    figure: Any
-    frames: np.ndarray
-    update: Callable[[int], tuple]
-    links: Any
-    tip_path: Any
-    desired: Any
-    target: Any
-    clock: Any
-    legend: Any
-
-
-def _drawing(traj: Trajectory, plant: ArmParams, fps, max_frames, title, size) -> _Drawing:
-    """The figure of [`arm_animation`][] and its frame update, without an animation object."""
+def _drawing(traj: Trajectory, plant: ArmParams, fps, max_frames, title, size) -> ArmAnimation:
+    """The figure of [`arm_animation`][] and its frame update, without an animation object
+    (`animation` is `None`)."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
@@ -156,7 +145,7 @@ def _drawing(traj: Trajectory, plant: ArmParams, fps, max_frames, title, size) -
     (desired_dot,) = ax.plot([], [], "o", color="C3", ms=5, mfc="none", zorder=4, label="desired tip")
     (links,) = ax.plot([], [], "-o", color="C0", lw=3, ms=6, mfc="white", label="links")
     clock = ax.text(0.02, 0.97, "", transform=ax.transAxes, va="top", fontsize=9)
-    legend = ax.legend(loc="lower left", fontsize=7)
+    ax.legend(loc="lower left", fontsize=7)
 
     def update(i: int) -> tuple:
         k = int(frames[i])
@@ -167,20 +156,20 @@ def _drawing(traj: Trajectory, plant: ArmParams, fps, max_frames, title, size) -
         clock.set_text(f"t = {t[k]:.2f} s")  # also makes every frame differ (a GIF merges equal frames)
         return links, tip_path, desired_dot, clock
 
-    return _Drawing(fig, frames, update, links, tip_path, desired_dot, target, clock, legend)
+    return ArmAnimation(fig, None, frames, update, links, tip_path, desired_dot, target, clock)
 
 
-def _blitted_frames(d: _Drawing, dpi: float):
+def _blitted_frames(d: ArmAnimation, dpi: float):
     """The frames of `d` as `(h, w, 4)` RGBA arrays at `dpi`, the pixels of a full draw of each.
 
     Drawn by blitting, by hand: matplotlib's `Animation.save` draws the whole figure twice a
     frame (its ticks, labels and legend laid out anew each time), 0.28-0.42 s a frame of the
-    demo's GIF on a 2-core CPU, measured (`scarajax demo --quick`'s 21 frames: 5.9-8.6 s, against
-    0.8 s here); here the still parts are drawn once and each frame redraws only the four artists
+    demo's GIF on a 2-core CPU, measured (`scarajax demo --quick`'s 21 frames: 5.9-8.9 s, against
+    0.8-1.4 s here); here the still parts are drawn once and each frame redraws only the four artists
     that move and the legend above them, onto a copy of them.
     """
     # in the order a full draw takes them (zorder 2, 2, 3, 4), and the legend over them (5)
-    moving = (d.tip_path, d.links, d.clock, d.desired, d.legend)
+    moving = (d.tip_path, d.links, d.clock, d.desired, d.figure.axes[0].get_legend())
     for artist in moving:
         artist.set_animated(True)  # left out of the full draw of the still parts
     fig, canvas = d.figure, d.figure.canvas

@@ -148,7 +148,7 @@ def _savgol_smoothing_weights(window: int, order: int) -> np.ndarray:
 # batched forms are cached) instead of tracing the RK4 stages anew in every residual,
 # linearization and noise-response program of the fit: measured on the demo's quick log
 # (`identify(ds, "output_error")`, persistent cache warm), tracing 21.2 -> 9.6 s, the warm
-# call 12.8 -> 7.6 s, results bit-identical; XLA inlines the call
+# call 12.8 -> 7.6 s, results bit-identical and the compiled fit as fast
 @functools.partial(jax.jit, static_argnums=(5, 6))
 def _rk4_step(a, q, v, u0, u1, dt, torque_hold):
     """One sample interval: `_substeps(dt)` classical RK4 steps, the torque held (`"zoh"`) or
