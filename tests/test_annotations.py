@@ -33,11 +33,12 @@ for m in sj.METHODS:
 sj.inverse_dynamics(a, q, qd, qdd)
 sj.forward_dynamics(p, q, qd, jnp.zeros(2)); sj.mass_matrix(p, q); sj.regressor(q, qd, qd, qdd)
 tr = sj.simulate(p, ct, ref(0.0).q, ref(0.0).qd, t1=0.05, dt=1e-3)
-sj.simulate(a, ct, ref(0.0).q, ref(0.0).qd, sj.RunConfig(t1=0.02, dt=1e-3))
-sj.tracking_error(tr); sj.trajectory_metrics(tr); sj.TrackingError()(tr); sj.Overshoot()(tr)
+sj.tracking_error(tr)
 """
 
 FULL = """
+sj.simulate(a, ct, ref(0.0).q, ref(0.0).qd, sj.RunConfig(t1=0.02, dt=1e-3))
+sj.trajectory_metrics(tr); sj.TrackingError()(tr); sj.Overshoot()(tr)
 trs = sj.simulate_batch(sj.random_arm(jax.random.key(0), (3,)), ct, ref(0.0).q, ref(0.0).qd, t1=0.1, dt=1e-3)
 run = sj.simulate(p, ct, ref(0.0).q, ref(0.0).qd, t1=2.0, dt=1e-3, sensor=sj.Sensor(velocity="exact"))
 ds = sj.measure(run, jax.random.key(1))
@@ -51,17 +52,40 @@ sj.linearize(p, q)
 """
 
 
-@pytest.mark.parametrize("tour", ["core", pytest.param("full", marks=pytest.mark.slow)])
-def test_public_api_satisfies_its_annotations(tour):
-    pytest.importorskip("beartype")
-    code = HEADER + CORE + (FULL if tour == "full" else "") + "\nprint('annotations hold')\n"
-    r = subprocess.run([sys.executable, "-c", textwrap.dedent(code)], capture_output=True, text=True, timeout=900)
-    assert r.returncode == 0 and "annotations hold" in r.stdout, r.stderr[-3000:]
+# the check's teeth, in the same process (the hook's import is most of its time): a (3,) joint
+# vector is refused by the annotation itself
+TEETH = """
+from jaxtyping import TypeCheckError
+try:
+    sj.forward_kinematics(p, jnp.zeros(3))
+except TypeCheckError:
+    print("a wrong shape is refused")
+"""
 
 
-def test_the_hook_does_reject_a_wrong_shape():
-    """The check has teeth: a (3,) joint vector is refused by the annotation itself."""
+def _tour(tour: str) -> subprocess.CompletedProcess:
     pytest.importorskip("beartype")
-    code = HEADER + "sj.forward_kinematics(p, jnp.zeros(3))\n"
-    r = subprocess.run([sys.executable, "-c", textwrap.dedent(code)], capture_output=True, text=True, timeout=300)
-    assert r.returncode != 0 and "TypeCheckError" in r.stderr, r.stderr[-2000:]
+    code = HEADER + CORE + (FULL if tour == "full" else "") + "\nprint('annotations hold')\n" + TEETH
+    return subprocess.run([sys.executable, "-c", textwrap.dedent(code)], capture_output=True, text=True, timeout=900)
+
+
+@pytest.fixture(scope="module")
+def core_tour():
+    return _tour("core")
+
+
+def test_public_api_satisfies_its_annotations(core_tour):
+    assert core_tour.returncode == 0 and "annotations hold" in core_tour.stdout, core_tour.stderr[-3000:]
+
+
+def test_the_hook_does_reject_a_wrong_shape(core_tour):
+    """The check has teeth: a (3,) joint vector is refused by the annotation itself (a
+    TypeCheckError, not a shape error of JAX's)."""
+    assert "a wrong shape is refused" in core_tour.stdout, core_tour.stderr[-3000:]
+
+
+@pytest.mark.slow
+def test_the_full_tour_satisfies_its_annotations():
+    r = _tour("full")
+    held = r.returncode == 0 and "annotations hold" in r.stdout and "a wrong shape is refused" in r.stdout
+    assert held, r.stderr[-3000:]

@@ -86,6 +86,7 @@ def test_the_command_line_keeps_its_programs_in_the_user_cache(tmp_path):
     assert r.returncode == 0 and "note: no compilation cache" in r.stderr, r.stderr
 
 
+@pytest.mark.slow  # 10 s
 def test_fixed_step_rollouts_carry_no_host_callback():
     """JAX's persistent cache never stores a program with a host callback: a fixed-step
     rollout (continuous, sampled-data, batched; what tuning and Monte Carlo run) has none, so

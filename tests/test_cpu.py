@@ -196,6 +196,7 @@ def test_the_bound_on_overlap_checks_comes_in_a_flag_of_its_own(monkeypatch):
     assert os.environ["XLA_FLAGS"] == "" and cpu.vectorizes_wide_loops() is False
 
 
+@pytest.mark.slow  # 11 s: two fresh processes
 def test_the_command_line_configures_its_own_process_only():
     """`scarajax ...` (main() of the program) configures the CPU, with XLA's fast-compile preset
     (a caller's own preset is kept); `main(argv)` called in a process of the caller's (as the

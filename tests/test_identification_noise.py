@@ -97,6 +97,7 @@ def test_errors_in_units_of_the_std_spread_as_a_unit_normal():
     )
 
 
+@pytest.mark.slow  # 12 s; the covariance test above checks what it feeds
 def test_both_joints_noise_response_is_the_sum_of_each_joints():
     """identify takes the checks' noise response (both joints' noises, the first NOISE_DRAWS
     draws) as the sum of the per-joint responses it draws for the covariance's split: that

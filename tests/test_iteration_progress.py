@@ -35,7 +35,7 @@ def _least_squares_problem(seed: int, m: int = 40, n: int = 5):
     return (lambda x: jnp.mean((A @ x - y) ** 2)), np.linalg.lstsq(np.asarray(A), np.asarray(y), rcond=None)[0]
 
 
-@pytest.mark.parametrize("seed", [0, 1, 2])
+@pytest.mark.parametrize("seed", [0, pytest.param(1, marks=pytest.mark.slow), pytest.param(2, marks=pytest.mark.slow)])
 @pytest.mark.parametrize("optimizer", ["lbfgs", "adam"])
 def test_chunked_minimize_is_the_scan_and_the_hook_changes_nothing(seed, optimizer):
     """Random problems, a line-search optimizer (L-BFGS) and a plain one (Adam): the hook sees

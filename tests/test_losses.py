@@ -106,6 +106,7 @@ def test_bad_input():
         losses.Effort()(np.zeros(3))
 
 
+@pytest.mark.slow  # 11 s
 def test_true_and_measured_errors_are_an_explicit_choice():
     """With a sensor the losses and the metrics read the same error: the true one by default,
     the measured one on request; without a sensor they are the same."""

@@ -251,6 +251,7 @@ def test_ik_unreachable_under_grad_jacfwd_and_jit_returns_not_ok():
     np.testing.assert_allclose(q, [np.arctan2(0.2, 3.0), 0.0], atol=1e-12)
 
 
+@pytest.mark.slow  # 11 s; the flags themselves are checked by the divergence tests of the default set
 def test_failure_reason_says_when_and_why_as_the_metrics_do():
     """One test of a failed run: `failure_reason`'s words and `trajectory_metrics`' flags and
     `t_diverged` agree (a stiff gain, a failed solve, a good run, a passive run)."""
@@ -461,6 +462,7 @@ def test_resume_and_metrics_argument_errors():
         trajectory_metrics(batch)
 
 
+@pytest.mark.slow  # 10 s
 def test_sampled_runs_honour_max_steps():
     """max_steps bounds each sample interval's solve: a budget of one adaptive step fails the
     solver (flagged), the default budget does not."""

@@ -322,6 +322,7 @@ def test_torque_hold_survives_tree_operations_and_default_construction():
     assert sj.Dataset.from_trajectory(hand).torque_hold == "sample"
 
 
+@pytest.mark.slow  # 12 s
 def test_a_run_resumed_with_t0_and_z0_equals_the_whole_run():
     """The public seam for composing rollouts: the second half started from the first half's
     end state, time and controller state reproduces the whole run (adaptive law: z matters)."""
@@ -354,6 +355,7 @@ def test_horizon_is_the_public_step_grid_check():
         sj.horizon(1.0, 1e-3, True)
 
 
+@pytest.mark.slow  # 16 s: six functions compiled twice
 def test_run_config_is_the_one_options_object():
     """Every function that simulates takes a RunConfig or its fields as keywords, with the same
     result; both at once, unknown options or a bad horizon are clear errors naming the caller."""

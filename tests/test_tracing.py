@@ -87,7 +87,7 @@ class LawPD(Controller):
         return 40.0 * (jnp.array([0.5, -0.3]) - q) - self.law(qd), z
 
 
-@pytest.mark.parametrize("static", [False, True])
+@pytest.mark.parametrize("static", [pytest.param(False, marks=pytest.mark.slow), True])
 def test_a_later_run_never_reuses_a_stale_trace(static):
     """The same controller, its damping function reading a setting changed between two runs, or
     a static 0.0 then -0.0 (equal, yet `copysign` tells them apart): each run gives what a run
@@ -237,6 +237,7 @@ class CallbackPD(Controller):
         return 40.0 * (jnp.array([0.5, -0.3]) - q) - d * qd, z
 
 
+@pytest.mark.slow  # 8 s
 def test_a_program_with_a_host_callback_runs_its_own_function():
     """A callback's Python function is not in the program's text (only its index): two runs
     that differ only in it must not share a compiled program."""

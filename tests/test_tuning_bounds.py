@@ -52,6 +52,7 @@ def test_the_bounded_map_stays_inside_and_inverts_to_theta():
     )
 
 
+@pytest.mark.slow  # 8 s; the gradient through the map is checked against finite differences in the default set
 def test_the_bounded_map_has_the_finite_difference_derivative():
     # forward and reverse, at random points and where a matrix's eigenvalues coincide (a gain
     # started as a multiple of the identity, where the derivative through eigh is infinite)
