@@ -878,7 +878,7 @@ def test_npz_parser_property(tmp_path, n, keys, fill, dtype, corrupt):
             arrays[k] = np.array("zoh")
         else:
             a = np.cumsum(np.ones(n)) if k == "t" else np.full((n, 2), fill)
-            with np.errstate(invalid="ignore"):
+            with np.errstate(invalid="ignore", over="ignore"):  # values out of the dtype's range are the point
                 arrays[k] = a.astype(dtype) if k != "t" else a
     with open(p, "wb") as f:
         np.savez(f, **arrays)
