@@ -396,7 +396,7 @@ def least_squares(
     w = jnp.ones(m, A.dtype) if weights is None else jnp.asarray(weights, A.dtype)
     sol = _svd_solve(A, y, w, tol)
     if noise_gram is not None:
-        Aw = np.asarray(A * jnp.sqrt(w)[:, None], np.float64)
+        Aw = np.asarray(A, np.float64) * np.sqrt(np.asarray(w, np.float64))[:, None]
         ex = _judge_excitation(Aw.T @ Aw, np.asarray(noise_gram, np.float64))
         combos = ex.combos
         identifiable = jnp.asarray(ex.identifiable)
@@ -424,34 +424,49 @@ def least_squares(
     else:
         P = None
         rank = int(np.sum(np.asarray(sol.keep)))
-    info = dict(rank=rank, unidentifiable=combos, pinv=_pinv_information(sol) if P is None else P)
-    if ex is not None:
-        info["excitation_snr"] = ex.snr
-    r = A @ sol.a - y
     if P is None:
-        cov = _covariance(sol, A, jnp.sqrt(w) * r, w, variance, hac_lag)
+        P, r, cov = _fit_covariance(sol, A, y, w, variance, int(hac_lag))
     else:
+        r = A @ sol.a - y
         X = (A * jnp.sqrt(w)[:, None]).reshape(-1, 2, 7)
         cov = hac_covariance(X, (jnp.sqrt(w) * r).reshape(-1, 2), P, hac_lag if variance == "hac" else 0)
+    info = dict(rank=rank, unidentifiable=combos, pinv=P)
+    if ex is not None:
+        info["excitation_snr"] = ex.snr
     return _result(sol.a, cov, r, sol, identifiable, "least_squares", info, warns)
 
 
+@functools.partial(jax.jit, static_argnums=(4, 5))
+def _fit_covariance(sol: _Solve, A, y, w, variance: str, hac_lag: int):
+    """`(A^T W A)^+`, the residual and the covariance of a solved fit, in one program."""
+    r = A @ sol.a - y
+    return _pinv_information(sol), r, _covariance(sol, A, jnp.sqrt(w) * r, w, variance, hac_lag)
+
+
 def _result(a, cov, r, sol: _Solve, identifiable, method, info, warns=()) -> IdentificationResult:
-    res = r.reshape(-1, 2) if r.shape[0] % 2 == 0 else r[:, None]
-    std = jnp.where(identifiable, jnp.sqrt(jnp.maximum(jnp.diag(cov), 0.0)), jnp.inf)
+    std, rms, cond, consistent = _summary(a, cov, r, sol.s, jnp.asarray(identifiable))
     return IdentificationResult(
         a=a,
         std=std,
         cov=cov,
-        residual_rms=jnp.sqrt(jnp.mean(res**2, axis=0)),
-        condition_number=sol.s[0] / sol.s[-1],
+        residual_rms=rms,
+        condition_number=cond,
         singular_values=sol.s,
         identifiable=identifiable,
-        consistent=is_physically_consistent(a),
+        consistent=consistent,
         method=method,
         info=info,
         warnings=tuple(warns),
     )
+
+
+@jax.jit
+def _summary(a, cov, r, s, identifiable):
+    """The result's standard errors, residual RMS per joint, condition number and physical
+    consistency, in one program (op by op they were eight, compiled once per log length)."""
+    res = r.reshape(-1, 2) if r.shape[0] % 2 == 0 else r[:, None]
+    std = jnp.where(identifiable, jnp.sqrt(jnp.maximum(jnp.diag(cov), 0.0)), jnp.inf)
+    return std, jnp.sqrt(jnp.mean(res**2, axis=0)), s[0] / s[-1], is_physically_consistent(a)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -481,12 +496,15 @@ def resolve_torque_hold(torque_hold, dataset, func: str = "identify") -> tuple[s
     return "zoh", True
 
 
-_rows = eqx.filter_jit(regression_rows)
+@eqx.filter_jit
+def _rows(dataset, band: Band, hold: str):
+    Y, yv = regression_rows(dataset, band, hold)
+    return Y.reshape(-1, 7), yv.reshape(-1)
 
 
 def _regression(dataset, band: Band, hold: str):
-    Y, yv = _rows(dataset, band, hold)
-    return Y.reshape(-1, 7), yv.reshape(-1), Y.shape[0]
+    A, y = _rows(dataset, band, hold)
+    return A, y, A.shape[0] // 2
 
 
 _WEAK_REL_STD = 0.02  # a parameter known to worse than 2 % ...
@@ -510,6 +528,16 @@ def _weak_excitation(a, std, A, y, identifiable) -> list[str]:
         "weak excitation: the log determines " + ", ".join(weak) + " only to these relative standard errors; "
         "excite the arm more (longer, richer motion: " + EXCITATION_HINT + ")"
     ]
+
+
+@jax.jit
+def _checks_noise(parts, w):
+    """The checks' noise responses (both joints' first `NOISE_DRAWS` draws summed) and the
+    Gram matrix of the weighted regressor's noise, in one program."""
+    dY, dy = (parts[0][i][:NOISE_DRAWS] + parts[1][i][:NOISE_DRAWS] for i in range(2))
+    sw = jnp.sqrt(w).reshape(-1, 2)
+    dA = (dY * sw[None, :, :, None]).reshape(dY.shape[0], -1, 7)
+    return dY, dy, jnp.einsum("dki,dkj->ij", dA, dA) / dY.shape[0]
 
 
 class _EquationError(NamedTuple):
@@ -539,7 +567,7 @@ def _equation_error(dataset, hold, assumed, band, weights, variance, on_unidenti
 def _equation_error_fit(dataset, hold, assumed, band, weights, variance, on_unidentifiable, ahead) -> _EquationError:
     A, y, m = _regression(dataset, band, hold)
     base = dataset.replace(qd=None, qdd=None) if dataset.qdd is None else dataset
-    zeros = jnp.zeros(7, A.dtype), jnp.zeros((7, m, 2), A.dtype)  # the estimate and the cotangents
+    zeros = np.zeros(7, A.dtype), np.zeros((7, m, 2), A.dtype)  # the estimate and the cotangents (host arrays)
     ahead.append(compile_ahead(lambda: lower_and_compile(_score_adjoints, base, band, hold, *zeros)))
     split_ahead, adjoints_ahead = ahead  # the adjoints are needed after the fit and its checks
     if m < _MIN_SAMPLES:
@@ -557,10 +585,7 @@ def _equation_error_fit(dataset, hold, assumed, band, weights, variance, on_unid
     # draws' keys are the same (the first NOISE_DRAWS of _SPLIT_DRAWS), so the sum of the joints'
     # first draws is `noise_response(dataset, band, hold, floor)` to rounding, without compiling
     # a second program for its other number of draws (2-4 s per log shape, measured)
-    dY, dy = (parts[0][i][:NOISE_DRAWS] + parts[1][i][:NOISE_DRAWS] for i in range(2))
-    sw = jnp.sqrt(w).reshape(-1, 2)
-    dA = (dY * sw[None, :, :, None]).reshape(dY.shape[0], -1, 7)
-    N = jnp.einsum("dki,dkj->ij", dA, dA) / dY.shape[0]
+    dY, dy, N = _checks_noise(parts, w)
     with warnings.catch_warnings(record=True):
         warnings.simplefilter("always")
         ls = least_squares(
@@ -568,21 +593,19 @@ def _equation_error_fit(dataset, hold, assumed, band, weights, variance, on_unid
         )
     warns = list(ls.warnings)
     ex_ok = np.asarray(ls.identifiable)
-    r = np.asarray((A @ ls.a - y).reshape(-1, 2))
+    r = (np.asarray(A) @ np.asarray(ls.a) - np.asarray(y)).reshape(-1, 2)
     # what noise alone leaves after the same fit (the fit spreads one joint's noise over both
     # joints' rows): the reference the residual is judged against
-    dr = _after_fit(jnp.einsum("dkji,i->dkj", dY, jnp.where(ls.identifiable, ls.a, 0.0)) - dy, A, ls.info["pinv"], w)
+    a_excited = np.where(np.asarray(ls.identifiable), np.asarray(ls.a), 0.0)
+    dr = _noise_after_fit(dY, dy, a_excited, A, ls.info["pinv"], w)
     first = band.first_row(dataset.qdd is not None)
     t_rows = np.asarray(dataset.t)[first : first + m]
     checks = residual_checks(r, dr, t_rows, band, np.asarray(dataset.tau), np.asarray(dataset.t))
     adjoints_ahead.wait()
     cov, scale = _noise_model_covariance(dataset, band, hold, ls, A, y, w, floor, parts)
-    if dataset.qdd is None:  # differentiated: the pipeline's own resolution bounds what it can claim
-        res = jnp.abs(ls.a) * RESOLUTION
-        d = jnp.sqrt(jnp.maximum(jnp.diag(cov), 0.0))
-        k = jnp.maximum(d, res) / jnp.where(d > 0, d, 1.0)
-        cov = cov * jnp.outer(k, k)
-    ls = eqx.tree_at(lambda x: (x.cov, x.std), ls, (cov, jnp.where(ls.identifiable, jnp.sqrt(jnp.diag(cov)), jnp.inf)))
+    # differentiated: the pipeline's own resolution bounds what it can claim
+    cov, std = _with_resolution(cov, ls.a, ls.identifiable, dataset.qdd is None)
+    ls = eqx.tree_at(lambda x: (x.cov, x.std), ls, (cov, std))
     warns += checks.warnings
     warns += _weak_excitation(ls.a, ls.std, A, y, ex_ok)
     if assumed and dataset.qdd is None:  # logged derivatives are paired with tau_k whatever the convention
@@ -613,9 +636,7 @@ def _equation_error_fit(dataset, hold, assumed, band, weights, variance, on_unid
         saturation=checks.saturation,
         noise_std=jnp.asarray(floor.sigma_e),
         noise_scale=scale,
-        std_hac=jnp.sqrt(
-            jnp.diag(_covariance(_svd_solve(A, y, w, 1e-7), A, jnp.sqrt(w) * (A @ ls.a - y), w, "hac", band.hac_lag))
-        ),
+        std_hac=_hac_std(A, y, w, ls.a, int(band.hac_lag)),
     )
     return _EquationError(ls, A, y, w, band, info, warns)
 
@@ -663,45 +684,80 @@ def _noise_model_covariance(dataset, band, hold, ls, A, y, w, floor, parts):
     the common ratio
     $\overline{r_j^2} / \sum_i G_{ij}$ of their own residual."""
     base = dataset.replace(qd=None, qdd=None) if dataset.qdd is None else dataset
-    a = jnp.where(ls.identifiable, ls.a, 0.0)
+    a, ct = _score_cotangents(ls.a, ls.identifiable, A, w)
     m = A.shape[0] // 2
-    ct = jnp.moveaxis((A * w[:, None]).reshape(m, 2, 7), -1, 0)  # (7, m, 2): W Y per parameter
     Gq, Ge = _score_adjoints(base, band, hold, a, ct)
-    if dataset.qdd is not None:
-        Gq = jnp.zeros_like(Gq)
-    sq = jnp.asarray(floor.sigma_q, A.dtype)
-    se = jnp.asarray(floor.sigma_e, A.dtype)
     # the residual of the same fit on each joint's noise alone: minus its projection on the regressor
     P = ls.info["pinv"]  # restricted to the excited directions when some are not
     G = np.zeros((2, 2))  # G[i, j]: joint i's noise in joint j's fitted residual (mean square)
     for i, (dY, dy) in enumerate(parts):
-        G[i] = np.mean(_after_fit(jnp.einsum("dkji,i->dkj", dY, a) - dy, A, P, w) ** 2, axis=(0, 1))
+        G[i] = np.mean(_noise_after_fit(dY, dy, a, A, P, w) ** 2, axis=(0, 1))
     r = np.asarray((A @ ls.a - y).reshape(-1, 2))
     ms = np.mean(r**2, axis=0)
     c2 = _split_noise(G, ms)
     scale = np.sqrt(c2)
     # the residual's own scale has about 2 f_p T degrees of freedom per joint: with fewer than
     # _MIN_DOF it only ever raises the noise model, never lowers it
-    T = float(dataset.t[-1] - dataset.t[0])
+    t = np.asarray(dataset.t)
+    T = float(t[-1] - t[0])
     dof = m if band.cutoff is None else 2 * band.cutoff * T
     if dof < _MIN_DOF:
         scale = np.maximum(scale, 1.0)
-    c = jnp.asarray(scale**2, A.dtype)
-    meat = jnp.einsum("inj,j,knj->ik", Ge, c * se**2, Ge) + jnp.einsum("inj,j,knj->ik", Gq, c * sq**2, Gq)
-    cov = P @ meat @ P.T
-    return 0.5 * (cov + cov.T), scale
-
-
-def _after_fit(d, A: Array, P: Array, w: Array) -> np.ndarray:
-    """Noise-only residuals `d (draws, m, 2)` after the same (weighted) fit as the estimate:
-    minus their projection `A P A^T W d` on the regressor, `(draws, m, 2)`."""
-    return np.asarray(_project_out(jnp.asarray(d), A, P, w))
+    c = np.asarray(scale**2, A.dtype)
+    sq, se = (np.asarray(x, A.dtype) for x in (floor.sigma_q, floor.sigma_e))
+    return _sandwich(P, Gq, Ge, c * sq**2, c * se**2, dataset.qdd is not None), scale
 
 
 @jax.jit
-def _project_out(d, A, P, w):
+def _score_cotangents(a, identifiable, A, w):
+    """The estimate on its identifiable parameters and the cotangents `W Y` per parameter, `(7, m, 2)`."""
+    m = A.shape[0] // 2
+    return jnp.where(identifiable, a, 0.0), jnp.moveaxis((A * w[:, None]).reshape(m, 2, 7), -1, 0)
+
+
+@functools.partial(jax.jit, static_argnums=5)
+def _sandwich(P, Gq, Ge, vq, ve, logged_derivatives: bool):
+    """`P (sum_j ve_j Ge_j Ge_j^T + vq_j Gq_j Gq_j^T) P^T`, symmetrized (`Gq` left out where the
+    log's derivatives were given: its angles' noise does not enter the regression)."""
+    meat = jnp.einsum("inj,j,knj->ik", Ge, ve, Ge)
+    if not logged_derivatives:
+        meat = meat + jnp.einsum("inj,j,knj->ik", Gq, vq, Gq)
+    cov = P @ meat @ P.T
+    return 0.5 * (cov + cov.T)
+
+
+def _noise_after_fit(dY, dy, a, A: Array, P: Array, w: Array) -> np.ndarray:
+    """The noise-only residuals `dY a - dy` (noise responses `(draws, m, 2, 7)` and `(draws, m,
+    2)`) after the same (weighted) fit as the estimate: minus their projection `A P A^T W d` on
+    the regressor, `(draws, m, 2)`."""
+    return np.asarray(_project_out(dY, dy, a, A, P, w))
+
+
+@jax.jit
+def _project_out(dY, dy, a, A, P, w):
+    d = jnp.einsum("dkji,i->dkj", dY, a) - dy
     flat = d.reshape(d.shape[0], -1).T  # (2m, draws), rows as in A
     return (flat - A @ (P @ (A.T @ (w[:, None] * flat)))).T.reshape(d.shape)
+
+
+@functools.partial(jax.jit, static_argnums=4)
+def _hac_std(A, y, w, a, hac_lag: int):
+    """The standard errors of `a` by the HAC sandwich of the weighted regression (a reference
+    the result's `info` keeps next to the noise model's)."""
+    sol = _svd_solve_jit(A, y, w, 1e-7)
+    return jnp.sqrt(jnp.diag(_covariance(sol, A, jnp.sqrt(w) * (A @ a - y), w, "hac", hac_lag)))
+
+
+@functools.partial(jax.jit, static_argnums=3)
+def _with_resolution(cov, a, identifiable, floored: bool):
+    """The covariance with each standard error at least `RESOLUTION` of its estimate (when
+    `floored`), and the standard errors (infinite for the unidentifiable parameters)."""
+    if floored:
+        res = jnp.abs(a) * RESOLUTION
+        d = jnp.sqrt(jnp.maximum(jnp.diag(cov), 0.0))
+        k = jnp.maximum(d, res) / jnp.where(d > 0, d, 1.0)
+        cov = cov * jnp.outer(k, k)
+    return cov, jnp.where(identifiable, jnp.sqrt(jnp.diag(cov)), jnp.inf)
 
 
 def _split_noise(G: np.ndarray, ms: np.ndarray) -> np.ndarray:
