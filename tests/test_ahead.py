@@ -97,7 +97,12 @@ AHEAD = ("jit(_noise_response)", "jit(_score_adjoints)", "jit(_noise_model)", "j
 
 @pytest.mark.slow  # ~30 s, all of it compiling (least squares and output error on a log shape of its own)
 def test_identify_compiles_each_stage_once():
-    # a log length no other test uses: every program of this test is compiled here
+    # a log length no other test uses, and no program kept from the tests before it in this
+    # process (some of output error's programs depend only on the segments' shapes, which
+    # another log can share: in a worker that had run such a test, the noise model compiled 0
+    # times here): every program of this test is compiled here
+    jax.clear_caches()
+    _programs.clear_programs()
     _, _, ds = excitation_experiment(1.733, jax.random.key(5), jax.random.key(6))
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", IdentificationWarning)
