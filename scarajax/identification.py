@@ -692,7 +692,7 @@ def _noise_model_covariance(dataset, band, hold, ls, A, y, w, floor, parts):
     G = np.zeros((2, 2))  # G[i, j]: joint i's noise in joint j's fitted residual (mean square)
     for i, (dY, dy) in enumerate(parts):
         G[i] = np.mean(_noise_after_fit(dY, dy, a, A, P, w) ** 2, axis=(0, 1))
-    r = np.asarray((A @ ls.a - y).reshape(-1, 2))
+    r = (np.asarray(A) @ np.asarray(ls.a) - np.asarray(y)).reshape(-1, 2)
     ms = np.mean(r**2, axis=0)
     c2 = _split_noise(G, ms)
     scale = np.sqrt(c2)
