@@ -134,6 +134,23 @@ def vectorizes_wide_loops() -> bool:
     return bool(m) and int(m.group(1)) >= WIDE_LOOP_CHECKS
 
 
+def has_512_bit_vectors(cpuinfo: str | None = None) -> bool:
+    """Whether this CPU has 512-bit vectors (x86's AVX-512F flag in `/proc/cpuinfo`; `False`
+    where that cannot be read, e.g. on another operating system). `cpuinfo`: that file's text,
+    to judge another machine's. The simulator sizes the loops of a controller state's
+    derivatives by it (`scarajax.simulation`)."""
+    if cpuinfo is None:
+        try:
+            with open("/proc/cpuinfo", encoding="utf-8", errors="replace") as f:
+                cpuinfo = f.read()
+        except OSError:
+            return False
+    for line in cpuinfo.splitlines():
+        if line.startswith("flags"):
+            return "avx512f" in line.split(":", 1)[-1].split()
+    return False
+
+
 def batch_devices() -> list | None:
     """The devices [`simulate_batch`][] shards a batch over by default: all CPU devices when
     [`configure_cpu`][] gave JAX several and the CPU is JAX's default backend; else `None` (no

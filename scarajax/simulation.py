@@ -76,7 +76,7 @@ from ._fusion import cotangents_together, together, zero_like
 from ._programs import compiled_call
 from ._scalar import scalarized
 from .control.base import Controller, Target
-from .cpu import batch_devices, vectorizes_wide_loops
+from .cpu import batch_devices, has_512_bit_vectors, vectorizes_wide_loops
 from .dynamics import forward_dynamics, forward_dynamics_components
 from .params import ArmParams, as_base_parameters
 from .tracking import error_of
@@ -592,7 +592,15 @@ def _traced_once(fn: Callable) -> Callable:
     return call
 
 
-_GROUP = 8
+_GROUP = 8 if has_512_bit_vectors() else 4
+# The controller state's derivatives are computed in loops of `_GROUP` entries (see `_field`).
+# Measured (2 cores, `experiments/bench_limits.py`'s closed loop, B = 8192 x 1000 steps, the
+# Slotine-Li law's 7 parameters): on a CPU with AVX-512, groups of 8 (the 7 in one loop) ran
+# the adaptive law at 0.48-0.51x the passive arm; on a 2-core AMD EPYC without it, one loop of 7
+# was left unvectorized by LLVM (no vector instruction in its IR): 0.23-0.24x in groups of 8,
+# 0.34-0.35x in groups of 4 or 5, 0.26x in 3, 0.28x in 6, 0.25x in 2 (computed torque, no
+# controller state, unchanged at 0.85-0.87x). Groups of 4 were not measured on the AVX-512 CPU,
+# which therefore keeps its 8.
 # In reverse mode, the cotangents of a field's inputs (state, parameters, gains: one scalar entry
 # each) are computed in loops of this many entries (`scarajax._fusion.cotangents_together`)
 # rather than XLA's one loop per cotangent, each recomputing the shared work. Measured (2-core

@@ -230,3 +230,15 @@ def test_the_command_line_configures_its_own_process_only():
 
     assert cli.main(["info", "--json"]) == 0  # in this process: JAX long started, nothing changes
     assert jax.device_count() == 1 and sj.cpu.batch_devices() is None
+
+
+def test_512_bit_vectors_are_read_from_the_cpu_flags():
+    from scarajax.cpu import has_512_bit_vectors
+
+    avx512 = "processor\t: 0\nflags\t\t: fpu sse2 avx avx2 avx512f avx512dq\n"
+    avx2 = "processor\t: 0\nflags\t\t: fpu sse2 avx avx2 avx512_bf16_unrelated\n"
+    assert has_512_bit_vectors(avx512) and not has_512_bit_vectors(avx2)
+    assert not has_512_bit_vectors("")  # no flags line (another system's text)
+    from scarajax import simulation
+
+    assert simulation._GROUP == (8 if has_512_bit_vectors() else 4)
