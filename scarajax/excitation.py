@@ -10,8 +10,6 @@ minimized with optax. Joint-angle and velocity limits enter as smooth penalties.
 
 from __future__ import annotations
 
-import functools
-
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -145,16 +143,10 @@ def excitation_experiment(
     **Returns:** `(excitation, trajectory, measured Dataset)`."""
     p = default_arm() if arm is None else arm
     # the draw and the run each one program (op by op the set-up was some 40 small ones)
-    exc = _random_excitation(k_exc, harmonics, 2 * np.pi / seconds, q_center, scale)
-    traj = _excitation_run(p, exc, seconds, model_error, omega_c, dt)
+    exc = _random_excitation(k_exc, harmonics=harmonics, omega=2 * np.pi / seconds, q_center=q_center, scale=scale)
+    traj = _excitation_run(p, exc, seconds, model_error=model_error, omega_c=omega_c, dt=dt)
     return exc, traj, measure(traj, k_meas, counts_per_rev=counts_per_rev, torque_noise=torque_noise)
 
 
-@functools.partial(jax.jit, static_argnums=1)
-def _random_excitation(key, harmonics: int, omega, q_center, scale) -> FourierSeries:
-    return random_excitation(key, harmonics=harmonics, omega=omega, q_center=q_center, scale=scale)
-
-
-@functools.partial(jax.jit, static_argnums=(2, 5))
-def _excitation_run(arm, excitation, t1: float, model_error, omega_c, dt: float) -> Trajectory:
-    return excitation_run(arm, excitation, t1, model_error=model_error, omega_c=omega_c, dt=dt)
+_random_excitation = jax.jit(random_excitation, static_argnames="harmonics")
+_excitation_run = jax.jit(excitation_run, static_argnames=("t1", "dt"))

@@ -592,7 +592,6 @@ def _traced_once(fn: Callable) -> Callable:
     return call
 
 
-_GROUP = 8 if has_512_bit_vectors() else 4
 # The controller state's derivatives are computed in loops of `_GROUP` entries (see `_field`).
 # Measured (2 cores, `experiments/bench_limits.py`'s closed loop, B = 8192 x 1000 steps, the
 # Slotine-Li law's 7 parameters): on a CPU with AVX-512, groups of 8 (the 7 in one loop) ran
@@ -601,6 +600,8 @@ _GROUP = 8 if has_512_bit_vectors() else 4
 # 0.34-0.35x in groups of 4 or 5, 0.26x in 3, 0.28x in 6, 0.25x in 2 (computed torque, no
 # controller state, unchanged at 0.85-0.87x). Groups of 4 were not measured on the AVX-512 CPU,
 # which therefore keeps its 8.
+_GROUP = 8 if has_512_bit_vectors() else 4
+
 # In reverse mode, the cotangents of a field's inputs (state, parameters, gains: one scalar entry
 # each) are computed in loops of this many entries (`scarajax._fusion.cotangents_together`)
 # rather than XLA's one loop per cotangent, each recomputing the shared work. Measured (2-core
